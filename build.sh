@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Build everything, then optionally run the main job or the tests.
+#
+#   ./build.sh          set up .venv, generate code, compile and pack dist/*.fmu
+#   ./build.sh run      ... then run the main job (the paper's scenario, with its report)
+#   ./build.sh test     ... then run the test suite (what CI runs)
+#
+# Extra arguments after run/test go to the harness or to pytest.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+cmd="${1:-build}"
+[ $# -gt 0 ] && shift
+
+die() { echo "build.sh: $*" >&2; exit 2; }
+
+command -v gcc >/dev/null || die "gcc not found: install it (Debian: apt-get install gcc)"
+PY="${PYTHON:-python3}"
+command -v "$PY" >/dev/null || die "$PY not found"
+
+VENV=.venv
+if [ ! -x "$VENV/bin/python" ] || ! cmp -s requirements.txt "$VENV/.requirements.installed"; then
+  echo "build.sh: installing pinned requirements into $VENV/"
+  "$PY" -m venv "$VENV" || die "could not create a virtual environment (Debian: apt-get install python3-venv)"
+  "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r requirements.txt
+  cp requirements.txt "$VENV/.requirements.installed"
+fi
+
+"$VENV/bin/python" fmu_src/tools/build_fmus.py
+
+case "$cmd" in
+  build) ;;
+  run) exec "$VENV/bin/python" -m harness main "$@" ;;
+  test) exec "$VENV/bin/python" -m pytest tests "$@" ;;
+  *) die "unknown command '$cmd' (build, run or test)" ;;
+esac

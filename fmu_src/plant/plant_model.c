@@ -1,0 +1,154 @@
+/* The RLED plant FMU's model: eqs. (1)-(2) through the CasADi-generated code of rled/model.py,
+ * integrated by fixed-step RK4 with inputs held over the communication step. The FMI glue is in
+ * fmu_core.c; this file only knows the plant. */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+#include "casadi_work.h"
+#include "rled_gen.h"
+#include "rled_params.h"
+#include "rled_plant_vars.h"
+
+/* One fmi2DoStep may take at most this many RK4 sub-steps (about seconds of CPU). */
+#define MAX_SUBSTEPS 10000000.0
+/* A state beyond these is a divergence, not a motion of this arm. */
+#define RUNAWAY_Q_DOT 1e5  /* rad/s */
+#define RUNAWAY_I 1e7      /* A */
+
+/* x = [q (2), q_dot (2), I_P (2)] */
+enum { X_Q = 0, X_QD = 2, X_I = 4 };
+
+typedef struct {
+    cas_work cw;
+    long p_vr[RLED_N_P];
+    double p[RLED_N_P];
+} plant_work;
+
+static int alloc_work(fmu_instance *inst) {
+    static const char *const names[RLED_N_P] = RLED_PARAM_NAMES;
+    static const cas_work_fn fns[] = {rled_rk4_work, rled_hold_work, rled_mass_work};
+    plant_work *pw = (plant_work *)calloc(1, sizeof *pw);
+    if (pw == NULL) return -1;
+    inst->work = pw;
+    for (int i = 0; i < RLED_N_P; i++) {
+        pw->p_vr[i] = fmu_find_var(inst->model, names[i]);
+        if (pw->p_vr[i] < 0) {
+            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error, "model parameter %s has no variable", names[i]);
+            return -1;
+        }
+    }
+    return cas_work_alloc(&pw->cw, fns, sizeof fns / sizeof fns[0]);
+}
+
+static void free_work(fmu_instance *inst) {
+    plant_work *pw = (plant_work *)inst->work;
+    if (pw == NULL) return;
+    cas_work_free(&pw->cw);
+    free(pw);
+    inst->work = NULL;
+}
+
+static plant_work *load_params(fmu_instance *inst) {
+    plant_work *pw = (plant_work *)inst->work;
+    for (int i = 0; i < RLED_N_P; i++) pw->p[i] = inst->r[pw->p_vr[i]];
+    return pw;
+}
+
+/* M_P must be positive definite for every q; it depends on q2 only, so a fine sweep of q2
+ * over one turn checks it. */
+static int check_parameters(fmu_instance *inst) {
+    plant_work *pw = load_params(inst);
+    for (int k = 0; k < 720; k++) {
+        double q[2] = {0.0, 2.0 * M_PI * k / 720.0}, M[4];
+        const double *in[2] = {q, pw->p};
+        double *out[1] = {M};
+        cas_call(&pw->cw, rled_mass, in, 2, out, 1);
+        if (!(M[0] > 0.0) || !(M[0] * M[3] - M[1] * M[2] > 0.0)) {
+            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                    "the parameters give an inertia matrix M_P that is not positive definite at q2 = %g rad"
+                    " (check m1, m2, I1, I2, J)", q[1]);
+            return -1;
+        }
+    }
+    return 0;
+}
+
+/* At rest at q0, held by u_hold: q_dot = 0, K_PN I_P(0) = g_P(q0). */
+static int init_state(fmu_instance *inst) {
+    plant_work *pw = load_params(inst);
+    double q0[2] = {inst->r[VR_q0_1], inst->r[VR_q0_2]}, I0[2], uh[2];
+    const double *in[2] = {q0, pw->p};
+    double *out[2] = {I0, uh};
+    cas_call(&pw->cw, rled_hold, in, 2, out, 2);
+    if (!fmu_all_finite(inst, I0, 2, "holding current I_P(0)")) return -1;
+    inst->x[X_Q] = q0[0];
+    inst->x[X_Q + 1] = q0[1];
+    inst->x[X_QD] = inst->x[X_QD + 1] = 0.0;
+    inst->x[X_I] = I0[0];
+    inst->x[X_I + 1] = I0[1];
+    inst->r[VR_u_hold_1] = uh[0];
+    inst->r[VR_u_hold_2] = uh[1];
+    return 0;
+}
+
+static int calc_outputs(fmu_instance *inst) {
+    inst->r[VR_q_1] = inst->x[X_Q];
+    inst->r[VR_q_2] = inst->x[X_Q + 1];
+    inst->r[VR_q_dot_1] = inst->x[X_QD];
+    inst->r[VR_q_dot_2] = inst->x[X_QD + 1];
+    inst->r[VR_I_P_1] = inst->x[X_I];
+    inst->r[VR_I_P_2] = inst->x[X_I + 1];
+    return 0;
+}
+
+static int do_step(fmu_instance *inst, double t, double h) {
+    plant_work *pw = load_params(inst);
+    const double h_max = inst->r[VR_h_max];
+    const double n_real = ceil(h / h_max);
+    const double u[2] = {inst->r[VR_u_P_1], inst->r[VR_u_P_2]};
+    const double tau[2] = {inst->r[VR_tau_dist_1], inst->r[VR_tau_dist_2]};
+    double x[RLED_N_X], xn[RLED_N_X], dt;
+    long n;
+    if (n_real > MAX_SUBSTEPS) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                "fmi2DoStep: a step of %g s needs %.0f RK4 sub-steps of at most h_max = %g s; the limit is"
+                " %.0f per call: use shorter communication steps or a larger h_max", h, n_real, h_max,
+                MAX_SUBSTEPS);
+        return -1;
+    }
+    n = n_real < 1.0 ? 1 : (long)n_real;
+    dt = h / (double)n;
+    memcpy(x, inst->x, sizeof x);
+    for (long k = 0; k < n; k++) {
+        const double *in[5] = {x, u, tau, pw->p, &dt};
+        double *out[1] = {xn};
+        cas_call(&pw->cw, rled_rk4, in, 5, out, 1);
+        memcpy(x, xn, sizeof x);
+    }
+    for (int i = 0; i < RLED_N_X; i++) {
+        if (!isfinite(x[i])) {
+            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                    "fmi2DoStep: the state became non-finite in [%g, %g]; the step is refused", t, t + h);
+            return -1;
+        }
+    }
+    if (fabs(x[X_QD]) > RUNAWAY_Q_DOT || fabs(x[X_QD + 1]) > RUNAWAY_Q_DOT || fabs(x[X_I]) > RUNAWAY_I ||
+        fabs(x[X_I + 1]) > RUNAWAY_I) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                "fmi2DoStep: the state diverges at t = %g (q_dot = [%g, %g] rad/s, I_P = [%g, %g] A);"
+                " the step is refused", t + h, x[X_QD], x[X_QD + 1], x[X_I], x[X_I + 1]);
+        return -1;
+    }
+    memcpy(inst->x, x, sizeof x);
+    return 0;
+}
+
+const fmu_model_t FMU_MODEL = {
+    MODEL_IDENTIFIER_STR, MODEL_GUID, N_VARS, MODEL_VARS, RLED_N_X,
+    alloc_work, free_work, check_parameters, init_state, calc_outputs, do_step,
+};

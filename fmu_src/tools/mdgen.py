@@ -1,0 +1,339 @@
+"""Generate an FMU's modelDescription.xml and its C variable table from one TOML spec.
+
+The spec (modelDescription/<model>.toml) is the single source of truth for every variable's
+name, value reference (its position), causality, variability, unit, start, min and max. Both
+outputs are written from the same parsed list, so the XML and the C cannot disagree.
+
+    python fmu_src/tools/mdgen.py modelDescription/plant.toml --xml OUT.xml --header OUT.h
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+# SI base-unit exponents of every unit a spec may use (FMI 2.0 <BaseUnit>).
+UNITS: dict[str, dict[str, int]] = {
+    "rad": {"rad": 1},
+    "rad/s": {"rad": 1, "s": -1},
+    "s": {"s": 1},
+    "1/s": {"s": -1},
+    "m": {"m": 1},
+    "m/s2": {"m": 1, "s": -2},
+    "kg": {"kg": 1},
+    "kg.m2": {"kg": 1, "m": 2},
+    "A": {"A": 1},
+    "V": {"kg": 1, "m": 2, "s": -3, "A": -1},
+    "N.m": {"kg": 1, "m": 2, "s": -2},
+    "H": {"kg": 1, "m": 2, "s": -2, "A": -2},
+    "Ohm": {"kg": 1, "m": 2, "s": -3, "A": -2},
+    "V.s/rad": {"kg": 1, "m": 2, "s": -2, "A": -1, "rad": -1},
+    "N.m/A": {"kg": 1, "m": 2, "s": -2, "A": -1},
+}
+DISPLAY_UNITS: dict[str, dict[str, float]] = {"rad": {"deg": 180.0 / math.pi}}
+
+CAUSALITIES = ("parameter", "calculatedParameter", "input", "output", "local")
+VARIABILITIES = ("fixed", "tunable", "continuous")
+NO_MIN = -1.0e300
+NO_MAX = 1.0e300
+
+
+@dataclass
+class Var:
+    name: str
+    vr: int
+    causality: str
+    variability: str
+    description: str
+    unit: str | None = None
+    display_unit: str | None = None
+    start: float | None = None
+    min: float | None = None
+    max: float | None = None
+    positive: bool = False
+    dependencies: list[str] | None = None
+    c_name: str = field(default="")
+
+
+@dataclass
+class Spec:
+    fmu: dict
+    variables: list[Var]
+
+    def index_of(self, name: str) -> int:
+        """1-based index in ModelVariables, as ModelStructure wants it."""
+        for i, v in enumerate(self.variables):
+            if v.name == name:
+                return i + 1
+        raise ValueError(f"unknown variable {name!r} in dependencies")
+
+
+class SpecError(ValueError):
+    pass
+
+
+def c_identifier(name: str) -> str:
+    return name.replace("[", "_").replace("]", "").replace(".", "_")
+
+
+def load_spec(path: Path) -> Spec:
+    raw = tomllib.loads(path.read_text())
+    fmu = raw["fmu"]
+    variables: list[Var] = []
+    for entry in raw["variable"]:
+        size = entry.get("size")
+        names = [entry["name"]] if size is None else [f"{entry['name']}[{i}]" for i in range(1, size + 1)]
+        for k, name in enumerate(names):
+            def pick(key: str):
+                value = entry.get(key)
+                if size is not None and isinstance(value, list):
+                    if len(value) != size:
+                        raise SpecError(f"{path}: {entry['name']}.{key} must have {size} entries")
+                    return value[k]
+                return value
+            desc = entry.get("description", "").replace("{i}", str(k + 1))
+            var = Var(
+                name=name,
+                vr=len(variables),
+                causality=entry["causality"],
+                variability=entry["variability"],
+                description=desc,
+                unit=entry.get("unit"),
+                display_unit=entry.get("displayUnit"),
+                start=pick("start"),
+                min=entry.get("min"),
+                max=entry.get("max"),
+                positive=bool(entry.get("positive", False)),
+                dependencies=entry.get("dependencies"),
+                c_name=c_identifier(name),
+            )
+            check_var(path, var)
+            variables.append(var)
+    names = [v.name for v in variables]
+    if len(set(names)) != len(names):
+        raise SpecError(f"{path}: duplicate variable names")
+    return Spec(fmu=fmu, variables=variables)
+
+
+def check_var(path: Path, v: Var) -> None:
+    where = f"{path}: {v.name}"
+    if v.causality not in CAUSALITIES:
+        raise SpecError(f"{where}: causality {v.causality!r}")
+    if v.variability not in VARIABILITIES:
+        raise SpecError(f"{where}: variability {v.variability!r}")
+    if v.unit is not None and v.unit not in UNITS:
+        raise SpecError(f"{where}: unit {v.unit!r} has no definition in mdgen.UNITS")
+    needs_start = v.causality in ("parameter", "input")
+    if needs_start and v.start is None:
+        raise SpecError(f"{where}: a {v.causality} needs a start value")
+    if not needs_start and v.start is not None:
+        raise SpecError(f"{where}: a {v.causality} has no start value (it is calculated)")
+    if v.positive:
+        if v.min is not None:
+            raise SpecError(f"{where}: positive and min are exclusive")
+        v.min = 0.0
+    if v.start is not None:
+        if not math.isfinite(v.start):
+            raise SpecError(f"{where}: start must be finite")
+        if v.min is not None and (v.start < v.min or (v.positive and v.start <= 0.0)):
+            raise SpecError(f"{where}: start below min")
+        if v.max is not None and v.start > v.max:
+            raise SpecError(f"{where}: start above max")
+
+
+def fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def initial_of(v: Var) -> str | None:
+    if v.causality == "parameter" or v.causality == "input":
+        return None  # default 'exact'
+    if v.causality in ("output", "calculatedParameter"):
+        return "calculated"
+    return None
+
+
+def render_xml(spec: Spec) -> str:
+    f = spec.fmu
+    used_units = sorted({v.unit for v in spec.variables if v.unit})
+    out = ['<?xml version="1.0" encoding="UTF-8"?>']
+    out.append(
+        '<fmiModelDescription fmiVersion="2.0"'
+        f' modelName={quoteattr(f["modelName"])} guid={quoteattr(f["guid"])}'
+        f' description={quoteattr(f["description"])} author={quoteattr(f["author"])}'
+        f' version={quoteattr(f["version"])} generationTool={quoteattr(f["generationTool"])}'
+        ' variableNamingConvention="structured"'
+        f' numberOfEventIndicators="0">'
+    )
+    out.append(
+        f'  <CoSimulation modelIdentifier={quoteattr(f["modelIdentifier"])}'
+        ' canHandleVariableCommunicationStepSize="true" canInterpolateInputs="false"'
+        ' maxOutputDerivativeOrder="0" canRunAsynchronuously="false"'
+        ' canBeInstantiatedOnlyOncePerProcess="false" canNotUseMemoryManagementFunctions="true"'
+        ' canGetAndSetFMUstate="true" canSerializeFMUstate="true"'
+        ' providesDirectionalDerivative="false">'
+    )
+    out.append("    <SourceFiles>")
+    for src in f["sources"]:
+        out.append(f"      <File name={quoteattr(src)}/>")
+    out.append("    </SourceFiles>")
+    out.append("  </CoSimulation>")
+    out.append("  <UnitDefinitions>")
+    for u in used_units:
+        base = " ".join(f'{k}="{e}"' for k, e in UNITS[u].items())
+        out.append(f"    <Unit name={quoteattr(u)}>")
+        out.append(f"      <BaseUnit {base}/>")
+        for du, factor in DISPLAY_UNITS.get(u, {}).items():
+            out.append(f'      <DisplayUnit name="{du}" factor="{fmt(factor)}"/>')
+        out.append("    </Unit>")
+    out.append("  </UnitDefinitions>")
+    out.append("  <LogCategories>")
+    for name, desc in LOG_CATEGORIES:
+        out.append(f"    <Category name={quoteattr(name)} description={quoteattr(desc)}/>")
+    out.append("  </LogCategories>")
+    out.append(
+        f'  <DefaultExperiment startTime="0.0" stopTime="{fmt(f["stopTime"])}"'
+        f' stepSize="{fmt(f["stepSize"])}"/>'
+    )
+    out.append("  <ModelVariables>")
+    for v in spec.variables:
+        attrs = [f"name={quoteattr(v.name)}", f'valueReference="{v.vr}"']
+        if v.description:
+            attrs.append(f"description={quoteattr(v.description)}")
+        attrs.append(f'causality="{v.causality}"')
+        attrs.append(f'variability="{v.variability}"')
+        init = initial_of(v)
+        if init:
+            attrs.append(f'initial="{init}"')
+        real = []
+        if v.unit:
+            real.append(f"unit={quoteattr(v.unit)}")
+        if v.display_unit:
+            real.append(f"displayUnit={quoteattr(v.display_unit)}")
+        if v.min is not None:
+            real.append(f'min="{fmt(v.min)}"')
+        if v.max is not None:
+            real.append(f'max="{fmt(v.max)}"')
+        if v.start is not None:
+            real.append(f'start="{fmt(v.start)}"')
+        out.append(f"    <!-- {v.vr + 1} -->")
+        out.append(f"    <ScalarVariable {' '.join(attrs)}>")
+        out.append(f"      <Real {' '.join(real)}/>".replace("<Real />", "<Real/>"))
+        out.append("    </ScalarVariable>")
+    out.append("  </ModelVariables>")
+    out.append("  <ModelStructure>")
+    outputs = [v for v in spec.variables if v.causality == "output"]
+    if outputs:
+        out.append("    <Outputs>")
+        for v in outputs:
+            out.append(f"      {unknown_xml(spec, v)}")
+        out.append("    </Outputs>")
+    initial = [v for v in spec.variables if initial_of(v) == "calculated"]
+    if initial:
+        out.append("    <InitialUnknowns>")
+        for v in initial:
+            # no dependencies attribute: an initial unknown may depend on every known
+            out.append(f'      <Unknown index="{spec.variables.index(v) + 1}"/>')
+        out.append("    </InitialUnknowns>")
+    out.append("  </ModelStructure>")
+    out.append("</fmiModelDescription>")
+    return "\n".join(out) + "\n"
+
+
+def unknown_xml(spec: Spec, v: Var) -> str:
+    idx = spec.variables.index(v) + 1
+    if v.dependencies is None:
+        return f'<Unknown index="{idx}"/>'
+    deps = " ".join(str(spec.index_of(d)) for d in v.dependencies)
+    kinds = " ".join("dependent" for _ in v.dependencies)
+    if not deps:
+        return f'<Unknown index="{idx}" dependencies=""/>'
+    return f'<Unknown index="{idx}" dependencies="{deps}" dependenciesKind="{kinds}"/>'
+
+
+# The log categories every FMU of this project offers; fmu_core.h uses the same order.
+LOG_CATEGORIES = [
+    ("logStatusError", "errors: refused calls, invalid values, failed steps"),
+    ("logStatusWarning", "warnings, e.g. a design outside the paper's guarantee"),
+    ("logEvents", "initialisation, reset and state save/restore"),
+    ("logCalls", "a trace of every FMI function call"),
+]
+
+
+def render_log_header() -> str:
+    lines = [
+        "/* Generated by fmu_src/tools/mdgen.py -- do not edit. */",
+        "#ifndef FMU_LOG_CATEGORIES_H",
+        "#define FMU_LOG_CATEGORIES_H",
+        "typedef enum {",
+    ]
+    lines += [f"    FMU_{name.upper()} = {i}," for i, (name, _) in enumerate(LOG_CATEGORIES)]
+    lines += [f"    FMU_N_LOG_CATEGORIES = {len(LOG_CATEGORIES)}", "} fmu_log_category;", ""]
+    names = ", ".join(f'"{name}"' for name, _ in LOG_CATEGORIES)
+    lines += [f"#define FMU_LOG_CATEGORY_NAMES {{{names}}}", "#endif", ""]
+    return "\n".join(lines)
+
+
+CAUS_C = {c: f"FMU_{c.upper()}" for c in CAUSALITIES}
+VARI_C = {v: f"FMU_{v.upper()}" for v in VARIABILITIES}
+
+
+def render_header(spec: Spec) -> str:
+    f = spec.fmu
+    guard = f"{f['modelIdentifier'].upper()}_VARS_H"
+    lines = [
+        f"/* Generated by fmu_src/tools/mdgen.py from modelDescription/ -- do not edit. */",
+        f"#ifndef {guard}",
+        f"#define {guard}",
+        '#include "fmu_core.h"',
+        "",
+        f'#define MODEL_IDENTIFIER_STR "{f["modelIdentifier"]}"',
+        f'#define MODEL_GUID "{f["guid"]}"',
+        f"#define N_VARS {len(spec.variables)}",
+        "",
+    ]
+    for v in spec.variables:
+        lines.append(f"#define VR_{v.c_name} {v.vr}")
+    lines.append("")
+    lines.append(f"static const fmu_var_t MODEL_VARS[N_VARS] = {{")
+    for v in spec.variables:
+        lo = NO_MIN if v.min is None else v.min
+        hi = NO_MAX if v.max is None else v.max
+        start = 0.0 if v.start is None else v.start
+        lines.append(
+            f'    {{"{v.name}", {CAUS_C[v.causality]}, {VARI_C[v.variability]}, '
+            f"{fmt(start)}, {fmt(lo)}, {fmt(hi)}, {1 if v.positive else 0}}},"
+        )
+    lines.append("};")
+    lines.append("")
+    lines.append(f"#endif /* {guard} */")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("spec", type=Path, help="modelDescription/<model>.toml")
+    ap.add_argument("--xml", type=Path, help="write modelDescription.xml here")
+    ap.add_argument("--header", type=Path, help="write the C variable table here")
+    ap.add_argument("--log-header", type=Path, help="write the C log-category enum here")
+    args = ap.parse_args(argv)
+    try:
+        spec = load_spec(args.spec)
+    except (SpecError, KeyError, tomllib.TOMLDecodeError) as exc:
+        print(f"mdgen: {args.spec}: {exc}", file=sys.stderr)
+        return 2
+    if args.xml:
+        args.xml.write_text(render_xml(spec))
+    if args.header:
+        args.header.write_text(render_header(spec))
+    if args.log_header:
+        args.log_header.write_text(render_log_header())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,155 @@
+"""The two-link RLED arm of eqs. (1)-(2), written once, symbolically, with CasADi.
+
+Everything downstream comes from here: the C code of the plant FMU (right-hand side, RK4 step,
+holding current), the nominal model the controller FMU evaluates (M_P_hat, g_P_hat) and, in the
+harness, the constants of the error bound (40). Nothing is typed in by hand: the inertia matrix
+is the Hessian of the kinetic energy, the Coriolis matrix comes from the Christoffel symbols and
+gravity is the gradient of the potential energy.
+
+Conventions (shared/paper/NOTES.md): vertical plane, gravity g along -y, q1 measured from the
+horizontal, q2 relative to link 1; I1, I2 are the link inertias about their centres of mass; the
+actuator inertia J is added on the diagonal of M_P; the end-effector is a point mass at the tip.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+# Parameter vector p, in this order, everywhere (C code and Python). The names are the plant
+# FMU's variable names (modelDescription/plant.toml).
+PARAM_NAMES: tuple[str, ...] = (
+    "l1", "l2", "lc1", "lc2", "m1", "m2", "I1", "I2", "m_e", "g",
+    "J[1]", "J[2]", "L[1]", "L[2]", "R[1]", "R[2]",
+    "K_e[1]", "K_e[2]", "K_PN[1]", "K_PN[2]",
+)
+N_P = len(PARAM_NAMES)
+N_Q = 2
+N_X = 3 * N_Q  # x = [q, q_dot, I_P]
+
+
+@dataclass(frozen=True)
+class Symbols:
+    q: ca.SX
+    q_dot: ca.SX
+    p: ca.SX
+
+    def par(self, name: str) -> ca.SX:
+        return self.p[PARAM_NAMES.index(name)]
+
+    def diag(self, base: str) -> ca.SX:
+        return ca.diag(ca.vertcat(self.par(f"{base}[1]"), self.par(f"{base}[2]")))
+
+
+def make_symbols() -> Symbols:
+    return Symbols(q=ca.SX.sym("q", N_Q), q_dot=ca.SX.sym("q_dot", N_Q), p=ca.SX.sym("p", N_P))
+
+
+def energies(s: Symbols) -> tuple[ca.SX, ca.SX]:
+    """Kinetic energy of the links and the end-effector (without J) and potential energy."""
+    q1, q2 = s.q[0], s.q[1]
+    l1, lc1, lc2, l2 = s.par("l1"), s.par("lc1"), s.par("lc2"), s.par("l2")
+    m1, m2, me, g = s.par("m1"), s.par("m2"), s.par("m_e"), s.par("g")
+    I1, I2 = s.par("I1"), s.par("I2")
+    elbow = ca.vertcat(l1 * ca.cos(q1), l1 * ca.sin(q1))
+    dir2 = ca.vertcat(ca.cos(q1 + q2), ca.sin(q1 + q2))
+    p_c1 = ca.vertcat(lc1 * ca.cos(q1), lc1 * ca.sin(q1))
+    p_c2 = elbow + lc2 * dir2
+    p_e = elbow + l2 * dir2
+
+    def vel(pos: ca.SX) -> ca.SX:
+        return ca.jtimes(pos, s.q, s.q_dot)
+
+    w1 = s.q_dot[0]
+    w2 = s.q_dot[0] + s.q_dot[1]
+    kinetic = 0.5 * (
+        m1 * ca.sumsqr(vel(p_c1)) + I1 * w1**2
+        + m2 * ca.sumsqr(vel(p_c2)) + I2 * w2**2
+        + me * ca.sumsqr(vel(p_e))
+    )
+    potential = g * (m1 * p_c1[1] + m2 * p_c2[1] + me * p_e[1])
+    return kinetic, potential
+
+
+def mass_matrix(s: Symbols) -> ca.SX:
+    """M_P(q) = D_P(q) + J, (1)."""
+    kinetic, _ = energies(s)
+    D = ca.hessian(kinetic, s.q_dot)[0]
+    return ca.simplify(D) + s.diag("J")
+
+
+def coriolis_matrix(s: Symbols) -> ca.SX:
+    """B_P(q, q_dot) from the Christoffel symbols of M_P (so M_P_dot - 2 B_P is skew)."""
+    M = mass_matrix(s)
+    n = N_Q
+    dM = [ca.jacobian(M[:, j], s.q) for j in range(n)]  # dM[j][k, i] = d M_kj / d q_i
+    B = ca.SX.zeros(n, n)
+    for k in range(n):
+        for j in range(n):
+            acc = 0
+            for i in range(n):
+                c = 0.5 * (dM[j][k, i] + dM[i][k, j] - dM[j][i, k])
+                acc = acc + c * s.q_dot[i]
+            B[k, j] = acc
+    return B
+
+
+def gravity(s: Symbols) -> ca.SX:
+    """g_P(q) = dV/dq, (1)."""
+    _, potential = energies(s)
+    return ca.gradient(potential, s.q)
+
+
+def rhs(s: Symbols, I_P: ca.SX, u: ca.SX, tau: ca.SX) -> ca.SX:
+    """x_dot for x = [q, q_dot, I_P]: (1) with the disturbance of Remark 3, and (2)."""
+    M = mass_matrix(s)
+    q_ddot = ca.solve(M, s.diag("K_PN") @ I_P + tau - coriolis_matrix(s) @ s.q_dot - gravity(s))
+    L = ca.vertcat(s.par("L[1]"), s.par("L[2]"))
+    I_dot = (u - s.diag("R") @ I_P - s.diag("K_e") @ s.q_dot) / L
+    return ca.vertcat(s.q_dot, q_ddot, I_dot)
+
+
+def functions() -> dict[str, ca.Function]:
+    """The CasADi functions generated to C (names are the C symbols' stems)."""
+    s = make_symbols()
+    u = ca.SX.sym("u_P", N_Q)
+    tau = ca.SX.sym("tau_dist", N_Q)
+    I_P = ca.SX.sym("I_P", N_Q)
+    xdot = rhs(s, I_P, u, tau)
+    x = ca.vertcat(s.q, s.q_dot, I_P)
+    f = ca.Function("rled_rhs", [x, u, tau, s.p], [xdot], ["x", "u_P", "tau_dist", "p"], ["x_dot"])
+
+    # One classical RK4 step with inputs held; the plant FMU repeats it inside fmi2DoStep.
+    h = ca.SX.sym("h")
+    k1 = f(x, u, tau, s.p)
+    k2 = f(x + 0.5 * h * k1, u, tau, s.p)
+    k3 = f(x + 0.5 * h * k2, u, tau, s.p)
+    k4 = f(x + h * k3, u, tau, s.p)
+    x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    rk4 = ca.Function("rled_rk4", [x, u, tau, s.p, h], [x_next], ["x", "u_P", "tau_dist", "p", "h"], ["x_next"])
+
+    M = mass_matrix(s)
+    g_P = gravity(s)
+    # Holding current and voltage at rest: K_PN I_P(0) = g_P(q0), u_hold = R I_P(0).
+    I0 = g_P / ca.vertcat(s.par("K_PN[1]"), s.par("K_PN[2]"))
+    hold = ca.Function("rled_hold", [s.q, s.p], [I0, s.diag("R") @ I0], ["q0", "p"], ["I_P0", "u_hold"])
+    mass = ca.Function("rled_mass", [s.q, s.p], [M], ["q", "p"], ["M_P"])
+    grav = ca.Function("rled_gravity", [s.q, s.p], [g_P], ["q", "p"], ["g_P"])
+    return {"rled_rhs": f, "rled_rk4": rk4, "rled_hold": hold, "rled_mass": mass, "rled_gravity": grav}
+
+
+def numeric_functions() -> dict[str, ca.Function]:
+    """The model for Python users (harness, tests), plus the Coriolis matrix."""
+    fs = functions()
+    s = make_symbols()
+    fs["rled_coriolis"] = ca.Function("rled_coriolis", [s.q, s.q_dot, s.p], [coriolis_matrix(s)],
+                                      ["q", "q_dot", "p"], ["B_P"])
+    return fs
+
+
+def param_vector(values: dict[str, float]) -> list[float]:
+    """p in PARAM_NAMES order from a {name: value} mapping (e.g. an FMU's start values)."""
+    missing = [n for n in PARAM_NAMES if n not in values]
+    if missing:
+        raise KeyError(f"missing plant parameters: {', '.join(missing)}")
+    return [float(values[n]) for n in PARAM_NAMES]
