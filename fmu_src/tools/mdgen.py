@@ -86,7 +86,8 @@ def load_spec(path: Path) -> Spec:
     variables: list[Var] = []
     for entry in raw["variable"]:
         size = entry.get("size")
-        names = [entry["name"]] if size is None else [f"{entry['name']}[{i}]" for i in range(1, size + 1)]
+        pattern = "{}{}" if entry.get("flat_index") else "{}[{}]"
+        names = [entry["name"]] if size is None else [pattern.format(entry["name"], i) for i in range(1, size + 1)]
         for k, name in enumerate(names):
             def pick(key: str):
                 value = entry.get(key)

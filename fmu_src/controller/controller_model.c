@@ -1,0 +1,239 @@
+/* The controller FMU's model: Theorem 1's controller (oya_eqs.c) around the nominal plant model
+ * (the CasADi-generated code of rled/model.py, evaluated with the *_hat parameters). The FMI
+ * glue is in fmu_core.c. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "casadi_work.h"
+#include "oya_controller_vars.h"
+#include "oya_eqs.h"
+#include "rled_gen.h"
+#include "rled_params.h"
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+/* x = [w (2), q_tilde held over the last step (2), integral of s_hat (2),
+ *      latched q(0) (2), latched I_P(0) (2), g_P_hat(q(0)) (2)] */
+enum { X_W = 0, X_QT = 2, X_INT = 4, X_Q0 = 6, X_I0 = 8, X_GP0 = 10, N_X = 12 };
+
+/* rho_Pm_hat: the q2 sweep and the golden-section refinement (M_P depends on q2 only) */
+#define RHO_SWEEP 720
+#define RHO_GOLDEN_ITERS 80
+
+typedef struct {
+    cas_work cw;
+    long p_vr[RLED_N_P];
+    double p[RLED_N_P];
+} ctrl_work;
+
+static int alloc_work(fmu_instance *inst) {
+    static const char *const names[RLED_N_P] = RLED_PARAM_NAMES;
+    static const cas_work_fn fns[] = {rled_mass_work, rled_gravity_work};
+    ctrl_work *cw = (ctrl_work *)calloc(1, sizeof *cw);
+    if (cw == NULL) return -1;
+    inst->work = cw;
+    for (int i = 0; i < RLED_N_P; i++) {
+        /* the nominal value of plant parameter "L[1]" is "L_hat[1]", of "m_e" "m_e_hat" */
+        char name[64];
+        const char *br = strchr(names[i], '[');
+        if (br != NULL)
+            snprintf(name, sizeof name, "%.*s_hat%s", (int)(br - names[i]), names[i], br);
+        else
+            snprintf(name, sizeof name, "%s_hat", names[i]);
+        cw->p_vr[i] = fmu_find_var(inst->model, name);
+        if (cw->p_vr[i] < 0) {
+            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error, "nominal parameter %s has no variable", name);
+            return -1;
+        }
+    }
+    return cas_work_alloc(&cw->cw, fns, sizeof fns / sizeof fns[0]);
+}
+
+static void free_work(fmu_instance *inst) {
+    ctrl_work *cw = (ctrl_work *)inst->work;
+    if (cw == NULL) return;
+    cas_work_free(&cw->cw);
+    free(cw);
+    inst->work = NULL;
+}
+
+static ctrl_work *load_params(fmu_instance *inst) {
+    ctrl_work *cw = (ctrl_work *)inst->work;
+    for (int i = 0; i < RLED_N_P; i++) cw->p[i] = inst->r[cw->p_vr[i]];
+    return cw;
+}
+
+static void nominal_gravity(ctrl_work *cw, const double q[2], double gP[2]) {
+    const double *in[2] = {q, cw->p};
+    double *out[1] = {gP};
+    cas_call(&cw->cw, rled_gravity, in, 2, out, 1);
+}
+
+static double lambda_min(ctrl_work *cw, double q2) {
+    const double q[2] = {0.0, q2};
+    double M[4];
+    const double *in[2] = {q, cw->p};
+    double *out[1] = {M};
+    cas_call(&cw->cw, rled_mass, in, 2, out, 1);
+    /* smallest eigenvalue of the symmetric 2x2 M_P_hat */
+    return 0.5 * (M[0] + M[3]) - hypot(0.5 * (M[0] - M[3]), M[1]);
+}
+
+/* rho_Pm_hat = min over q of lambda_min(M_P_hat(q)): sweep q2 over one turn, then refine the
+ * best bracket by golden section to |dq2| < 1e-12 rad; lambda_min is smooth in q2, so the
+ * result is exact to round-off. */
+static double nominal_rho_Pm(ctrl_work *cw) {
+    const double dq = 2.0 * M_PI / RHO_SWEEP, gr = 0.5 * (sqrt(5.0) - 1.0);
+    int best = 0;
+    double best_val = lambda_min(cw, 0.0);
+    for (int k = 1; k < RHO_SWEEP; k++) {
+        double v = lambda_min(cw, k * dq);
+        if (v < best_val) {
+            best_val = v;
+            best = k;
+        }
+    }
+    double a = (best - 1) * dq, b = (best + 1) * dq;
+    double c = b - gr * (b - a), d = a + gr * (b - a);
+    double fc = lambda_min(cw, c), fd = lambda_min(cw, d);
+    for (int it = 0; it < RHO_GOLDEN_ITERS && b - a > 1e-12; it++) {
+        if (fc < fd) {
+            b = d; d = c; fd = fc;
+            c = b - gr * (b - a); fc = lambda_min(cw, c);
+        } else {
+            a = c; c = d; fc = fd;
+            d = a + gr * (b - a); fd = lambda_min(cw, d);
+        }
+    }
+    return fmin(best_val, fmin(fc, fd));
+}
+
+static double rho_l_used(const fmu_instance *inst) {
+    const double *r = inst->r;
+    /* rho_l bounds ||L||; by default the nominal ||L_hat|| (L diagonal: its largest entry) */
+    return r[VR_rho_l] > 0.0 ? r[VR_rho_l] : fmax(r[VR_L_hat_1], r[VR_L_hat_2]);
+}
+
+static void make_law(const fmu_instance *inst, oya_law *law) {
+    const double *r = inst->r;
+    const double R_hat[2] = {r[VR_R_hat_1], r[VR_R_hat_2]};
+    const double K_hat[2] = {r[VR_K_PN_hat_1], r[VR_K_PN_hat_2]};
+    const double Ke_hat[2] = {r[VR_K_e_hat_1], r[VR_K_e_hat_2]};
+    const double u_bar[2] = {r[VR_u_bar_1], r[VR_u_bar_2]};
+    oya_gains k = {r[VR_gamma_s], r[VR_gamma_e], r[VR_gamma_I]};
+    oya_law_init(law, r[VR_beta], k, r[VR_rho_Pm_hat], R_hat, K_hat, Ke_hat, u_bar);
+}
+
+/* Derived quantities, stored as calculated parameters (and so saved with the FMU state). */
+static int compute_design(fmu_instance *inst) {
+    double *r = inst->r;
+    ctrl_work *cw = load_params(inst);
+    const double gs[4] = {r[VR_gamma_s1], r[VR_gamma_s2], r[VR_gamma_s3], r[VR_gamma_s4]};
+    const double ge[5] = {r[VR_gamma_e1], r[VR_gamma_e2], r[VR_gamma_e3], r[VR_gamma_e4], r[VR_gamma_e5]};
+    const double gI[5] = {r[VR_gamma_I1], r[VR_gamma_I2], r[VR_gamma_I3], r[VR_gamma_I4], r[VR_gamma_I5]};
+    oya_gains k = oya_gains_29(r[VR_beta], r[VR_gamma_0], gs, ge, gI, rho_l_used(inst));
+    double rho = nominal_rho_Pm(cw);
+    if (!(rho > 0.0) || !isfinite(rho)) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                "the nominal parameters give an inertia matrix M_P_hat that is not positive definite"
+                " (rho_Pm_hat = %g): check m1_hat, m2_hat, I1_hat, I2_hat, J_hat", rho);
+        return -1;
+    }
+    r[VR_gamma_s] = k.gamma_s;
+    r[VR_gamma_e] = k.gamma_e;
+    r[VR_gamma_I] = k.gamma_I;
+    r[VR_rho_Pm_hat] = rho;
+    oya_law law;
+    make_law(inst, &law);
+    r[VR_Gamma_I_1] = law.Gamma_I[0];
+    r[VR_Gamma_I_2] = law.Gamma_I[1];
+    if (!fmu_all_finite(inst, &r[VR_gamma_s], 3, "gains (29) gamma_s, gamma_e, gamma_I")) return -1;
+    return 0;
+}
+
+static int check_parameters(fmu_instance *inst) {
+    const double beta = inst->r[VR_beta], g0 = inst->r[VR_gamma_0];
+    /* (39): outside it the paper's stability guarantee does not hold, but the law still runs */
+    if (!(beta >= 2.0) || !(beta > sqrt(5.0 / g0)))
+        fmu_log(inst, FMU_LOGSTATUSWARNING, fmi2Warning,
+                "beta = %g violates (39) (beta >= 2 and beta > sqrt(5 / gamma_0) = %g): Theorem 2's"
+                " guarantee does not hold", beta, sqrt(5.0 / g0));
+    return 0;
+}
+
+/* Latch q(0), I_P(0) and q_tilde(0) from the inputs (initialisation mode). */
+static int init_state(fmu_instance *inst) {
+    const double *r = inst->r;
+    double *x = inst->x;
+    ctrl_work *cw;
+    if (compute_design(inst) != 0) return -1;
+    cw = (ctrl_work *)inst->work; /* parameters loaded by compute_design */
+    for (int i = 0; i < 2; i++) {
+        x[X_Q0 + i] = r[VR_q_1 + i];
+        x[X_I0 + i] = r[VR_I_P_1 + i];
+        x[X_QT + i] = r[VR_q_1 + i] - r[VR_q_d_1 + i];
+        x[X_W + i] = 0.0; /* s_e(0) = -(gamma_e + 1)/beta q_tilde(0), (15) */
+        x[X_INT + i] = 0.0;
+    }
+    nominal_gravity(cw, &x[X_Q0], &x[X_GP0]);
+    return 0;
+}
+
+static void q_tilde(const fmu_instance *inst, double qt[2]) {
+    for (int i = 0; i < 2; i++) qt[i] = inst->r[VR_q_1 + i] - inst->r[VR_q_d_1 + i];
+}
+
+static int calc_outputs(fmu_instance *inst) {
+    double *r = inst->r;
+    const double *x = inst->x;
+    ctrl_work *cw = load_params(inst);
+    oya_law law;
+    double qt[2], w[2], s_hat[2], gP[2], dg[2], I[2], u_P[2];
+    const double q[2] = {r[VR_q_1], r[VR_q_2]};
+    const double qdd[2] = {r[VR_q_d_dot_1], r[VR_q_d_dot_2]};
+    make_law(inst, &law);
+    q_tilde(inst, qt);
+    oya_observer_at(&law, &x[X_W], &x[X_QT], qt, w, s_hat);
+    nominal_gravity(cw, q, gP);
+    for (int i = 0; i < 2; i++) {
+        dg[i] = gP[i] - x[X_GP0 + i];
+        I[i] = r[VR_I_P_1 + i] - x[X_I0 + i];
+    }
+    oya_control_30(&law, s_hat, &x[X_INT], I, dg, qdd, u_P);
+    if (!fmu_all_finite(inst, u_P, 2, "control output u_P")) return -1;
+    r[VR_u_P_1] = u_P[0];
+    r[VR_u_P_2] = u_P[1];
+    r[VR_s_hat_1] = s_hat[0];
+    r[VR_s_hat_2] = s_hat[1];
+    return 0;
+}
+
+static int do_step(fmu_instance *inst, double t, double h) {
+    double *x = inst->x;
+    oya_law law;
+    double qt[2], w[2], s_hat[2], w_next[2], integ[2] = {x[X_INT], x[X_INT + 1]};
+    make_law(inst, &law);
+    q_tilde(inst, qt);
+    oya_observer_at(&law, &x[X_W], &x[X_QT], qt, w, s_hat);
+    oya_advance(&law, h, w, qt, w_next, integ);
+    if (!isfinite(w_next[0]) || !isfinite(w_next[1]) || !isfinite(integ[0]) || !isfinite(integ[1])) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                "fmi2DoStep: the observer state became non-finite in [%g, %g]; the step is refused", t, t + h);
+        return -1;
+    }
+    for (int i = 0; i < 2; i++) {
+        x[X_W + i] = w_next[i];
+        x[X_QT + i] = qt[i];
+        x[X_INT + i] = integ[i];
+    }
+    return 0;
+}
+
+const fmu_model_t FMU_MODEL = {
+    MODEL_IDENTIFIER_STR, MODEL_GUID, N_VARS, MODEL_VARS, N_X,
+    alloc_work, free_work, check_parameters, init_state, calc_outputs, do_step,
+};
