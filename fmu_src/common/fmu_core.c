@@ -31,7 +31,8 @@ static const char *const LOG_NAMES[FMU_N_LOG_CATEGORIES] = FMU_LOG_CATEGORY_NAME
 /* ---------------------------------------------------------------- logging, memory */
 
 void fmu_log(fmu_instance *inst, fmu_log_category cat, fmi2Status status, const char *fmt, ...) {
-    char buf[1024];
+    char buf[1024], msg[2 * sizeof buf];
+    size_t j = 0;
     va_list ap;
     if (inst == NULL || inst->cb.logger == NULL) return;
     if (!inst->log_on[cat] && status != fmi2Error && status != fmi2Fatal && status != fmi2Warning)
@@ -39,8 +40,14 @@ void fmu_log(fmu_instance *inst, fmu_log_category cat, fmi2Status status, const 
     va_start(ap, fmt);
     vsnprintf(buf, sizeof buf, fmt, ap);
     va_end(ap);
-    /* the message goes through "%s": a '%' in it is never taken as a format */
-    inst->cb.logger(inst->cb.componentEnvironment, inst->name, status, LOG_NAMES[cat], "%s", buf);
+    /* The logger takes a printf format, but many masters (ctypes, .NET) cannot read variadic
+     * arguments: pass the finished text as the format, with '%' escaped. */
+    for (size_t i = 0; buf[i] != '\0' && j + 2 < sizeof msg; i++) {
+        if (buf[i] == '%') msg[j++] = '%';
+        msg[j++] = buf[i];
+    }
+    msg[j] = '\0';
+    inst->cb.logger(inst->cb.componentEnvironment, inst->name, status, LOG_NAMES[cat], msg);
 }
 
 #define LOG_CALL(inst, ...) \

@@ -1,0 +1,145 @@
+"""Load an FMI 2.0 co-simulation FMU with fmpy and talk to it by variable name.
+
+fmpy does the work (unzip, read modelDescription.xml, load the binary, FMU2Slave); this module
+adds the name -> value reference map, a logger that keeps every message the FMU sends, and
+clear errors for a missing or unusable FMU file.
+"""
+from __future__ import annotations
+
+import shutil
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+from fmpy.fmi2 import calloc as fmpy_calloc, free as fmpy_free
+
+STATUS_NAMES = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+
+
+class FmuFileError(ValueError):
+    """The .fmu file is missing, not an FMU, or not the kind of FMU expected."""
+
+
+@dataclass
+class LogRecord:
+    instance: str
+    status: int
+    category: str
+    message: str
+
+    def __str__(self) -> str:
+        return f"[{self.instance}] {STATUS_NAMES.get(self.status, self.status)} {self.category}: {self.message}"
+
+
+@dataclass
+class Fmu:
+    """One instance of a co-simulation FMU, addressed by variable names."""
+
+    path: Path
+    instance_name: str
+    model_description: object
+    slave: FMU2Slave
+    vr: dict[str, int]
+    unzip_dir: Path
+    log: list[LogRecord] = field(default_factory=list)
+    _callbacks: object = None
+    _keep: list = field(default_factory=list)
+
+    @property
+    def guid(self) -> str:
+        return self.model_description.guid
+
+    def vrs(self, names: Iterable[str]) -> list[int]:
+        out = []
+        for n in names:
+            if n not in self.vr:
+                raise KeyError(f"{self.path.name} has no variable {n!r}")
+            out.append(self.vr[n])
+        return out
+
+    def get(self, names: Sequence[str]) -> list[float]:
+        return list(self.slave.getReal(self.vrs(names)))
+
+    def set(self, values: dict[str, float]) -> None:
+        self.slave.setReal(self.vrs(values.keys()), [float(v) for v in values.values()])
+
+    def variables(self, causality: str | None = None) -> list:
+        return [v for v in self.model_description.modelVariables
+                if causality is None or v.causality == causality]
+
+    def start_values(self, causality: str = "parameter") -> dict[str, float]:
+        return {v.name: float(v.start) for v in self.variables(causality) if v.start is not None}
+
+    def messages(self, min_status: int = 0) -> list[str]:
+        return [r.message for r in self.log if r.status >= min_status]
+
+    def free(self) -> None:
+        try:
+            self.slave.freeInstance()
+        finally:
+            shutil.rmtree(self.unzip_dir, ignore_errors=True)
+
+
+def check_fmu_file(path: Path) -> None:
+    if not path.is_file():
+        raise FmuFileError(f"{path}: no such FMU file (run ./build.sh first?)")
+    if not zipfile.is_zipfile(path):
+        raise FmuFileError(f"{path}: not an FMU (not a zip archive)")
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+            if "modelDescription.xml" not in z.namelist():
+                raise FmuFileError(f"{path}: not an FMU (no modelDescription.xml)")
+    except zipfile.BadZipFile as exc:
+        raise FmuFileError(f"{path}: corrupt FMU archive ({exc})") from exc
+    if bad is not None:
+        raise FmuFileError(f"{path}: corrupt FMU archive (bad entry {bad})")
+
+
+def load(path: str | Path, instance_name: str, logging_on: bool = False,
+         echo: Callable[[LogRecord], None] | None = None) -> Fmu:
+    """Extract, read, load and instantiate (the FMU is then in the 'instantiated' state)."""
+    path = Path(path)
+    check_fmu_file(path)
+    try:
+        md = read_model_description(str(path), validate=False)
+    except Exception as exc:  # fmpy raises plain Exceptions for unreadable XML
+        raise FmuFileError(f"{path}: unreadable modelDescription.xml ({exc})") from exc
+    if md.fmiVersion != "2.0" or md.coSimulation is None:
+        raise FmuFileError(f"{path}: not an FMI 2.0 co-simulation FMU")
+    unzip_dir = Path(extract(str(path)))
+    try:
+        slave = FMU2Slave(guid=md.guid, unzipDirectory=str(unzip_dir),
+                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
+    except Exception as exc:
+        shutil.rmtree(unzip_dir, ignore_errors=True)
+        raise FmuFileError(f"{path}: cannot load the binary ({exc})") from exc
+    fmu = Fmu(path=path, instance_name=instance_name, model_description=md, slave=slave,
+              vr={v.name: v.valueReference for v in md.modelVariables}, unzip_dir=unzip_dir)
+
+    def logger(env, name, status, category, message):  # noqa: ANN001 (ctypes callback)
+        rec = LogRecord(instance=(name or b"").decode(errors="replace"), status=int(status),
+                        category=(category or b"").decode(errors="replace"),
+                        message=(message or b"").decode(errors="replace").replace("%%", "%"))
+        fmu.log.append(rec)
+        if echo is not None:
+            echo(rec)
+
+    cb = fmi2CallbackFunctions()
+    cb.logger = fmi2CallbackLoggerTYPE(logger)
+    cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy_calloc)
+    cb.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy_free)
+    fmu._callbacks = cb
+    fmu._keep = [logger]
+    try:
+        slave.instantiate(callbacks=cb, loggingOn=logging_on)
+    except Exception as exc:
+        msgs = "; ".join(fmu.messages()) or "no message"
+        shutil.rmtree(unzip_dir, ignore_errors=True)
+        raise FmuFileError(f"{path}: fmi2Instantiate failed ({msgs})") from exc
+    return fmu
+
