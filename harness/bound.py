@@ -1,0 +1,163 @@
+"""The constants of the tracking-error bound (40), computed from the symbolic plant model.
+
+(40):  ||q_tilde(t)||^2 <= eps_q^-1 exp(-beta t / 2) V(0) + delta / (eps_q beta)
+
+eps_q (first line of (34)) = 3 rho_m + rho_f + 4 rho_b rho_d1 + 5 + rho_q4^2, with
+rho_q4^2 = rho_m + rho_g1 + rho_f rho_d1 (26). The rho's are the bounds of P1, P3, P5, P6 and A3
+for the NORMALISED true plant (3): M = M_P / rho_Pm, B = B_P / rho_Pm,
+g = (g_P - g_P(q(0))) / rho_Pm, with rho_Pm = min over q of lambda_min(M_P(q)):
+
+- rho_m  = sup_q lambda_max(M(q))                       (P3; rho_m lower = 1 by construction)
+- rho_b  = sup_q sup_{|x|=|y|=1} |B(q, x) y|            (P1)
+- rho_f  = sup_q sup_{|a|=|b|=1} |f(a, b)|, f_k = a^T dM/dq_k b  (P6)
+- rho_g1 = sup_q |dg/dq|_2                              (P5)
+- rho_d1 = sup_t |q_d_dot(t)|                           (A3, from the trajectory)
+
+Every sup over q is taken on a grid of (q1, q2) over a full turn each (and, for rho_b and
+rho_f, the unit directions as angles), then refined by Nelder-Mead from the best grid point;
+the functions are smooth and periodic, so the refined value is the sup to about 1e-10 relative.
+The matrices come from rled/model.py (the same expressions the plant FMU is generated from).
+
+V(0), from (41)-(42) at t = 0 with q_dot(0) = 0, I(0) = 0, q_d_dot(0) = 0 and the observer's
+initial value: s(0) = q_tilde(0) (8); s_hat(0) = q_tilde(0) (15), so s_tilde(0) = 0;
+I_F(0) = I(0) = 0 and I_Fd(0) = -beta gamma_s K_N_hat^-1 q_tilde(0) (14, g_hat(q(0)) = 0), so
+I_tilde_F(0) = q_tilde(0) (16); h_qi(0) = h_I1(0) = 0 (27). Hence
+
+    V(0) = q_tilde(0)^T M(q(0)) q_tilde(0) + eps_q |q_tilde(0)|^2 + q_tilde(0)^T L q_tilde(0),
+
+independent of beta and gamma_s, as the paper says after (48).
+
+delta is only said to exist. For one run the smallest delta that makes (40) hold at every
+recorded time is delta_beta = beta * max(0, max_t [eps_q |q_tilde(t)|^2 - exp(-beta t/2) V(0)]).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import minimize
+
+from rled import model
+
+GRID = 73          # points per full turn of each joint angle (5 degrees)
+ANGLE_GRID = 72    # points per half turn of a unit direction
+
+
+@dataclass(frozen=True)
+class BoundConstants:
+    rho_Pm: float
+    rho_m: float
+    rho_b: float
+    rho_f: float
+    rho_g1: float
+    rho_d1: float
+    rho_q4: float
+    eps_q: float
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+@lru_cache(maxsize=1)
+def _symbolic() -> dict[str, ca.Function]:
+    s = model.make_symbols()
+    M = model.mass_matrix(s)
+    g = model.gravity(s)
+    x = ca.SX.sym("x", model.N_Q)
+    y = ca.SX.sym("y", model.N_Q)
+    # B(q, x) y: the Coriolis matrix at velocity x applied to y (P1)
+    s_x = model.Symbols(q=s.q, q_dot=x, p=s.p)
+    Bxy = model.coriolis_matrix(s_x) @ y
+    dM = [ca.jacobian(M[:, j], s.q) for j in range(model.N_Q)]
+    # f(a, b)_k = a^T (dM/dq_k) b (P6)
+    a = ca.SX.sym("a", model.N_Q)
+    b = ca.SX.sym("b", model.N_Q)
+    f = ca.vertcat(*[a.T @ ca.horzcat(*[dM[j][:, k] for j in range(model.N_Q)]) @ b
+                     for k in range(model.N_Q)])
+    return {
+        "M": ca.Function("M", [s.q, s.p], [M]),
+        "dg": ca.Function("dg", [s.q, s.p], [ca.jacobian(g, s.q)]),
+        "Bxy": ca.Function("Bxy", [s.q, x, y, s.p], [Bxy]),
+        "f": ca.Function("f", [s.q, a, b, s.p], [f]),
+    }
+
+
+def _unit(angle: float) -> np.ndarray:
+    return np.array([np.cos(angle), np.sin(angle)])
+
+
+def _sup(fun, grid_axes: list[np.ndarray]) -> float:
+    """sup of fun(z) over a periodic box: the best of a grid, refined by Nelder-Mead."""
+    mesh = np.meshgrid(*grid_axes, indexing="ij")
+    pts = np.stack([m.ravel() for m in mesh], axis=1)
+    vals = np.array([fun(z) for z in pts])
+    z0 = pts[int(np.argmax(vals))]
+    res = minimize(lambda z: -fun(z), z0, method="Nelder-Mead",
+                   options={"xatol": 1e-10, "fatol": 1e-13, "maxiter": 4000})
+    return float(max(vals.max(), -res.fun))
+
+
+def _turn(n: int) -> np.ndarray:
+    return np.linspace(-np.pi, np.pi, n)
+
+
+def min_eig_mass(p: list[float]) -> float:
+    """rho_Pm = min over q of lambda_min(M_P(q))."""
+    M = _symbolic()["M"]
+    return -_sup(lambda z: -float(np.linalg.eigvalsh(np.array(M(z, p)))[0]), [_turn(GRID), _turn(GRID)])
+
+
+def bound_constants(plant: dict[str, float], rho_d1: float) -> BoundConstants:
+    """eps_q and the rho's for the true plant `plant` (FMU parameter names) and a trajectory
+    whose speed never exceeds rho_d1."""
+    p = model.param_vector(plant)
+    fn = _symbolic()
+    rho_Pm = min_eig_mass(p)
+    rho_m = _sup(lambda z: float(np.linalg.eigvalsh(np.array(fn["M"](z, p)))[-1]),
+                 [_turn(GRID), _turn(GRID)]) / rho_Pm
+
+    def b_norm(z: np.ndarray) -> float:
+        # sup over unit y of |B(q, x) y| is the spectral norm of B(q, x)
+        q, x = z[:2], _unit(z[2])
+        cols = [np.array(fn["Bxy"](q, x, e, p)).ravel() for e in np.eye(2)]
+        return float(np.linalg.norm(np.column_stack(cols), 2))
+
+    angles = np.linspace(0.0, np.pi, ANGLE_GRID)
+    coarse = [_turn(GRID // 4), _turn(GRID // 4), angles]
+    rho_b = _sup(b_norm, coarse) / rho_Pm
+
+    def f_norm(z: np.ndarray) -> float:
+        q, a = z[:2], _unit(z[2])
+        cols = [np.array(fn["f"](q, a, e, p)).ravel() for e in np.eye(2)]
+        return float(np.linalg.norm(np.column_stack(cols), 2))
+
+    rho_f = _sup(f_norm, coarse) / rho_Pm
+    rho_g1 = _sup(lambda z: float(np.linalg.norm(np.array(fn["dg"](z, p)), 2)),
+                  [_turn(GRID), _turn(GRID)]) / rho_Pm
+    rho_q4 = float(np.sqrt(rho_m + rho_g1 + rho_f * rho_d1))      # (26)
+    eps_q = 3 * rho_m + rho_f + 4 * rho_b * rho_d1 + 5 + rho_q4**2  # (34), first line
+    return BoundConstants(rho_Pm=rho_Pm, rho_m=rho_m, rho_b=rho_b, rho_f=rho_f, rho_g1=rho_g1,
+                          rho_d1=float(rho_d1), rho_q4=rho_q4, eps_q=float(eps_q))
+
+
+def initial_lyapunov(plant: dict[str, float], q0: np.ndarray, q_tilde0: np.ndarray,
+                     consts: BoundConstants) -> float:
+    """V(0) of (41)-(42); see the module docstring for which terms vanish."""
+    p = model.param_vector(plant)
+    M = np.array(_symbolic()["M"](q0, p)) / consts.rho_Pm
+    L = np.diag([plant["L[1]"], plant["L[2]"]])
+    qt = np.asarray(q_tilde0, dtype=float)
+    return float(qt @ M @ qt + consts.eps_q * qt @ qt + qt @ L @ qt)
+
+
+def bound_curve(t: np.ndarray, beta: float, eps_q: float, V0: float, delta: float) -> np.ndarray:
+    """Right-hand side of (40)."""
+    return np.exp(-beta * np.asarray(t) / 2.0) * V0 / eps_q + delta / (eps_q * beta)
+
+
+def smallest_delta(t: np.ndarray, q_tilde_norm: np.ndarray, beta: float, eps_q: float, V0: float) -> float:
+    """The smallest delta >= 0 for which (40) holds at every given time."""
+    excess = eps_q * np.asarray(q_tilde_norm) ** 2 - np.exp(-beta * np.asarray(t) / 2.0) * V0
+    return float(beta * max(0.0, float(np.max(excess))))

@@ -1,0 +1,185 @@
+"""The checks of a co-simulation run against the paper's guarantees (what CI validation means).
+
+Each check returns a `Check`; `run_checks` runs them all. Criteria (stated once, here):
+
+- preconditions (39): beta >= 2 and beta > sqrt(5 / gamma_0) for every case.
+- bound (40): per initial-error case, eps_q and V(0) from harness.bound, and for each beta the
+  smallest delta_beta that makes (40) hold at every recorded time. Pass when delta_beta does
+  not grow with beta: delta_beta <= (1 + DELTA_GROWTH_TOL) * delta_beta_min + DELTA_ABS_TOL for
+  every beta, delta_beta_min being the delta of the smallest beta. Then one delta (the largest
+  of them) serves every beta tried.
+- Remark 2: in the case q_tilde(0) = 0, max ||q_tilde|| (over every step) strictly decreases as
+  beta increases.
+- Corollary 1: for every case, ||q_tilde(T)|| <= COROLLARY_FRACTION * max ||q_tilde|| and still
+  decreasing: the max of ||q_tilde|| over the last tenth of the run is below the max over the
+  tenth before it.
+- monolithic agreement: an independent stiff solution (harness.monolithic: scipy Radau on one
+  ODE of the symbolic plant and a separate Python transcription of the controller) matches the
+  co-simulation: max_t |q_tilde_cosim(t) - q_tilde_mono(t)| <= MONO_TOL * max_t |q_tilde_mono|.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from harness import bound
+
+DELTA_GROWTH_TOL = 0.05
+DELTA_ABS_TOL = 1e-12
+COROLLARY_FRACTION = 0.1
+MONO_TOL = 0.01
+
+
+@dataclass
+class Check:
+    name: str
+    passed: bool
+    detail: str
+    table: list[dict[str, Any]] | None = None
+    curves: dict[str, Any] = field(default_factory=dict)
+    applicable: bool = True  # False: the run has nothing this check can judge (passed is then True)
+
+
+def _qt(case) -> np.ndarray:  # noqa: ANN001 (results.Case)
+    d = case.data
+    return np.column_stack([d["q[1]"] - d["q_d[1]"], d["q[2]"] - d["q_d[2]"]])
+
+
+def _group(cases: list) -> dict[tuple[float, ...], list]:
+    groups: dict[tuple[float, ...], list] = defaultdict(list)
+    for c in cases:
+        groups[tuple(round(float(v), 9) for v in c.q_tilde0_deg)].append(c)
+    return {k: sorted(v, key=lambda c: c.beta) for k, v in groups.items()}
+
+
+def check_preconditions(results) -> Check:  # noqa: ANN001
+    rows, ok = [], True
+    for c in results.cases:
+        g0 = float(c.controller_parameters["gamma_0"])
+        lim = math.sqrt(5.0 / g0)
+        good = c.beta >= 2.0 and c.beta > lim
+        ok &= good
+        rows.append({"case": c.name, "beta": c.beta, "sqrt(5/gamma_0)": lim, "holds": good})
+    return Check("preconditions (39)", ok, "beta >= 2 and beta > sqrt(5/gamma_0) in every case", rows)
+
+
+def rho_d1_of(case) -> float:  # noqa: ANN001
+    """sup |q_d_dot| over the run, from the recorded reference velocity."""
+    d = case.data
+    return float(np.max(np.hypot(d["q_d_dot[1]"], d["q_d_dot[2]"])))
+
+
+def bound_table(results) -> dict[tuple[float, ...], list[dict[str, Any]]]:  # noqa: ANN001
+    out: dict[tuple[float, ...], list[dict[str, Any]]] = {}
+    cache: dict[tuple, bound.BoundConstants] = {}
+    for key, cases in _group(results.cases).items():
+        rows = []
+        for c in cases:
+            plant = {k: float(v) for k, v in c.plant_parameters.items()}
+            ck = (tuple(sorted(plant.items())), round(rho_d1_of(c), 12))
+            if ck not in cache:
+                cache[ck] = bound.bound_constants(plant, ck[1])
+            consts = cache[ck]
+            qt0 = np.radians(np.asarray(c.q_tilde0_deg, dtype=float))
+            V0 = bound.initial_lyapunov(plant, np.asarray(c.q0, dtype=float), qt0, consts)
+            t = np.asarray(c.data["t"])
+            delta = bound.smallest_delta(t, np.asarray(c.data["q_tilde_norm"]), c.beta, consts.eps_q, V0)
+            rows.append({"case": c.name, "beta": c.beta, "eps_q": consts.eps_q, "V0": V0,
+                         "delta_beta": delta, "rho_d1": consts.rho_d1})
+        out[key] = rows
+    return out
+
+
+def check_bound(results, table=None) -> Check:  # noqa: ANN001
+    table = bound_table(results) if table is None else table
+    ok, rows, notes = True, [], []
+    for key, group in table.items():
+        d_min = group[0]["delta_beta"]
+        worst = max(r["delta_beta"] for r in group)
+        for r in group:
+            good = r["delta_beta"] <= (1 + DELTA_GROWTH_TOL) * d_min + DELTA_ABS_TOL
+            ok &= good
+            rows.append({**r, "q_tilde0_deg": list(key), "no_growth": good})
+        notes.append(f"q_tilde(0) = {list(key)} deg: delta = {worst:.4g} serves beta in "
+                     f"{[r['beta'] for r in group]}")
+    return Check("bound (40)", ok, "; ".join(notes), rows)
+
+
+def bound_curve(case, t: np.ndarray, table=None) -> np.ndarray | None:  # noqa: ANN001
+    """The right-hand side of (40) for a case, with its own smallest delta (for plots)."""
+    for group in (table or {}).values():
+        for r in group:
+            if r["case"] == case.name:
+                return bound.bound_curve(t, case.beta, r["eps_q"], r["V0"], r["delta_beta"])
+    return None
+
+
+def check_remark2(results) -> Check:  # noqa: ANN001
+    zero = [g for k, g in _group(results.cases).items() if all(abs(v) < 1e-12 for v in k)]
+    if not zero or len(zero[0]) < 2:
+        return Check("Remark 2", True, "not applicable: needs the case q_tilde(0) = 0 with two or more betas",
+                     applicable=False)
+    g = zero[0]
+    peaks = [c.extrema["max_q_tilde_norm"] for c in g]
+    ok = all(b < a for a, b in zip(peaks, peaks[1:]))
+    rows = [{"case": c.name, "beta": c.beta, "max_q_tilde_norm_deg": math.degrees(p)} for c, p in zip(g, peaks)]
+    return Check("Remark 2", ok, "with q_tilde(0) = 0, max ||q_tilde|| strictly decreases as beta grows", rows)
+
+
+def check_corollary1(results) -> Check:  # noqa: ANN001
+    ok, rows = True, []
+    for c in results.cases:
+        t = np.asarray(c.data["t"])
+        n = np.asarray(c.data["q_tilde_norm"])
+        T = float(c.T)
+        last = n[t >= 0.9 * T]
+        before = n[(t >= 0.8 * T) & (t < 0.9 * T)]
+        peak = float(c.extrema["max_q_tilde_norm"])
+        end = float(c.extrema["q_tilde_norm_T"])
+        small = peak == 0.0 or end <= COROLLARY_FRACTION * peak
+        decreasing = len(last) > 0 and len(before) > 0 and float(last.max()) < float(before.max())
+        good = small and decreasing
+        ok &= good
+        rows.append({"case": c.name, "beta": c.beta, "q_tilde_T_over_max": end / peak if peak else 0.0,
+                     "still_decreasing": decreasing, "holds": good})
+    return Check("Corollary 1", ok,
+                 f"||q_tilde(T)|| <= {COROLLARY_FRACTION} max ||q_tilde|| and still decreasing", rows)
+
+
+def _mono_case(case) -> dict[str, Any]:  # noqa: ANN001
+    from harness import monolithic
+    t = np.asarray(case.data["t"])
+    sol = monolithic.simulate_case(case, t)
+    qt_c = _qt(case)
+    err = float(np.max(np.linalg.norm(qt_c - sol["q_tilde"], axis=1)))
+    scale = float(np.max(np.linalg.norm(sol["q_tilde"], axis=1)))
+    return {"case": case.name, "beta": case.beta, "max_error_deg": math.degrees(err),
+            "max_q_tilde_deg": math.degrees(scale), "relative": err / scale if scale > 0 else math.inf,
+            "agrees": err <= MONO_TOL * scale}
+
+
+def check_monolithic(results, workers: int = 1) -> Check:  # noqa: ANN001
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            rows = list(ex.map(_mono_case, results.cases))
+    else:
+        rows = [_mono_case(c) for c in results.cases]
+    ok = all(r["agrees"] for r in rows)
+    return Check("monolithic agreement", ok,
+                 f"max |q_tilde_cosim - q_tilde_mono| <= {MONO_TOL:g} max |q_tilde_mono| in every case", rows)
+
+
+def run_checks(results, workers: int = 1) -> list[Check]:  # noqa: ANN001
+    table = bound_table(results)
+    return [
+        check_preconditions(results),
+        check_bound(results, table),
+        check_remark2(results),
+        check_corollary1(results),
+        check_monolithic(results, workers),
+    ]

@@ -1,0 +1,275 @@
+"""Independent reference of the controller of Oya, Su, Kobayashi (2004), Theorem 1.
+
+Written from the paper and shared/paper/NOTES.md, not from the C code of the controller FMU, so
+that tests can compare the two. Everything is in the ORIGINAL coordinates of the observer (15):
+
+    s_hat  = ((gamma_e + 1)/beta + 1) q_tilde + s_e                          (15)
+    s_e'   = gamma_e q_tilde - gamma_e s_hat,  s_e(0) = -((gamma_e + 1)/beta) q_tilde(0)
+    u      = -beta gamma_s Gamma_I (s_hat + Z) - gamma_I I + Gamma_I g_hat(q) + K_e_hat q_d_dot
+    Z'     = s_hat, Z(0) = 0   (Z is the integral of s_hat in (30))
+    u_P    = u + u_bar,  I = I_P - I_P(0),  Gamma_I = (gamma_I + R_hat) rho_Pm_hat / K_PN_hat
+    g_hat(q) = (g_P_hat(q) - g_P_hat(q(0))) / rho_Pm_hat                     (3)
+
+with the gains (29). The state of the controller is x = [s_e[1], s_e[2], Z[1], Z[2]].
+
+Three ways to advance it are offered:
+
+- `OyaReference.derivative`: the right-hand side of the ODE, so that a harness can couple the
+  controller to the plant in one monolithic (stiff) solve; `state_matrix`/`input_matrix` give
+  its constant Jacobians.
+- `OyaReference.exact_step`: the exact solution over a step with q_tilde held, through the
+  matrix exponential (scipy.linalg.expm) of the per-joint linear system in [s_e, Z], float64.
+- `HighPrecisionObserver`: the same exact step in closed form, evaluated with the standard
+  library's `decimal` at 50 significant digits, as the yardstick for round-off.
+
+Parameter dictionaries use the controller FMU's variable names (`beta`, `gamma_s1`, `L_hat[1]`,
+...); the nominal plant model M_P_hat(q), g_P_hat(q) is the project's CasADi model
+(`rled.model`), evaluated at the `*_hat` values.
+"""
+from __future__ import annotations
+
+import decimal
+from dataclasses import dataclass
+from decimal import Decimal
+from functools import lru_cache
+from typing import Mapping, Sequence, TypeVar
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+from rled.model import PARAM_NAMES, numeric_functions
+
+Num = TypeVar("Num", float, Decimal)
+
+N_JOINTS = 2
+GS_NAMES = tuple(f"gamma_s{i}" for i in range(1, 5))
+GE_NAMES = tuple(f"gamma_e{i}" for i in range(1, 6))
+GI_NAMES = tuple(f"gamma_I{i}" for i in range(1, 6))
+
+
+def gains_29(beta: Num, gamma_0: Num, gs: Sequence[Num], ge: Sequence[Num], gI: Sequence[Num],
+             rho_l: Num) -> tuple[Num, Num, Num]:
+    """(gamma_s, gamma_e, gamma_I) of (29). Works with floats and with Decimals."""
+    b, g0 = beta, gamma_0
+    gamma_s = gs[0] * g0 * b * b + gs[1] * g0 * b + gs[2] * b + gs[3]
+    gamma_e = ge[0] * gamma_s + ge[1] * g0 * b * b + ge[2] * g0 * b + ge[3] * b + ge[4]
+    gamma_I = (gI[0] * gamma_s + gI[1] * gamma_e + gI[2] * b * b + rho_l * b / 4 + gI[3]
+               + gI[4] / (gamma_s * gamma_s))
+    return gamma_s, gamma_e, gamma_I
+
+
+def hat_name(plant_name: str) -> str:
+    """The controller's name of a nominal plant value: "L[1]" -> "L_hat[1]", "m_e" -> "m_e_hat"."""
+    base, bracket, rest = plant_name.partition("[")
+    return f"{base}_hat{bracket}{rest}"
+
+
+def nominal_vector(params: Mapping[str, float]) -> list[float]:
+    """The nominal parameter vector p_hat, in rled.model.PARAM_NAMES order."""
+    return [float(params[hat_name(n)]) for n in PARAM_NAMES]
+
+
+@lru_cache(maxsize=1)
+def _model() -> dict:
+    return numeric_functions()
+
+
+def mass_matrix_hat(params: Mapping[str, float], q: Sequence[float]) -> np.ndarray:
+    """Nominal inertia matrix M_P_hat(q)."""
+    return np.array(_model()["rled_mass"](list(q), nominal_vector(params)), dtype=float)
+
+
+def gravity_hat(params: Mapping[str, float], q: Sequence[float]) -> np.ndarray:
+    """Nominal (un-normalised) gravity vector g_P_hat(q)."""
+    return np.array(_model()["rled_gravity"](list(q), nominal_vector(params)), dtype=float).ravel()
+
+
+def rho_Pm(params: Mapping[str, float], n_grid: int = 4096) -> float:
+    """rho_Pm_hat = min over q of the smallest eigenvalue of M_P_hat(q).
+
+    M_P of a two-link arm depends on q2 only; q1 is fixed at 0. Method: numpy's symmetric
+    eigenvalue solver on a dense grid of n_grid points over one turn of q2, then Brent's bounded
+    minimisation (scipy.optimize.minimize_scalar) on the two grid cells around the best point,
+    to |dq2| < 1e-11 rad. lambda_min is smooth near its minimum, so the value error is round-off.
+    """
+    p = nominal_vector(params)
+    mass = _model()["rled_mass"]
+    q2 = np.linspace(0.0, 2.0 * np.pi, n_grid, endpoint=False)
+    Ms = np.array(mass.map(n_grid)(np.vstack([np.zeros(n_grid), q2]), np.tile(np.array(p)[:, None], (1, n_grid))))
+    Ms = Ms.reshape(2, n_grid, 2).transpose(1, 0, 2)  # (n, 2, 2)
+    lam = np.linalg.eigvalsh(Ms)[:, 0]
+    k = int(np.argmin(lam))
+    dq = q2[1] - q2[0]
+
+    def lam_min(x: float) -> float:
+        return float(np.linalg.eigvalsh(np.array(mass([0.0, x], p), dtype=float))[0])
+
+    res = scipy.optimize.minimize_scalar(lam_min, bounds=(q2[k] - dq, q2[k] + dq), method="bounded",
+                                         options={"xatol": 1e-11})
+    return float(min(res.fun, lam[k]))
+
+
+@dataclass(frozen=True)
+class Latch:
+    """What the controller latches from its inputs at the end of initialisation."""
+    q0: np.ndarray
+    I_P0: np.ndarray
+    g_P0: np.ndarray  # g_P_hat(q(0))
+
+
+class OyaReference:
+    """The controller (15), (29), (30) in original coordinates, state x = [s_e(2), Z(2)].
+
+    `initial_state` also latches q(0), I_P(0) (and g_P_hat(q(0))) in the object: they are
+    constants of the ODE, not states. Call it before `output`.
+    """
+
+    def __init__(self, params: Mapping[str, float]) -> None:
+        self.params = dict(params)
+        P = self.params
+        self.beta = float(P["beta"])
+        self.gamma_0 = float(P["gamma_0"])
+        L_hat = np.array([P["L_hat[1]"], P["L_hat[2]"]], dtype=float)
+        # rho_l = 0 means the nominal ||L_hat|| (L diagonal: its largest entry)
+        self.rho_l = float(P["rho_l"]) if float(P["rho_l"]) > 0.0 else float(np.max(L_hat))
+        self.gamma_s, self.gamma_e, self.gamma_I = gains_29(
+            self.beta, self.gamma_0, [float(P[n]) for n in GS_NAMES], [float(P[n]) for n in GE_NAMES],
+            [float(P[n]) for n in GI_NAMES], self.rho_l)
+        self.rho_Pm_hat = rho_Pm(P)
+        self.R_hat = np.array([P["R_hat[1]"], P["R_hat[2]"]], dtype=float)
+        self.K_PN_hat = np.array([P["K_PN_hat[1]"], P["K_PN_hat[2]"]], dtype=float)
+        self.K_e_hat = np.array([P["K_e_hat[1]"], P["K_e_hat[2]"]], dtype=float)
+        self.u_bar = np.array([P["u_bar[1]"], P["u_bar[2]"]], dtype=float)
+        # (30) with K_N_hat = K_PN_hat / rho_Pm_hat, (3)
+        self.K_N_hat = self.K_PN_hat / self.rho_Pm_hat
+        self.Gamma_I = (self.gamma_I + self.R_hat) / self.K_N_hat
+        self.c = (self.gamma_e + 1.0) / self.beta  # s_hat = (c + 1) q_tilde + s_e
+        self.latch: Latch | None = None
+
+    # -------------------------------------------------------------- initialisation
+    def initial_state(self, q0: Sequence[float], qd0: Sequence[float], I_P0: Sequence[float]) -> np.ndarray:
+        """x(0) = [s_e(0), Z(0)] with s_e(0) = -((gamma_e + 1)/beta) q_tilde(0), Z(0) = 0; latches
+        q(0), I_P(0), g_P_hat(q(0))."""
+        q0a, qd0a = np.asarray(q0, dtype=float), np.asarray(qd0, dtype=float)
+        self.latch = Latch(q0=q0a.copy(), I_P0=np.asarray(I_P0, dtype=float).copy(),
+                           g_P0=gravity_hat(self.params, q0a))
+        return np.concatenate([-self.c * (q0a - qd0a), np.zeros(N_JOINTS)])
+
+    # -------------------------------------------------------------- algebraic parts
+    def s_hat(self, state: np.ndarray, q: Sequence[float], q_d: Sequence[float]) -> np.ndarray:
+        """(15): s_hat = ((gamma_e + 1)/beta + 1) q_tilde + s_e."""
+        qt = np.asarray(q, dtype=float) - np.asarray(q_d, dtype=float)
+        return (self.c + 1.0) * qt + state[:N_JOINTS]
+
+    def g_hat(self, q: Sequence[float]) -> np.ndarray:
+        """Normalised nominal gravity (3): (g_P_hat(q) - g_P_hat(q(0))) / rho_Pm_hat."""
+        assert self.latch is not None, "call initial_state first"
+        return (gravity_hat(self.params, q) - self.latch.g_P0) / self.rho_Pm_hat
+
+    def output(self, state: np.ndarray, q: Sequence[float], I_P: Sequence[float], q_d: Sequence[float],
+               q_d_dot: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """(u_P, s_hat): u_P = u + u_bar with u of (30)."""
+        assert self.latch is not None, "call initial_state first"
+        s_hat = self.s_hat(state, q, q_d)
+        I = np.asarray(I_P, dtype=float) - self.latch.I_P0
+        u = (-self.beta * self.gamma_s * self.Gamma_I * (s_hat + state[N_JOINTS:]) - self.gamma_I * I
+             + self.Gamma_I * self.g_hat(q) + self.K_e_hat * np.asarray(q_d_dot, dtype=float))
+        return u + self.u_bar, s_hat
+
+    def output_terms(self, state: np.ndarray, q: Sequence[float], I_P: Sequence[float], q_d: Sequence[float],
+                     q_d_dot: Sequence[float]) -> np.ndarray:
+        """The five terms of u_P (rows: s_hat + Z term, current, gravity, feed-forward, u_bar),
+        to judge round-off in a comparison."""
+        assert self.latch is not None, "call initial_state first"
+        s_hat = self.s_hat(state, q, q_d)
+        I = np.asarray(I_P, dtype=float) - self.latch.I_P0
+        return np.vstack([-self.beta * self.gamma_s * self.Gamma_I * (s_hat + state[N_JOINTS:]),
+                          -self.gamma_I * I, self.Gamma_I * self.g_hat(q),
+                          self.K_e_hat * np.asarray(q_d_dot, dtype=float), self.u_bar])
+
+    # -------------------------------------------------------------- dynamics
+    def state_matrix(self) -> np.ndarray:
+        """d(x')/dx, constant: s_e' = -gamma_e s_e - gamma_e c q_tilde, Z' = s_e + (c + 1) q_tilde."""
+        A = np.zeros((2 * N_JOINTS, 2 * N_JOINTS))
+        for i in range(N_JOINTS):
+            A[i, i] = -self.gamma_e
+            A[N_JOINTS + i, i] = 1.0
+        return A
+
+    def input_matrix(self) -> np.ndarray:
+        """d(x')/d(q_tilde), constant (d/dq = this, d/dq_d = minus this)."""
+        B = np.zeros((2 * N_JOINTS, N_JOINTS))
+        for i in range(N_JOINTS):
+            B[i, i] = self.gamma_e - self.gamma_e * (self.c + 1.0)  # = -gamma_e c
+            B[N_JOINTS + i, i] = self.c + 1.0
+        return B
+
+    def derivative(self, state: np.ndarray, q: Sequence[float], q_d: Sequence[float]) -> np.ndarray:
+        """x' of (15) and of Z' = s_hat."""
+        qt = np.asarray(q, dtype=float) - np.asarray(q_d, dtype=float)
+        s_hat = self.s_hat(state, q, q_d)
+        return np.concatenate([self.gamma_e * qt - self.gamma_e * s_hat, s_hat])
+
+    def exact_step(self, state: np.ndarray, q_tilde_held: Sequence[float], h: float) -> np.ndarray:
+        """x(t + h) for q_tilde held over [t, t + h]: expm of the augmented per-joint system
+        d/dt [s_e, Z, 1] = [[-gamma_e, 0, -gamma_e c qt], [1, 0, (c + 1) qt], [0, 0, 0]] [s_e, Z, 1]."""
+        qt = np.asarray(q_tilde_held, dtype=float)
+        out = np.empty(2 * N_JOINTS)
+        for i in range(N_JOINTS):
+            M = np.array([[-self.gamma_e, 0.0, -self.gamma_e * self.c * qt[i]],
+                          [1.0, 0.0, (self.c + 1.0) * qt[i]],
+                          [0.0, 0.0, 0.0]]) * h
+            y = scipy.linalg.expm(M) @ np.array([state[i], state[N_JOINTS + i], 1.0])
+            out[i], out[N_JOINTS + i] = y[0], y[1]
+        return out
+
+
+class HighPrecisionObserver:
+    """(15) and the integral of s_hat for one joint, in original coordinates, in `decimal`
+    arithmetic (50 digits): the exact solution for q_tilde held over each step,
+
+        s_e(t + h) = E s_e(t) + (E - 1) c qt,                E = exp(-gamma_e h)
+        Z(t + h)   = Z(t) + (c + 1) qt h + s_e(t) (1 - E)/gamma_e + c qt ((1 - E)/gamma_e - h)
+
+    from s_e' = -gamma_e s_e - gamma_e c qt, Z' = (c + 1) qt + s_e. Inputs are floats (converted
+    exactly); the gains (29) are recomputed in decimal from the float design parameters.
+    """
+
+    PREC = 50
+
+    def __init__(self, params: Mapping[str, float]) -> None:
+        self.ctx = decimal.Context(prec=self.PREC)
+        with decimal.localcontext(self.ctx):
+            D = lambda name: Decimal(float(params[name]))  # noqa: E731
+            L_max = max(D("L_hat[1]"), D("L_hat[2]"))
+            rho_l = D("rho_l") if D("rho_l") > 0 else L_max
+            self.beta = D("beta")
+            self.gamma_s, self.gamma_e, self.gamma_I = gains_29(
+                self.beta, D("gamma_0"), [D(n) for n in GS_NAMES], [D(n) for n in GE_NAMES],
+                [D(n) for n in GI_NAMES], rho_l)
+            self.c = (self.gamma_e + 1) / self.beta
+        self.s_e = Decimal(0)
+        self.Z = Decimal(0)
+        self._E: dict[float, Decimal] = {}
+
+    def start(self, q_tilde0: float) -> None:
+        with decimal.localcontext(self.ctx):
+            self.s_e = -self.c * Decimal(q_tilde0)
+            self.Z = Decimal(0)
+
+    def s_hat(self, q_tilde: float) -> Decimal:
+        with decimal.localcontext(self.ctx):
+            return (self.c + 1) * Decimal(q_tilde) + self.s_e
+
+    def step(self, q_tilde_held: float, h: float) -> None:
+        with decimal.localcontext(self.ctx):
+            hd = Decimal(h)
+            E = self._E.get(h)
+            if E is None:
+                E = self._E[h] = (-self.gamma_e * hd).exp()
+            qt = Decimal(q_tilde_held)
+            s_e0 = self.s_e
+            self.s_e = E * s_e0 + (E - 1) * self.c * qt
+            self.Z = (self.Z + (self.c + 1) * qt * hd + s_e0 * (1 - E) / self.gamma_e
+                      + self.c * qt * ((1 - E) / self.gamma_e - hd))
