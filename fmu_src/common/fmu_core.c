@@ -306,7 +306,12 @@ FMU_EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[]
     fmu_instance *inst = (fmu_instance *)c;
     if (!allowed(inst, "fmi2GetReal", MASK_GET)) return fmi2Error;
     if (!check_vrs(inst, "fmi2GetReal", vr, nvr, value)) return fmi2Error;
-    if (inst->mode != FMU_MODE_ERROR && !refresh(inst)) return fmi2Error;
+    if (inst->mode == FMU_MODE_ERROR) {
+        /* after a failed step the state is that of its start: show outputs of that state */
+        if (inst->dirty && inst->initialized && inst->model->calc_outputs(inst) == 0) inst->dirty = 0;
+    } else if (!refresh(inst)) {
+        return fmi2Error;
+    }
     for (size_t i = 0; i < nvr; i++) value[i] = inst->r[vr[i]];
     return fmi2OK;
 }
@@ -678,9 +683,13 @@ FMU_EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationP
         LOG_ERROR(inst, "fmi2DoStep: communicationStepSize %g must be finite and > 0", h);
         return fmi2Error;
     }
-    if (inst->model->do_step(inst, t, h) != 0) {
-        inst->mode = FMU_MODE_ERROR;
-        return fmi2Error;
+    {
+        const int rc = inst->model->do_step(inst, t, h);
+        if (rc == FMU_STEP_REFUSED) return fmi2Error; /* nothing was computed: still usable */
+        if (rc != 0) {
+            inst->mode = FMU_MODE_ERROR;
+            return fmi2Error;
+        }
     }
     inst->time = t + h;
     inst->last_successful_time = inst->time;

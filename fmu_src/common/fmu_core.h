@@ -44,6 +44,8 @@ typedef enum {
 
 typedef struct fmu_instance fmu_instance;
 
+#define FMU_STEP_REFUSED 1
+
 typedef struct {
     const char *model_identifier;
     const char *guid;
@@ -62,7 +64,8 @@ typedef struct {
     /* Compute outputs and calculated parameters from state, parameters and inputs. */
     int (*calc_outputs)(fmu_instance *inst);
     /* Advance the internal state from t to t + h with inputs held. On failure return non-zero
-     * with the state unchanged and the reason logged. */
+     * with the state unchanged and the reason logged: FMU_STEP_REFUSED when the step was refused
+     * before any work (the instance stays usable), anything else puts it in the error state. */
     int (*do_step)(fmu_instance *inst, double t, double h);
 } fmu_model_t;
 

@@ -16,6 +16,11 @@
 
 /* One fmi2DoStep may take at most this many RK4 sub-steps (about seconds of CPU). */
 #define MAX_SUBSTEPS 10000000.0
+/* RK4 is stable for |lambda h| < 2.78; the fastest held-input mode is the armature's R/L, so a
+ * sub-step never exceeds this fraction of L/R whatever h_max says (accuracy, not only stability). */
+#define RK4_STEP_PER_TAU 0.05
+/* How often the sub-step loop looks for a non-finite state, so a blow-up stops early. */
+#define FINITE_CHECK_EVERY 1000
 /* A state beyond these is a divergence, not a motion of this arm. */
 #define RUNAWAY_Q_DOT 1e5  /* rad/s */
 #define RUNAWAY_I 1e7      /* A */
@@ -108,7 +113,8 @@ static int calc_outputs(fmu_instance *inst) {
 
 static int do_step(fmu_instance *inst, double t, double h) {
     plant_work *pw = load_params(inst);
-    const double h_max = inst->r[VR_h_max];
+    const double tau_el = fmin(inst->r[VR_L_1] / inst->r[VR_R_1], inst->r[VR_L_2] / inst->r[VR_R_2]);
+    const double h_max = fmin(inst->r[VR_h_max], RK4_STEP_PER_TAU * tau_el);
     const double n_real = ceil(h / h_max);
     const double u[2] = {inst->r[VR_u_P_1], inst->r[VR_u_P_2]};
     const double tau[2] = {inst->r[VR_tau_dist_1], inst->r[VR_tau_dist_2]};
@@ -119,7 +125,7 @@ static int do_step(fmu_instance *inst, double t, double h) {
                 "fmi2DoStep: a step of %g s needs %.0f RK4 sub-steps of at most h_max = %g s; the limit is"
                 " %.0f per call: use shorter communication steps or a larger h_max", h, n_real, h_max,
                 MAX_SUBSTEPS);
-        return -1;
+        return FMU_STEP_REFUSED;
     }
     n = n_real < 1.0 ? 1 : (long)n_real;
     dt = h / (double)n;
@@ -129,12 +135,15 @@ static int do_step(fmu_instance *inst, double t, double h) {
         double *out[1] = {xn};
         cas_call(&pw->cw, rled_rk4, in, 5, out, 1);
         memcpy(x, xn, sizeof x);
-    }
-    for (int i = 0; i < RLED_N_X; i++) {
-        if (!isfinite(x[i])) {
-            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
-                    "fmi2DoStep: the state became non-finite in [%g, %g]; the step is refused", t, t + h);
-            return -1;
+        if ((k + 1) % FINITE_CHECK_EVERY == 0 || k + 1 == n) {
+            for (int i = 0; i < RLED_N_X; i++) {
+                if (!isfinite(x[i])) {
+                    fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                            "fmi2DoStep: the state became non-finite in [%g, %g]; the step is refused", t,
+                            t + h);
+                    return -1;
+                }
+            }
         }
     }
     if (fabs(x[X_QD]) > RUNAWAY_Q_DOT || fabs(x[X_QD + 1]) > RUNAWAY_Q_DOT || fabs(x[X_I]) > RUNAWAY_I ||

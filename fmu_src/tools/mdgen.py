@@ -136,7 +136,8 @@ def check_var(path: Path, v: Var) -> None:
     if v.positive:
         if v.min is not None:
             raise SpecError(f"{where}: positive and min are exclusive")
-        v.min = 0.0
+        v.min = 0.0  # FMI's min is inclusive: the description says the bound is strict
+        v.description = f"{v.description} (> 0)" if v.description else "(> 0)"
     if v.start is not None:
         if not math.isfinite(v.start):
             raise SpecError(f"{where}: start must be finite")
