@@ -123,6 +123,11 @@ class OyaReference:
 
     `initial_state` also latches q(0), I_P(0) (and g_P_hat(q(0))) in the object: they are
     constants of the ODE, not states. Call it before `output`.
+
+    Precision: in float64, s_hat = (c + 1) q_tilde + s_e with c = (gamma_e + 1)/beta (about 6e3 at
+    beta = 20) cancels two numbers c times larger than s_hat, so s_hat from `output` carries a
+    relative error of order c * 1e-16. That is the price of the original coordinates and is
+    harmless in an ODE solve; for round-off comparisons use HighPrecisionObserver.
     """
 
     def __init__(self, params: Mapping[str, float]) -> None:
@@ -167,26 +172,27 @@ class OyaReference:
         assert self.latch is not None, "call initial_state first"
         return (gravity_hat(self.params, q) - self.latch.g_P0) / self.rho_Pm_hat
 
-    def output(self, state: np.ndarray, q: Sequence[float], I_P: Sequence[float], q_d: Sequence[float],
-               q_d_dot: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """(u_P, s_hat): u_P = u + u_bar with u of (30)."""
+    def law_terms(self, s_hat: Sequence[float], Z: Sequence[float], q: Sequence[float], I_P: Sequence[float],
+                  q_d_dot: Sequence[float]) -> np.ndarray:
+        """The five terms of u_P = u + u_bar, u of (30), one row each: -beta gamma_s Gamma_I (s_hat + Z),
+        -gamma_I I, Gamma_I g_hat(q), K_e_hat q_d_dot, u_bar (columns: joints)."""
         assert self.latch is not None, "call initial_state first"
-        s_hat = self.s_hat(state, q, q_d)
         I = np.asarray(I_P, dtype=float) - self.latch.I_P0
-        u = (-self.beta * self.gamma_s * self.Gamma_I * (s_hat + state[N_JOINTS:]) - self.gamma_I * I
-             + self.Gamma_I * self.g_hat(q) + self.K_e_hat * np.asarray(q_d_dot, dtype=float))
-        return u + self.u_bar, s_hat
-
-    def output_terms(self, state: np.ndarray, q: Sequence[float], I_P: Sequence[float], q_d: Sequence[float],
-                     q_d_dot: Sequence[float]) -> np.ndarray:
-        """The five terms of u_P (rows: s_hat + Z term, current, gravity, feed-forward, u_bar),
-        to judge round-off in a comparison."""
-        assert self.latch is not None, "call initial_state first"
-        s_hat = self.s_hat(state, q, q_d)
-        I = np.asarray(I_P, dtype=float) - self.latch.I_P0
-        return np.vstack([-self.beta * self.gamma_s * self.Gamma_I * (s_hat + state[N_JOINTS:]),
+        sZ = np.asarray(s_hat, dtype=float) + np.asarray(Z, dtype=float)
+        return np.vstack([-self.beta * self.gamma_s * self.Gamma_I * sZ,
                           -self.gamma_I * I, self.Gamma_I * self.g_hat(q),
                           self.K_e_hat * np.asarray(q_d_dot, dtype=float), self.u_bar])
+
+    def law(self, s_hat: Sequence[float], Z: Sequence[float], q: Sequence[float], I_P: Sequence[float],
+            q_d_dot: Sequence[float]) -> np.ndarray:
+        """u_P = u + u_bar with u of (30), from s_hat and Z = integral of s_hat."""
+        return self.law_terms(s_hat, Z, q, I_P, q_d_dot).sum(axis=0)
+
+    def output(self, state: np.ndarray, q: Sequence[float], I_P: Sequence[float], q_d: Sequence[float],
+               q_d_dot: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """(u_P, s_hat) at state x = [s_e, Z] and the given inputs."""
+        s_hat = self.s_hat(state, q, q_d)
+        return self.law(s_hat, state[N_JOINTS:], q, I_P, q_d_dot), s_hat
 
     # -------------------------------------------------------------- dynamics
     def state_matrix(self) -> np.ndarray:
@@ -201,7 +207,7 @@ class OyaReference:
         """d(x')/d(q_tilde), constant (d/dq = this, d/dq_d = minus this)."""
         B = np.zeros((2 * N_JOINTS, N_JOINTS))
         for i in range(N_JOINTS):
-            B[i, i] = self.gamma_e - self.gamma_e * (self.c + 1.0)  # = -gamma_e c
+            B[i, i] = -self.gamma_e * self.c  # gamma_e q_tilde - gamma_e (c + 1) q_tilde
             B[N_JOINTS + i, i] = self.c + 1.0
         return B
 
@@ -240,8 +246,10 @@ class HighPrecisionObserver:
 
     def __init__(self, params: Mapping[str, float]) -> None:
         self.ctx = decimal.Context(prec=self.PREC)
+        def D(name: str) -> Decimal:
+            return Decimal(float(params[name]))  # exact: every float is a finite decimal
+
         with decimal.localcontext(self.ctx):
-            D = lambda name: Decimal(float(params[name]))  # noqa: E731
             L_max = max(D("L_hat[1]"), D("L_hat[2]"))
             rho_l = D("rho_l") if D("rho_l") > 0 else L_max
             self.beta = D("beta")

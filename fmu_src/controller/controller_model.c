@@ -209,6 +209,8 @@ static int calc_outputs(fmu_instance *inst) {
     r[VR_u_P_2] = u_P[1];
     r[VR_s_hat_1] = s_hat[0];
     r[VR_s_hat_2] = s_hat[1];
+    r[VR_int_s_hat_1] = x[X_INT];
+    r[VR_int_s_hat_2] = x[X_INT + 1];
     return 0;
 }
 
