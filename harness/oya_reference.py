@@ -34,6 +34,7 @@ from decimal import Decimal
 from functools import lru_cache
 from typing import Mapping, Sequence, TypeVar
 
+import casadi as ca
 import numpy as np
 import scipy.linalg
 import scipy.optimize
@@ -59,6 +60,17 @@ def gains_29(beta: Num, gamma_0: Num, gs: Sequence[Num], ge: Sequence[Num], gI: 
     return gamma_s, gamma_e, gamma_I
 
 
+def _vec(x):  # noqa: ANN001, ANN202
+    """A float array; a CasADi symbolic column passes through, so that output() and derivative()
+    also build the expressions of the monolithic solve (harness/monolithic.py)."""
+    return x if isinstance(x, (ca.SX, ca.MX)) else np.asarray(x, dtype=float)
+
+
+def _const(v: np.ndarray, like):  # noqa: ANN001, ANN202
+    """v as a constant that combines elementwise with `like` (numpy or CasADi)."""
+    return ca.DM(v) if isinstance(like, (ca.SX, ca.MX)) else v
+
+
 def hat_name(plant_name: str) -> str:
     """The controller's name of a nominal plant value: "L[1]" -> "L_hat[1]", "m_e" -> "m_e_hat"."""
     base, bracket, rest = plant_name.partition("[")
@@ -81,7 +93,9 @@ def mass_matrix_hat(params: Mapping[str, float], q: Sequence[float]) -> np.ndarr
 
 
 def gravity_hat(params: Mapping[str, float], q: Sequence[float]) -> np.ndarray:
-    """Nominal (un-normalised) gravity vector g_P_hat(q)."""
+    """Nominal (un-normalised) gravity vector g_P_hat(q) (symbolic for a symbolic q)."""
+    if isinstance(q, (ca.SX, ca.MX)):
+        return _model()["rled_gravity"](q, nominal_vector(params))
     return np.array(_model()["rled_gravity"](list(q), nominal_vector(params)), dtype=float).ravel()
 
 
@@ -164,29 +178,36 @@ class OyaReference:
     # -------------------------------------------------------------- algebraic parts
     def s_hat(self, state: np.ndarray, q: Sequence[float], q_d: Sequence[float]) -> np.ndarray:
         """(15): s_hat = ((gamma_e + 1)/beta + 1) q_tilde + s_e."""
-        qt = np.asarray(q, dtype=float) - np.asarray(q_d, dtype=float)
+        qt = _vec(q) - _vec(q_d)
         return (self.c + 1.0) * qt + state[:N_JOINTS]
 
     def g_hat(self, q: Sequence[float]) -> np.ndarray:
         """Normalised nominal gravity (3): (g_P_hat(q) - g_P_hat(q(0))) / rho_Pm_hat."""
         assert self.latch is not None, "call initial_state first"
-        return (gravity_hat(self.params, q) - self.latch.g_P0) / self.rho_Pm_hat
+        return (gravity_hat(self.params, q) - _const(self.latch.g_P0, q)) / self.rho_Pm_hat
 
     def law_terms(self, s_hat: Sequence[float], Z: Sequence[float], q: Sequence[float], I_P: Sequence[float],
                   q_d_dot: Sequence[float]) -> np.ndarray:
         """The five terms of u_P = u + u_bar, u of (30), one row each: -beta gamma_s Gamma_I (s_hat + Z),
         -gamma_I I, Gamma_I g_hat(q), K_e_hat q_d_dot, u_bar (columns: joints)."""
+        return np.vstack(self._terms(s_hat, Z, q, I_P, q_d_dot))
+
+    def _terms(self, s_hat, Z, q, I_P, q_d_dot) -> list:  # noqa: ANN001
         assert self.latch is not None, "call initial_state first"
-        I = np.asarray(I_P, dtype=float) - self.latch.I_P0
-        sZ = np.asarray(s_hat, dtype=float) + np.asarray(Z, dtype=float)
-        return np.vstack([-self.beta * self.gamma_s * self.Gamma_I * sZ,
-                          -self.gamma_I * I, self.Gamma_I * self.g_hat(q),
-                          self.K_e_hat * np.asarray(q_d_dot, dtype=float), self.u_bar])
+        I = _vec(I_P) - _const(self.latch.I_P0, I_P)
+        sZ = _vec(s_hat) + _vec(Z)
+        G = _const(self.Gamma_I, sZ)
+        return [-self.beta * self.gamma_s * G * sZ, -self.gamma_I * I, G * self.g_hat(q),
+                _const(self.K_e_hat, sZ) * _vec(q_d_dot), _const(self.u_bar, sZ)]
 
     def law(self, s_hat: Sequence[float], Z: Sequence[float], q: Sequence[float], I_P: Sequence[float],
             q_d_dot: Sequence[float]) -> np.ndarray:
         """u_P = u + u_bar with u of (30), from s_hat and Z = integral of s_hat."""
-        return self.law_terms(s_hat, Z, q, I_P, q_d_dot).sum(axis=0)
+        terms = self._terms(s_hat, Z, q, I_P, q_d_dot)
+        total = terms[0]
+        for term in terms[1:]:
+            total = total + term
+        return total
 
     def output(self, state: np.ndarray, q: Sequence[float], I_P: Sequence[float], q_d: Sequence[float],
                q_d_dot: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -213,9 +234,12 @@ class OyaReference:
 
     def derivative(self, state: np.ndarray, q: Sequence[float], q_d: Sequence[float]) -> np.ndarray:
         """x' of (15) and of Z' = s_hat."""
-        qt = np.asarray(q, dtype=float) - np.asarray(q_d, dtype=float)
+        qt = _vec(q) - _vec(q_d)
         s_hat = self.s_hat(state, q, q_d)
-        return np.concatenate([self.gamma_e * qt - self.gamma_e * s_hat, s_hat])
+        se_dot = self.gamma_e * qt - self.gamma_e * s_hat
+        if isinstance(s_hat, (ca.SX, ca.MX)):
+            return ca.vertcat(se_dot, s_hat)
+        return np.concatenate([se_dot, s_hat])
 
     def exact_step(self, state: np.ndarray, q_tilde_held: Sequence[float], h: float) -> np.ndarray:
         """x(t + h) for q_tilde held over [t, t + h]: expm of the augmented per-joint system

@@ -307,8 +307,12 @@ FMU_EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[]
     if (!allowed(inst, "fmi2GetReal", MASK_GET)) return fmi2Error;
     if (!check_vrs(inst, "fmi2GetReal", vr, nvr, value)) return fmi2Error;
     if (inst->mode == FMU_MODE_ERROR) {
-        /* after a failed step the state is that of its start: show outputs of that state */
-        if (inst->dirty && inst->initialized && inst->model->calc_outputs(inst) == 0) inst->dirty = 0;
+        /* after a failed step the state is that of its start: show outputs of that state, or
+         * fail like any other read when they cannot be computed (the model logged why) */
+        if (inst->dirty && inst->initialized) {
+            if (inst->model->calc_outputs(inst) != 0) return fmi2Error;
+            inst->dirty = 0;
+        }
     } else if (!refresh(inst)) {
         return fmi2Error;
     }
@@ -330,15 +334,15 @@ static int settable(fmu_instance *inst, fmi2ValueReference vr, double v) {
         return 0;
     }
     if (!isfinite(v)) {
-        LOG_ERROR(inst, "fmi2SetReal: %s = %g refused: not finite", d->name, v);
+        LOG_ERROR(inst, "fmi2SetReal: %s = %.17g refused: not finite", d->name, v);
         return 0;
     }
     if (d->positive && !(v > 0.0)) {
-        LOG_ERROR(inst, "fmi2SetReal: %s = %g refused: must be > 0", d->name, v);
+        LOG_ERROR(inst, "fmi2SetReal: %s = %.17g refused: must be > 0", d->name, v);
         return 0;
     }
     if (v < d->min || v > d->max) {
-        LOG_ERROR(inst, "fmi2SetReal: %s = %g refused: outside [%g, %g]", d->name, v, d->min, d->max);
+        LOG_ERROR(inst, "fmi2SetReal: %s = %.17g refused: outside [%.17g, %.17g]", d->name, v, d->min, d->max);
         return 0;
     }
     return 1;
@@ -415,6 +419,7 @@ typedef struct {
     state_header h;
     double *r;
     double *x;
+    const fmu_model_t *model; /* the model that allocated r and x (not serialised) */
 } fmu_state;
 
 static size_t serialized_size(const fmu_model_t *m) {
@@ -441,7 +446,14 @@ static fmu_state *state_alloc(const fmu_model_t *m) {
         free(s);
         return NULL;
     }
+    s->model = m;
     return s;
+}
+
+/* Did this model allocate s? Every FMU built from this file shares STATE_MAGIC, so the magic alone
+ * does not tell a state of the other FMU (r and x of other sizes) from one of ours. */
+static int own_state(const fmu_model_t *m, const fmu_state *s) {
+    return s != NULL && s->h.magic == STATE_MAGIC && s->model == m;
 }
 
 static void state_free(fmu_state *s) {
@@ -460,7 +472,7 @@ static int valid_mode(uint32_t mode) {
 /* Is s a state of this model with values the FMU could have reached itself? */
 static int state_ok(fmu_instance *inst, const fmu_state *s, const char *fn) {
     const fmu_model_t *m = inst->model;
-    if (s == NULL || s->h.magic != STATE_MAGIC || s->h.version != STATE_VERSION ||
+    if (!own_state(m, s) || s->h.version != STATE_VERSION ||
         strncmp(s->h.guid, m->guid, sizeof s->h.guid) != 0 || s->h.n_vars != m->n_vars ||
         s->h.n_states != m->n_states) {
         LOG_ERROR(inst, "%s: not an FMU state of this model (%s)", fn, m->model_identifier);
@@ -494,7 +506,7 @@ FMU_EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     }
     m = inst->model;
     s = (fmu_state *)*FMUstate;
-    if (s != NULL && s->h.magic != STATE_MAGIC) {
+    if (s != NULL && !own_state(m, s)) {
         LOG_ERROR(inst, "fmi2GetFMUstate: *FMUstate is neither NULL nor a state of this FMU");
         return fmi2Error;
     }
@@ -543,7 +555,7 @@ FMU_EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) 
     fmu_instance *inst = (fmu_instance *)c;
     if (!allowed(inst, "fmi2FreeFMUstate", MASK_STATE)) return fmi2Error;
     if (FMUstate == NULL || *FMUstate == NULL) return fmi2OK;
-    if (((fmu_state *)*FMUstate)->h.magic != STATE_MAGIC) {
+    if (!own_state(inst->model, (const fmu_state *)*FMUstate)) {
         LOG_ERROR(inst, "fmi2FreeFMUstate: not a state of this FMU");
         return fmi2Error;
     }
@@ -555,7 +567,7 @@ FMU_EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) 
 FMU_EXPORT fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
     fmu_instance *inst = (fmu_instance *)c;
     if (!allowed(inst, "fmi2SerializedFMUstateSize", MASK_STATE)) return fmi2Error;
-    if (size == NULL || FMUstate == NULL || ((fmu_state *)FMUstate)->h.magic != STATE_MAGIC) {
+    if (size == NULL || !own_state(inst->model, (const fmu_state *)FMUstate)) {
         LOG_ERROR(inst, "fmi2SerializedFMUstateSize: invalid FMU state or size pointer");
         return fmi2Error;
     }
@@ -606,7 +618,7 @@ FMU_EXPORT fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte se
         LOG_ERROR(inst, "fmi2DeSerializeFMUstate: checksum mismatch (corrupted state)");
         return fmi2Error;
     }
-    if (*FMUstate != NULL && ((fmu_state *)*FMUstate)->h.magic != STATE_MAGIC) {
+    if (*FMUstate != NULL && !own_state(m, (const fmu_state *)*FMUstate)) {
         LOG_ERROR(inst, "fmi2DeSerializeFMUstate: *FMUstate is neither NULL nor a state of this FMU");
         return fmi2Error;
     }
@@ -660,7 +672,9 @@ FMU_EXPORT fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2Va
                                                    const fmi2Integer order[], fmi2Real value[]) {
     fmu_instance *inst = (fmu_instance *)c;
     (void)vr; (void)order; (void)value;
-    if (!allowed(inst, "fmi2GetRealOutputDerivatives", MASK_GET)) return fmi2Error;
+    if (!allowed(inst, "fmi2GetRealOutputDerivatives",
+                 FMU_MODE_STEP_COMPLETE | FMU_MODE_STEP_FAILED | FMU_MODE_TERMINATED | FMU_MODE_ERROR))
+        return fmi2Error;
     if (nvr == 0) return fmi2OK;
     LOG_ERROR(inst, "fmi2GetRealOutputDerivatives: not provided (maxOutputDerivativeOrder=0)");
     return fmi2Error;
@@ -679,8 +693,8 @@ FMU_EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationP
         LOG_ERROR(inst, "fmi2DoStep: currentCommunicationPoint %.17g is not the FMU's time %.17g", t, inst->time);
         return fmi2Error;
     }
-    if (!isfinite(h) || !(h > 0.0)) {
-        LOG_ERROR(inst, "fmi2DoStep: communicationStepSize %g must be finite and > 0", h);
+    if (!isfinite(h) || !(h > 0.0) || !isfinite(t + h)) {
+        LOG_ERROR(inst, "fmi2DoStep: communicationStepSize %g must be finite and > 0, and t + h finite", h);
         return fmi2Error;
     }
     {

@@ -143,15 +143,23 @@ static int compute_design(fmu_instance *inst) {
                 " (rho_Pm_hat = %g): check m1_hat, m2_hat, I1_hat, I2_hat, J_hat", rho);
         return -1;
     }
+    const double gains[3] = {k.gamma_s, k.gamma_e, k.gamma_I};
+    if (!fmu_all_finite(inst, gains, 3, "gains (29) gamma_s, gamma_e, gamma_I")) return -1;
+    const double R_hat[2] = {r[VR_R_hat_1], r[VR_R_hat_2]};
+    const double K_hat[2] = {r[VR_K_PN_hat_1], r[VR_K_PN_hat_2]};
+    const double Ke_hat[2] = {r[VR_K_e_hat_1], r[VR_K_e_hat_2]};
+    const double u_bar[2] = {r[VR_u_bar_1], r[VR_u_bar_2]};
+    oya_law law;
+    oya_law_init(&law, r[VR_beta], k, rho, R_hat, K_hat, Ke_hat, u_bar);
+    if (!fmu_all_finite(inst, law.Gamma_I, 2, "Gamma_I of (30) (check K_PN_hat, R_hat and the gains)")) return -1;
+    /* store only a finite design: a refused one leaves the calculated parameters as they were,
+     * so that every FMU state taken afterwards is one that fmi2SetFMUstate accepts */
     r[VR_gamma_s] = k.gamma_s;
     r[VR_gamma_e] = k.gamma_e;
     r[VR_gamma_I] = k.gamma_I;
     r[VR_rho_Pm_hat] = rho;
-    oya_law law;
-    make_law(inst, &law);
     r[VR_Gamma_I_1] = law.Gamma_I[0];
     r[VR_Gamma_I_2] = law.Gamma_I[1];
-    if (!fmu_all_finite(inst, &r[VR_gamma_s], 3, "gains (29) gamma_s, gamma_e, gamma_I")) return -1;
     return 0;
 }
 

@@ -91,6 +91,7 @@ static int init_state(fmu_instance *inst) {
     double *out[2] = {I0, uh};
     cas_call(&pw->cw, rled_hold, in, 2, out, 2);
     if (!fmu_all_finite(inst, I0, 2, "holding current I_P(0)")) return -1;
+    if (!fmu_all_finite(inst, uh, 2, "holding voltage u_hold")) return -1;
     inst->x[X_Q] = q0[0];
     inst->x[X_Q + 1] = q0[1];
     inst->x[X_QD] = inst->x[X_QD + 1] = 0.0;

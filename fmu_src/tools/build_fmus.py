@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", choices=[f.spec for f in FMUS], action="append",
                     help="build only this FMU (repeatable)")
     args = ap.parse_args(argv)
-    cflags = ["-g", "-fsanitize=address,undefined", "-fno-omit-frame-pointer",
+    cflags = ["-g", "-fsanitize=address,undefined,float-cast-overflow", "-fno-omit-frame-pointer",
               "-fno-sanitize-recover=undefined"] if args.sanitize else []
     gen = args.build / "gen"
     casadi_codegen.generate(gen)
