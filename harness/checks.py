@@ -5,9 +5,12 @@ Each check returns a `Check`; `run_checks` runs them all. Criteria (stated once,
 - preconditions (39): beta >= 2 and beta > sqrt(5 / gamma_0) for every case.
 - bound (40): per initial-error case, eps_q and V(0) from harness.bound, and for each beta the
   smallest delta_beta that makes (40) hold at every recorded time. Pass when delta_beta does
-  not grow with beta: delta_beta <= (1 + DELTA_GROWTH_TOL) * delta_beta_min + DELTA_ABS_TOL for
-  every beta, delta_beta_min being the delta of the smallest beta. Then one delta (the largest
-  of them) serves every beta tried.
+  not grow with beta: for every beta,
+      delta_beta <= (1 + DELTA_GROWTH_TOL) delta_min + eps_q beta Q_RES^2,
+  delta_min being the delta of the smallest beta. The last term is a growth too small to see:
+  it moves the bound's offset delta / (eps_q beta) by less than Q_RES^2, Q_RES = 1e-3 deg (with
+  q_tilde(0) != 0, delta is zero up to round-off of order 1e-10 for every beta). Then one delta
+  (the largest of them) serves every beta tried.
 - Remark 2: in the case q_tilde(0) = 0, max ||q_tilde|| (over every step) strictly decreases as
   beta increases.
 - Corollary 1: for every case, ||q_tilde(T)|| <= COROLLARY_FRACTION * max ||q_tilde|| and still
@@ -30,7 +33,7 @@ import numpy as np
 from harness import bound
 
 DELTA_GROWTH_TOL = 0.05
-DELTA_ABS_TOL = 1e-12
+Q_RES = math.radians(1e-3)
 COROLLARY_FRACTION = 0.1
 MONO_TOL = 0.01
 
@@ -98,25 +101,21 @@ def bound_table(results) -> dict[tuple[float, ...], list[dict[str, Any]]]:  # no
 def check_bound(results, table=None) -> Check:  # noqa: ANN001
     table = bound_table(results) if table is None else table
     ok, rows, notes = True, [], []
+    curves: dict[str, np.ndarray] = {}
+    by_name = {c.name: c for c in results.cases}
     for key, group in table.items():
         d_min = group[0]["delta_beta"]
         worst = max(r["delta_beta"] for r in group)
         for r in group:
-            good = r["delta_beta"] <= (1 + DELTA_GROWTH_TOL) * d_min + DELTA_ABS_TOL
+            allowed = (1 + DELTA_GROWTH_TOL) * d_min + r["eps_q"] * r["beta"] * Q_RES**2
+            good = r["delta_beta"] <= allowed
             ok &= good
-            rows.append({**r, "q_tilde0_deg": list(key), "no_growth": good})
+            rows.append({**r, "q_tilde0_deg": list(key), "allowed": allowed, "no_growth": good})
+            case = by_name[r["case"]]
+            curves[case.name] = bound.bound_curve(case.data["t"], case.beta, r["eps_q"], r["V0"], worst)
         notes.append(f"q_tilde(0) = {list(key)} deg: delta = {worst:.4g} serves beta in "
                      f"{[r['beta'] for r in group]}")
-    return Check("bound (40)", ok, "; ".join(notes), rows)
-
-
-def bound_curve(case, t: np.ndarray, table=None) -> np.ndarray | None:  # noqa: ANN001
-    """The right-hand side of (40) for a case, with its own smallest delta (for plots)."""
-    for group in (table or {}).values():
-        for r in group:
-            if r["case"] == case.name:
-                return bound.bound_curve(t, case.beta, r["eps_q"], r["V0"], r["delta_beta"])
-    return None
+    return Check("bound (40)", ok, "; ".join(notes), rows, curves={"bound": curves})
 
 
 def check_remark2(results) -> Check:  # noqa: ANN001

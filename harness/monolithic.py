@@ -7,7 +7,7 @@ z = [q, q_dot, I_P, s_e, Z]. No sampling and no zero-order hold: what differs fr
 co-simulation is the coupling.
 
 Solver: CVODES (BDF, Newton with the exact Jacobian from CasADi's algorithmic differentiation,
-rtol 1e-10) when the reference trajectory has a symbolic form (the default exponential one);
+rtol 1e-8) when the reference trajectory has a symbolic form (the default exponential one);
 scipy's Radau otherwise (a CSV trajectory), with the same tolerances but slower. Both are stiff,
 implicit, error-controlled solvers: the current loop's pole at about -(gamma_I + R)/L (up to
 -2.6e6 /s at beta = 10) costs them nothing once its transient is over.
@@ -25,8 +25,12 @@ from rled import model
 
 Reference = Callable[[float], tuple[np.ndarray, np.ndarray]]  # t -> (q_d, q_d_dot)
 
-RTOL = 1e-10
-ATOL = 1e-12
+# Tighter is not better here: in the observer's original coordinates s_hat is a difference of
+# numbers about (gamma_e + 1)/beta times larger, and below about 1e-9 CVODES's local error tests
+# are fed round-off (tens of thousands of step rejections per 0.05 s). At 1e-8 the solution agrees
+# with one at 1e-7 to 1e-8 deg in q_tilde at beta = 10 (measured), far inside the 1 % criterion.
+RTOL = 1e-8
+ATOL = 1e-10
 
 
 def _setup(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray, ref: Reference):

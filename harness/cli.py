@@ -1,0 +1,371 @@
+"""Command line of the harness: ``python -m harness <command> ...`` (see ``--help``)."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import inspect
+import math
+import os
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Sequence
+
+from harness.master import ROOT, DEFAULT_CONTROLLER, DEFAULT_PLANT, InputError, MasterError, RunError
+from harness.results import ResultsError, remove_stale
+from harness.scenario import PAPER_SCENARIO, ScenarioError
+from harness.sweep import Interrupted
+from harness.trajectory import TrajectoryError
+
+EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+DEFAULT_RESULTS = ROOT / "results"
+
+DESCRIPTION = """\
+Co-simulation harness for the two-link electrically driven robot arm (dist/rled_plant.fmu) under
+the observer-based robust controller of Oya, Su, Kobayashi (IEEE T-RO 2004,
+dist/oya_controller.fmu). It couples the two FMI 2.0 FMUs with fmpy, reproduces the paper's
+Section IV, and checks the paper's guarantees (error bound (40), Remark 2, Corollary 1, (39),
+agreement with an independent monolithic solution)."""
+
+EPILOG = """\
+commands:
+  paper     the whole of Section IV (harness/scenarios/paper.json: 3 initial errors x
+            beta in {2, 4, 10}, T = 5 s) into results/paper/, then the checks, the plots and
+            results/paper/report.md. Takes a few minutes on 2 cores (beta = 10 needs
+            ~1.3e7 steps of 0.39 us per case).
+  main      the same as paper (what ./build.sh run calls).
+  run       any scenario file (JSON or TOML; see harness/scenario.py for every key) into
+            results/<scenario name>/ or -o OUT, then the checks, plots and report.
+  check     the checks of an existing results folder; prints the table (writes nothing).
+  report    the checks, plots and report.md of an existing results folder again.
+
+examples:
+  python -m harness paper                        # everything, ~minutes
+  python -m harness paper --T 0.2 -o /tmp/quick  # a quick look: first 0.2 s only
+  python -m harness run my.json --betas 2,4 --cases zero
+  python -m harness check results/paper
+
+exit status:
+  0  every check passed         1  a check failed, the checks are unavailable, or the run failed
+  2  bad input: a missing, corrupt or wrong FMU (e.g. --plant and --controller swapped), a bad
+     scenario file or option, a step h above the stability limit h_lim, an unwritable output
+     folder; one line on stderr says what and where
+  130 interrupted (Ctrl-C): the cases that finished are named, no summary.json is written"""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        sys.stderr.write(f"harness: error: {message} (see python -m harness --help)\n")
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _betas(text: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.replace(" ", "").split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--betas: expected numbers separated by commas, got {text!r}") from None
+    if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"--betas: expected positive finite numbers, got {text!r}")
+    return vals
+
+
+def _positive(name: str):  # noqa: ANN202
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a number, got {text!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name}: expected a positive finite number, got {text!r}")
+        return v
+    return conv
+
+
+def _jobs(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--jobs: expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"--jobs: at least 1, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m harness", description=DESCRIPTION, epilog=EPILOG,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--debug", action="store_true", help="show Python tracebacks on errors")
+    sub = p.add_subparsers(dest="command", metavar="command", parser_class=_Parser)
+    sub.required = True
+
+    def run_options(sp: argparse.ArgumentParser, default_out: str) -> None:
+        sp.add_argument("-o", "--out", metavar="OUT", help=f"results folder (default: {default_out})")
+        sp.add_argument("--plant", metavar="PATH", default=str(DEFAULT_PLANT),
+                        help="plant FMU (default: dist/rled_plant.fmu)")
+        sp.add_argument("--controller", metavar="PATH", default=str(DEFAULT_CONTROLLER),
+                        help="controller FMU (default: dist/oya_controller.fmu)")
+        sp.add_argument("--T", type=_positive("--T"), metavar="SECONDS", help="override the horizon T")
+        sp.add_argument("--betas", type=_betas, metavar="B1,B2,...", help="override the betas, e.g. 2,4,10")
+        sp.add_argument("--cases", metavar="NAME,...", help="run only these initial-error cases, e.g. zero,caption")
+        sp.add_argument("--h", type=_positive("--h"), metavar="SECONDS",
+                        help="communication step (refused above h_lim unless --allow-unstable-step)")
+        sp.add_argument("--h-fraction", type=_positive("--h-fraction"), metavar="F",
+                        help="communication step as a fraction of h_lim (default 0.5)")
+        sp.add_argument("--allow-unstable-step", action="store_true",
+                        help="run even with h above h_lim (the loop then diverges; for demonstrations)")
+        sp.add_argument("-j", "--jobs", type=_jobs, metavar="N",
+                        help="parallel worker processes (default: the available cores)")
+        g = sp.add_mutually_exclusive_group()
+        g.add_argument("--progress", dest="progress", action="store_true", default=None,
+                       help="show progress on stderr even when it is not a terminal")
+        g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+        sp.add_argument("--no-check", action="store_true", help="only simulate: no checks, plots or report")
+        sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks (default: --jobs)")
+        sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+
+    sp = sub.add_parser("run", help="run a scenario file, then check, plot, report",
+                        description="Run every case of a scenario file, then the checks, plots and report.",
+                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+    sp.add_argument("scenario", help="scenario file (.json or .toml)")
+    run_options(sp, "results/<scenario name>")
+    for name, text in (("paper", "the paper's Section IV into results/paper, then check, plot, report"),
+                       ("main", "the same as paper (./build.sh run)")):
+        sp = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
+                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+        run_options(sp, "results/paper")
+    for name, text in (("check", "run the checks on a results folder (read-only)"),
+                       ("report", "checks, plots and report.md of a results folder again")):
+        sp = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
+                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+        sp.add_argument("results", help="results folder (with summary.json)")
+        sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks")
+        sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    return p
+
+
+# ---------------------------------------------------------------------------------------- checks
+
+class ChecksUnavailable(Exception):
+    pass
+
+
+def load_checks() -> Any:
+    """The checks module (harness/checks.py), imported lazily."""
+    try:
+        checks = importlib.import_module("harness.checks")
+    except ModuleNotFoundError as exc:
+        if exc.name in ("harness.checks",):
+            raise ChecksUnavailable("harness/checks.py is not there") from None
+        raise ChecksUnavailable(f"harness/checks.py cannot be imported: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 (a broken checks module is not the user's input)
+        raise ChecksUnavailable(f"harness/checks.py cannot be imported: {type(exc).__name__}: {exc}") from None
+    if not callable(getattr(checks, "run_checks", None)):
+        raise ChecksUnavailable("harness/checks.py has no run_checks(results)")
+    return checks
+
+
+def run_checks(results: Any, workers: int = 1) -> tuple[Any, list | None, str | None]:
+    """(module, checks, note): checks None and a note when they are unavailable or crash."""
+    try:
+        mod = load_checks()
+    except ChecksUnavailable as exc:
+        return None, None, str(exc)
+    fn = mod.run_checks
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        params = {}
+    try:
+        checks = fn(results, workers=workers) if "workers" in params else fn(results)
+    except (ResultsError, MasterError):
+        raise
+    except Exception as exc:  # noqa: BLE001
+        if _DEBUG:
+            traceback.print_exc()
+        return mod, None, f"the checks crashed: {type(exc).__name__}: {exc}"
+    return mod, list(checks), None
+
+
+def print_checks(checks: list | None, note: str | None, stream: Any = None) -> None:
+    stream = stream or sys.stdout
+    if checks is None:
+        return
+    w = max([len(c.name) for c in checks] + [5])
+    stream.write("\nchecks:\n")
+    for c in checks:
+        verdict = "PASS" if c.passed else "FAIL"
+        if not getattr(c, "applicable", True):
+            verdict = "n/a "
+        stream.write(f"  {verdict}  {c.name:<{w}}  {c.detail}\n")
+    n_fail = sum(1 for c in checks if not c.passed)
+    stream.write(f"{len(checks) - n_fail} of {len(checks)} checks pass\n")
+    stream.flush()
+
+
+def verdict(checks: list | None, note: str | None) -> int:
+    if checks is None:
+        sys.stderr.write(f"harness: checks unavailable: {note}\n")
+        return EXIT_FAIL
+    if all(c.passed for c in checks):
+        return EXIT_OK
+    failed = [c.name for c in checks if not c.passed]
+    sys.stderr.write(f"harness: {len(failed)} check(s) failed: {', '.join(failed)}\n")
+    return EXIT_FAIL
+
+
+def finish(out: Path, workers: int, write: bool = True) -> int:
+    """Checks (and, with write, plots and report) of a results folder; the exit status."""
+    from harness.results import read_results
+    results = read_results(out)
+    mod, checks, note = run_checks(results, workers)
+    print_checks(checks, note)
+    if write:
+        from harness.plots import make_plots
+        from harness.report import write_report
+        try:
+            plots = make_plots(results, out, checks)
+        except Exception as exc:  # noqa: BLE001 (plots must not hide the verdict)
+            if _DEBUG:
+                traceback.print_exc()
+            sys.stderr.write(f"harness: plots failed: {type(exc).__name__}: {exc}\n")
+            plots = []
+        rep = write_report(results, checks, note, plots)
+        print(f"report: {rep}")
+    return verdict(checks, note)
+
+
+# ------------------------------------------------------------------------------------------- run
+
+def prepare_out(out: Path) -> None:
+    """Create the results folder and make sure it can be written; InputError otherwise."""
+    try:
+        if out.exists() and not out.is_dir():
+            raise InputError(f"{out}: the output folder is a file")
+        out.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".write-test.", suffix=".tmp", dir=out)
+        os.close(fd)
+        os.unlink(tmp)
+    except InputError:
+        raise
+    except OSError as exc:
+        raise InputError(f"{out}: cannot write the output folder ({exc.strerror or exc})") from None
+    remove_stale(out)
+    try:
+        (out / "report.md").unlink()
+    except FileNotFoundError:
+        pass
+
+
+def remove_temp(out: Path) -> None:
+    for p in out.glob(".*.tmp"):
+        try:
+            p.unlink()
+        except OSError:
+            pass
+
+
+def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: str | None) -> int:
+    from harness import master
+    from harness.results import atomic_write_bytes, write_summary
+    from harness.scenario import load_scenario
+    from harness.sweep import available_cores, run_sweep
+
+    scen = load_scenario(scenario_path)
+    scen = scen.with_overrides(T=args.T, betas=args.betas,
+                               cases=[c for c in args.cases.split(",") if c] if args.cases else None,
+                               h=args.h, h_fraction=args.h_fraction,
+                               allow_unstable=True if args.allow_unstable_step else None)
+    out = Path(args.out) if args.out else DEFAULT_RESULTS / (default_name or scen.name)
+    fmus = master.check_fmus(args.plant, args.controller)
+    prepare_out(out)
+    traj_file = None
+    if scen.data["trajectory"]["type"] == "csv":
+        src = Path(scen.data["trajectory"]["path"])
+        try:
+            atomic_write_bytes(out / "trajectory.csv", src.read_bytes())
+        except OSError as exc:
+            raise InputError(f"{src}: cannot read the trajectory file ({exc.strerror or exc})") from None
+        traj_file = "trajectory.csv"
+    plans = master.make_plans(scen, out, args.plant, args.controller, trajectory_file=traj_file)
+    cores = available_cores()
+    jobs = args.jobs or cores
+    jobs = max(1, min(jobs, len(plans)))
+    total = sum(p.n_steps for p in plans)
+    print(f"scenario {scen.name} ({scen.source}): {len(plans)} case(s), T = {scen.T:g} s, {total:,} steps, "
+          f"{jobs} worker(s) on {cores} core(s) -> {out}")
+    for p in plans:
+        print(f"  {p.name:<20} beta = {p.beta:<5g} h_lim = {p.h_lim * 1e6:8.4f} us  h = {p.h * 1e6:8.4f} us "
+              f"({p.step_note})  steps = {p.n_steps:,}")
+    sys.stdout.flush()
+    for msg in dict.fromkeys(w for p in plans for w in p.warnings):
+        sys.stderr.write(f"harness: warning: {msg}\n")
+    t0 = time.perf_counter()
+    try:
+        summaries = run_sweep(plans, jobs, args.progress)
+    finally:
+        remove_temp(out)  # a terminated worker may leave a temporary file behind
+    wall = time.perf_counter() - t0
+    write_summary(out, scen.to_dict(), summaries, fmus=fmus, wall_s=wall, jobs=jobs, cores=cores,
+                  coupling="gauss-seidel: plant outputs -> controller inputs -> controller u_P -> plant; "
+                           "zero-order hold, t_k = k h")
+    for s in summaries:
+        ex = s["extrema"]
+        print(f"  {s['name']:<20} max ||q_tilde|| = {ex['max_q_tilde_norm_deg']:8.4f} deg at t = "
+              f"{ex['t_max_q_tilde_norm']:.4g} s, ||q_tilde(T)|| = {ex['q_tilde_norm_T_deg']:.4g} deg, "
+              f"{s['wall_s']:.1f} s ({s['us_per_step']:.2f} us/step)")
+    print(f"co-simulation wall time: {wall:.1f} s ({len(plans)} cases, {total:,} steps, {jobs} worker(s))")
+    sys.stdout.flush()
+    if args.no_check:
+        return EXIT_OK
+    return finish(out, args.checks_workers or jobs)
+
+
+_DEBUG = False
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    global _DEBUG
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    _DEBUG = bool(getattr(args, "debug", False))
+    try:
+        if args.command == "run":
+            return cmd_run(args, Path(args.scenario), None)
+        if args.command in ("paper", "main"):
+            return cmd_run(args, PAPER_SCENARIO, "paper")
+        if args.command == "check":
+            from harness.results import read_results
+            results = read_results(args.results)
+            _, checks, note = run_checks(results, args.checks_workers or 1)
+            print_checks(checks, note)
+            return verdict(checks, note)
+        if args.command == "report":
+            return finish(Path(args.results), args.checks_workers or 1)
+        parser.error(f"unknown command {args.command!r}")
+    except (InputError, ScenarioError, ResultsError, TrajectoryError) as exc:
+        if _DEBUG:
+            traceback.print_exc()
+        sys.stderr.write(f"harness: error: {exc}\n")
+        return EXIT_BAD_INPUT
+    except RunError as exc:
+        if _DEBUG:
+            traceback.print_exc()
+        sys.stderr.write(f"harness: run failed: {exc}\n")
+        return EXIT_FAIL
+    except Interrupted as exc:
+        sys.stderr.write(f"\nharness: {exc}\n")
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:
+        sys.stderr.write("\nharness: interrupted\n")
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # noqa: BLE001
+        if _DEBUG:
+            traceback.print_exc()
+        sys.stderr.write(f"harness: internal error: {type(exc).__name__}: {exc} (--debug shows the traceback)\n")
+        return EXIT_FAIL
+    return EXIT_OK

@@ -1,0 +1,192 @@
+"""The figures of a results folder (matplotlib, Agg backend, PNG), analogues of the paper's.
+
+- ``fig3_trajectory.png``: the desired trajectory q_d(t), q_d_dot(t) (Fig. 3).
+- ``q_tilde_<case>.png``: q_tilde_1 and q_tilde_2 in deg against t, one line per beta; for the
+  case q_tilde(0) = [5, -5] deg this is Fig. 4, for q_tilde(0) = 0 Fig. 5.
+- ``bound_<case>.png``: ||q_tilde||^2 against the bound (40) for each beta, when the checks
+  carry the bound curve (``Check.curves['bound']``); skipped otherwise.
+- ``inputs_<case>.png``: u_P and I_P against t on a log time axis, symmetric-log values (the
+  initial transient, microseconds long, is orders of magnitude above the tracking phase).
+
+Each file is written atomically. ``make_plots`` returns the list of Plot entries for the report.
+"""
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harness.results import Case, Results, atomic_write_bytes
+
+DEG = 180.0 / math.pi
+
+
+@dataclass
+class Plot:
+    file: str
+    title: str
+    caption: str
+
+
+def _figure(w: float, h: float):  # noqa: ANN202
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(w, h), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: Path) -> None:  # noqa: ANN001
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _fig_label(q_tilde0_deg: list[float]) -> str:
+    v = [round(float(x), 9) for x in q_tilde0_deg]
+    if v == [5.0, -5.0]:
+        return "analogue of Fig. 4"
+    if v == [0.0, 0.0]:
+        return "analogue of Fig. 5"
+    return "as Fig. 4, other initial error"
+
+
+def _qt0(c: Case) -> str:
+    return "[" + ", ".join(f"{x:g}" for x in c.q_tilde0_deg) + "] deg"
+
+
+def bound_curves(results: Results, checks: list | None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{case name: (t, bound of ||q_tilde||^2)}: the curves the bound check carries
+    (``Check.curves["bound"]``, one array over each case's recorded times)."""
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for ch in checks or []:
+        curves = getattr(ch, "curves", None) or {}
+        for name, arr in (curves.get("bound") or {}).items():
+            try:
+                c = results.case(name)
+            except KeyError:
+                continue
+            out[name] = (np.asarray(c.data["t"]), np.asarray(arr, dtype=float))
+    return out
+
+
+def make_plots(results: Results, out_dir: str | Path | None = None,
+               checks: list | None = None) -> list[Plot]:
+    out = Path(out_dir) if out_dir is not None else results.path
+    plots: list[Plot] = []
+    groups = results.groups()
+    if not results.cases:
+        return plots
+    T = max(c.T for c in results.cases)
+
+    # Fig. 3: the desired trajectory
+    c0 = results.cases[0]
+    try:
+        ref = c0.reference()
+        t = np.linspace(0.0, T, 2001)
+        qd, qdd = ref.evaluate(t)
+    except Exception:  # noqa: BLE001 (fall back on the recorded samples)
+        t = c0.data["t"]
+        qd = np.column_stack([c0.data["q_d[1]"], c0.data["q_d[2]"]])
+        qdd = np.column_stack([c0.data["q_d_dot[1]"], c0.data["q_d_dot[2]"]])
+    fig = _figure(7, 5)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    for i in range(2):
+        ax1.plot(t, qd[:, i] * DEG, label=f"q_d{i + 1}")
+        ax2.plot(t, qdd[:, i] * DEG, label=f"q_d_dot{i + 1}")
+    ax1.set_ylabel("q_d [deg]")
+    ax2.set_ylabel("q_d_dot [deg/s]")
+    ax2.set_xlabel("t [s]")
+    for a in (ax1, ax2):
+        a.grid(True, alpha=0.3)
+        a.legend()
+    desc = c0.trajectory
+    if desc.get("type") == "exponential":
+        sub = (f"q_f + (q_d(0) - q_f)(1 + a t) e^(-a t), q_d(0) = {np.round(desc['q_d0_deg'], 6).tolist()} deg, "
+               f"q_f = {np.round(desc['q_f_deg'], 6).tolist()} deg, a = {desc['a']:g} 1/s")
+    else:
+        sub = f"from {desc.get('file', 'a CSV file')}"
+    ax1.set_title("Desired trajectory (analogue of Fig. 3)\n" + sub, fontsize=9)
+    _save(fig, out / "fig3_trajectory.png")
+    plots.append(Plot("fig3_trajectory.png", "Desired trajectory (Fig. 3)", sub))
+
+    # Figs. 4 and 5: q_tilde per beta
+    for g, cases in groups.items():
+        fig = _figure(7, 5.5)
+        axs = fig.subplots(2, 1, sharex=True)
+        for c in cases:
+            d = c.data
+            for i, a in enumerate(axs):
+                a.plot(d["t"], (d[f"q[{i + 1}]"] - d[f"q_d[{i + 1}]"]) * DEG, label=f"beta = {c.beta:g}", lw=1.0)
+        for i, a in enumerate(axs):
+            a.set_ylabel(f"q_tilde{i + 1} [deg]")
+            a.grid(True, alpha=0.3)
+            a.legend()
+        axs[1].set_xlabel("t [s]")
+        lab = _fig_label(cases[0].q_tilde0_deg)
+        axs[0].set_title(f"Tracking error, case {g}: q_tilde(0) = {_qt0(cases[0])} ({lab})", fontsize=10)
+        f = f"q_tilde_{g}.png"
+        _save(fig, out / f)
+        plots.append(Plot(f, f"Tracking error, case {g} ({lab})", f"q_tilde_1 (top) and q_tilde_2 for each beta, "
+                                                                    f"q_tilde(0) = {_qt0(cases[0])}"))
+
+    # ||q_tilde||^2 against the bound (40)
+    curves = bound_curves(results, checks)
+    for g, cases in groups.items():
+        have = [c for c in cases if c.name in curves]
+        if not have:
+            continue
+        fig = _figure(4 * len(have) + 1, 3.8)
+        axs = np.atleast_1d(fig.subplots(1, len(have)))
+        for a, c in zip(axs, have):
+            d = c.data
+            tb, b = curves[c.name]
+            n2 = np.asarray(d["q_tilde_norm"]) ** 2
+            a.semilogy(d["t"], np.maximum(n2, 1e-300), label="||q_tilde||^2", lw=1.0)
+            a.semilogy(tb, b, "--", label="bound (40)", lw=1.0)
+            a.set_title(f"beta = {c.beta:g}", fontsize=10)
+            a.set_xlabel("t [s]")
+            a.grid(True, which="both", alpha=0.3)
+            lo = max(float(np.min(n2[n2 > 0])) if np.any(n2 > 0) else 1e-12, 1e-14)
+            fin = b[np.isfinite(b)]
+            hi = max(float(n2.max()), float(fin.max()) if fin.size else 0.0, lo)
+            a.set_ylim(lo / 10, hi * 10)
+            a.legend(fontsize=8)
+        axs[0].set_ylabel("rad^2")
+        fig.suptitle(f"||q_tilde||^2 and the bound (40), case {g}: q_tilde(0) = {_qt0(cases[0])}", fontsize=10)
+        f = f"bound_{g}.png"
+        _save(fig, out / f)
+        plots.append(Plot(f, f"Bound (40), case {g}", "||q_tilde(t)||^2 (solid) under the right-hand side of "
+                                                       "(40) with each beta's smallest delta (dashed)"))
+
+    # u_P and I_P: log time axis (the current transient lives in the first microseconds)
+    for g, cases in groups.items():
+        fig = _figure(9, 6)
+        axs = fig.subplots(2, 2, sharex=True)
+        for c in cases:
+            d = c.data
+            pos = d["t"] > 0
+            for i in range(2):
+                axs[0, i].plot(d["t"][pos], d[f"u_P[{i + 1}]"][pos], label=f"beta = {c.beta:g}", lw=0.9)
+                axs[1, i].plot(d["t"][pos], d[f"I_P[{i + 1}]"][pos], label=f"beta = {c.beta:g}", lw=0.9)
+        for i in range(2):
+            axs[0, i].set_ylabel(f"u_P{i + 1} [V]")
+            axs[1, i].set_ylabel(f"I_P{i + 1} [A]")
+            axs[1, i].set_xlabel("t [s] (log scale)")
+            axs[0, i].set_yscale("symlog", linthresh=10.0)
+            axs[1, i].set_yscale("symlog", linthresh=1.0)
+        for a in axs.flat:
+            a.set_xscale("log")
+            a.grid(True, alpha=0.3)
+            a.legend(fontsize=8)
+        fig.suptitle(f"Armature voltages and currents, case {g}: q_tilde(0) = {_qt0(cases[0])}\n"
+                     f"(log time, symmetric-log values; u_P(0) is in the cases table)", fontsize=10)
+        f = f"inputs_{g}.png"
+        _save(fig, out / f)
+        plots.append(Plot(f, f"u_P and I_P, case {g}", "log time axis from the first step, symmetric-log "
+                                                          "values; the peaks over every step are in the cases table"))
+    return plots

@@ -1,0 +1,151 @@
+"""The Markdown report of a results folder: ``<out>/report.md``.
+
+Contents: the verdict and the check table (pass/fail, each check's detail and its own table:
+eps_q, V(0), delta_beta, ...), the cases table (beta, h, h_lim, steps, wall time, the extrema
+over every step), the run's wall time and FMUs, the plots, and how the numbers were made.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from harness.plots import Plot
+from harness.results import Results, atomic_write_text
+
+DEG = 180.0 / math.pi
+
+
+def fmt(v: Any) -> str:
+    """A table cell: floats to 4 significant digits, booleans as yes/no, lists elementwise."""
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    if isinstance(v, float):
+        if v != v:
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(fmt(x) for x in v) + "]"
+    if v is None:
+        return ""
+    return str(v).replace("|", "\\|").replace("\n", " ")
+
+
+def md_table(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return ""
+    cols: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    out = ["| " + " | ".join(fmt(c) for c in cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        out.append("| " + " | ".join(fmt(r.get(c)) for c in cols) + " |")
+    return "\n".join(out)
+
+
+def check_rows(checks: list) -> list[dict[str, Any]]:
+    rows = []
+    for ch in checks:
+        applicable = getattr(ch, "applicable", True)
+        verdict = "PASS" if ch.passed else "**FAIL**"
+        if not applicable:
+            verdict = "n/a"
+        rows.append({"check": ch.name, "result": verdict, "detail": ch.detail})
+    return rows
+
+
+def cases_rows(results: Results) -> list[dict[str, Any]]:
+    rows = []
+    for c in results.cases:
+        ex = c.extrema
+        rows.append({
+            "case": c.name, "beta": c.beta, "q_tilde(0) [deg]": c.q_tilde0_deg,
+            "h [us]": c.h * 1e6, "h_lim [us]": c.h_lim * 1e6, "h/h_lim": c.h / c.h_lim if c.h_lim else math.nan,
+            "steps": c.n_steps, "wall [s]": c.wall_s,
+            "us/step": c.wall_s / c.n_steps * 1e6 if c.n_steps else math.nan,
+            "max ||q_tilde|| [deg]": ex["max_q_tilde_norm"] * DEG, "at t [s]": ex["t_max_q_tilde_norm"],
+            "||q_tilde(T)|| [deg]": ex["q_tilde_norm_T"] * DEG,
+            "peak |u_P| [V]": ex["peak_abs_u_P"], "peak |I_P| [A]": ex["peak_abs_I_P"],
+        })
+    return rows
+
+
+def gains_rows(results: Results) -> list[dict[str, Any]]:
+    seen, rows = set(), []
+    for c in sorted(results.cases, key=lambda c: c.beta):
+        if c.beta in seen:
+            continue
+        seen.add(c.beta)
+        cp = c.controller_parameters
+        rows.append({"beta": c.beta, "gamma_s": cp.get("gamma_s"), "gamma_e": cp.get("gamma_e"),
+                     "gamma_I": cp.get("gamma_I"), "rho_Pm_hat": cp.get("rho_Pm_hat"),
+                     "Gamma_I[1]": cp.get("Gamma_I[1]"), "h_lim [us]": c.h_lim * 1e6})
+    return rows
+
+
+def render(results: Results, checks: list | None, checks_note: str | None, plots: list[Plot]) -> str:
+    s = results.summary
+    sc = results.scenario
+    L: list[str] = [f"# Co-simulation report: scenario `{sc.get('name', '?')}`", ""]
+    if sc.get("description"):
+        L += [sc["description"], ""]
+    wall = s.get("wall_s")
+    L += [f"- Results folder: `{results.path}`",
+          f"- Cases: {len(results.cases)}; horizon T = {fmt(float(sc.get('T', math.nan)))} s; "
+          f"betas {fmt(sc.get('betas'))}",
+          f"- Wall time of the co-simulation: **{wall:.1f} s** with {s.get('jobs', '?')} worker(s) "
+          f"on {s.get('cores', '?')} core(s)" if isinstance(wall, (int, float)) else "- Wall time: unknown"]
+    for k in ("plant", "controller"):
+        f = (s.get("fmus") or {}).get(k)
+        if f:
+            L.append(f"- {k} FMU: `{f.get('path')}` ({f.get('modelIdentifier')}, GUID {f.get('guid')}, "
+                     f"sha256 {str(f.get('sha256', ''))[:12]})")
+    L.append("")
+    L += ["## Checks", ""]
+    if checks is None:
+        L += [f"**Checks not run**: {checks_note or 'unavailable'}.", ""]
+    else:
+        n_fail = sum(1 for c in checks if not c.passed)
+        L += [f"**{'PASS' if n_fail == 0 else 'FAIL'}**: {len(checks) - n_fail} of {len(checks)} checks pass.", "",
+              md_table(check_rows(checks)), ""]
+        for ch in checks:
+            if ch.table:
+                L += [f"### {ch.name}", "", fmt(ch.detail), "", md_table(list(ch.table)), ""]
+    L += ["## Cases", "", "Extrema are taken over every communication step, not only the recorded rows.", "",
+          md_table(cases_rows(results)), "", "Gains (29) and the step limit per beta:", "",
+          md_table(gains_rows(results)), ""]
+    if plots:
+        L += ["## Plots", ""]
+        for p in plots:
+            L += [f"### {p.title}", "", f"![{p.title}]({p.file})", "", p.caption, ""]
+    c0 = results.cases[0] if results.cases else None
+    L += ["## How the numbers were made", "",
+          "- Co-simulation master `harness/master.py` (fmpy, FMU2Slave level): Gauss-Seidel coupling ordered by "
+          "the declared dependencies. At each t_k = k h: read the plant's q, I_P; set them and the reference "
+          "q_d(t_k), q_d_dot(t_k) on the controller; read its u_P(t_k) (direct feedthrough); set it on the "
+          "plant; step both to t_k + h. A sampled-data loop with zero-order hold.",
+          "- Communication step: h = h_fraction x h_lim rounded down to T/n, with "
+          "h_lim = min_i (L_i/R_i) ln((gamma_I + R_i)/(gamma_I - R_i)) (plant L, R; controller gamma_I).",
+          "- Initialisation in the paper's order: the plant at rest holding q(0) (u_hold = R I_P(0)); the "
+          "controller gets u_bar = u_hold and latches q(0), I_P(0), q_d(0).",
+          ]
+    if c0 is not None:
+        tr = c0.trajectory
+        if tr.get("type") == "exponential":
+            L.append(f"- Desired trajectory (not given in the paper): {tr.get('formula')}, q_d(0) = "
+                     f"{fmt(tr.get('q_d0_deg'))} deg, q_f = {fmt(tr.get('q_f_deg'))} deg, a = {fmt(tr.get('a'))} 1/s.")
+        else:
+            L.append(f"- Desired trajectory from `{tr.get('file')}` (cubic spline, {tr.get('spline_bc')}).")
+    L.append("")
+    return "\n".join(L)
+
+
+def write_report(results: Results, checks: list | None, checks_note: str | None, plots: list[Plot],
+                 path: str | Path | None = None) -> Path:
+    p = Path(path) if path is not None else results.path / "report.md"
+    atomic_write_text(p, render(results, checks, checks_note, plots))
+    return p

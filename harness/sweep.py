@@ -1,0 +1,210 @@
+"""Running the cases of a scenario: serially or in parallel on the available cores, with progress.
+
+Parallel runs use ``multiprocessing`` with the *spawn* start method: every worker is a fresh
+Python process that loads its own instances of both FMUs (nothing is shared, no FMU handle
+crosses a fork). Cases are handed out longest first (most steps) so the cores finish together.
+Each worker writes its case's CSV itself (atomically) and returns the summary entry; the parent
+writes summary.json once every case has finished. A case computes exactly the same numbers in a
+worker as in the parent process (same code, same FMU binary): the results are bitwise equal.
+
+Progress (stderr): a bar with percent of all steps, rate and time left, redrawn in place when
+stderr is a terminal; with ``--progress`` and no terminal, one line every 10 s. Ctrl-C stops the
+workers (the pool is terminated) and raises Interrupted naming the cases that finished.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import signal
+import sys
+import time
+from typing import Any, Callable, TextIO
+
+from harness.master import CasePlan, MasterError, RunError, run_case
+
+
+class Interrupted(Exception):
+    """Ctrl-C during a sweep; .finished and .unfinished are case names."""
+
+    def __init__(self, finished: list[str], unfinished: list[str]) -> None:
+        self.finished, self.unfinished = finished, unfinished
+        super().__init__(f"interrupted: finished {', '.join(finished) or 'no case'}; "
+                         f"not finished {', '.join(unfinished) or 'none'} (no summary.json written)")
+
+
+def available_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _fmt_time(s: float) -> str:
+    if s != s or s == float("inf"):
+        return "--:--"
+    s = int(round(s))
+    h, r = divmod(s, 3600)
+    m, s = divmod(r, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
+
+
+class Progress:
+    """A progress bar on stderr: percent of steps, rate, time left, cases done."""
+
+    def __init__(self, total_steps: int, n_cases: int, enabled: bool | None = None,
+                 stream: TextIO | None = None) -> None:
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.enabled = self.tty if enabled is None else enabled
+        self.total = max(1, total_steps)
+        self.n_cases = n_cases
+        self.done = 0
+        self.cases_done = 0
+        self.t0 = time.perf_counter()
+        self._last = 0.0
+        self._width = 0
+
+    def add(self, steps: int) -> None:
+        self.done += steps
+        self._maybe_draw()
+
+    def case_done(self, name: str, wall_s: float | None = None) -> None:
+        self.cases_done += 1
+        if self.enabled and not self.tty:
+            extra = f" in {wall_s:.1f} s" if wall_s is not None else ""
+            self._line(f"finished {name}{extra} ({self.cases_done}/{self.n_cases}); {self._text()}")
+        elif self.tty:
+            self._maybe_draw(force=True)
+
+    def _text(self) -> str:
+        el = time.perf_counter() - self.t0
+        frac = min(1.0, self.done / self.total)
+        rate = self.done / el if el > 0 else 0.0
+        eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+        bar = "#" * int(frac * 24)
+        return (f"{100 * frac:5.1f}% [{bar:<24}] {rate / 1e6:6.3f} Msteps/s  "
+                f"elapsed {_fmt_time(el)}  left {_fmt_time(eta)}  cases {self.cases_done}/{self.n_cases}")
+
+    def _line(self, s: str) -> None:
+        self.stream.write(s + "\n")
+        self.stream.flush()
+
+    def _maybe_draw(self, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if self.tty:
+            if force or now - self._last >= 0.2:
+                s = self._text()
+                self.stream.write("\r" + s + " " * max(0, self._width - len(s)))
+                self.stream.flush()
+                self._width = len(s)
+                self._last = now
+        elif force or now - self._last >= 10.0:
+            self._line(self._text())
+            self._last = now
+
+    def close(self) -> None:
+        if self.enabled and self.tty and self._width:
+            self.stream.write("\r" + self._text() + "\n")
+            self.stream.flush()
+
+
+# ------------------------------------------------------------------------------------ workers
+
+_QUEUE: Any = None
+
+
+def _worker_init(q: Any) -> None:
+    global _QUEUE
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates us
+    _QUEUE = q
+
+
+def _worker_run(plan: CasePlan) -> dict[str, Any]:
+    pending = [0]
+    last = [time.perf_counter()]
+
+    def progress(steps: int) -> None:
+        pending[0] += steps
+        now = time.perf_counter()
+        if now - last[0] >= 0.2:
+            _QUEUE.put((plan.index, pending[0]))
+            pending[0] = 0
+            last[0] = now
+
+    try:
+        out = run_case(plan, progress)
+    except MasterError:
+        raise
+    except Exception as exc:  # anything else: one picklable line
+        raise RunError(f"{plan.name}: {type(exc).__name__}: {exc}") from None
+    if pending[0]:
+        _QUEUE.put((plan.index, pending[0]))
+    return out
+
+
+def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None,
+              on_case_done: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """Run every plan; the summary entries in plan order. jobs > 1: in parallel worker processes."""
+    prog = Progress(sum(p.n_steps for p in plans), len(plans), progress)
+    results: dict[int, dict[str, Any]] = {}
+    jobs = max(1, min(jobs, len(plans)))
+    try:
+        if jobs == 1:
+            for p in plans:
+                try:
+                    results[p.index] = run_case(p, prog.add)
+                except KeyboardInterrupt:
+                    raise Interrupted([plans_by(plans, i).name for i in sorted(results)],
+                                      [q.name for q in plans if q.index not in results]) from None
+                prog.case_done(p.name, results[p.index]["wall_s"])
+                if on_case_done:
+                    on_case_done(results[p.index])
+        else:
+            _run_parallel(plans, jobs, prog, results, on_case_done)
+    finally:
+        prog.close()
+    return [results[p.index] for p in plans]
+
+
+def plans_by(plans: list[CasePlan], index: int) -> CasePlan:
+    return next(p for p in plans if p.index == index)
+
+
+def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dict[int, dict[str, Any]],
+                  on_case_done: Callable[[dict[str, Any]], None] | None) -> None:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    pool = ctx.Pool(processes=jobs, initializer=_worker_init, initargs=(q,))
+    try:
+        order = sorted(plans, key=lambda p: -p.n_steps)
+        pending = {p.index: pool.apply_async(_worker_run, (p,)) for p in order}
+        pool.close()
+        while pending:
+            try:
+                while True:
+                    _, steps = q.get(timeout=0.1)
+                    prog.add(steps)
+            except queue_mod.Empty:
+                pass
+            for i in [i for i, a in pending.items() if a.ready()]:
+                a = pending.pop(i)
+                out = a.get()  # re-raises the worker's exception
+                results[i] = out
+                prog.case_done(out["name"], out["wall_s"])
+                if on_case_done:
+                    on_case_done(out)
+        pool.join()
+    except KeyboardInterrupt:
+        pool.terminate()
+        pool.join()
+        raise Interrupted([plans_by(plans, i).name for i in sorted(results)],
+                          [p.name for p in plans if p.index not in results]) from None
+    except BaseException:
+        pool.terminate()
+        pool.join()
+        raise
+    finally:
+        q.close()

@@ -1,0 +1,269 @@
+"""The harness command line: exit status 0/1/2, one clear line for bad input, the check
+command with stand-in checks (passing and failing), and the report."""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import types
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from harness import cli, master
+from harness.results import read_results
+
+SHORT = ["--T", "0.003", "--betas", "2", "--cases", "caption", "--no-progress"]
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    rc = cli.main(list(argv))
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+# -------------------------------------------------------------------------------- stand-in checks
+
+@dataclass
+class FakeCheck:
+    name: str
+    passed: bool
+    detail: str
+    table: list | None = None
+    curves: dict = field(default_factory=dict)
+
+
+def fake_checks(monkeypatch, passed: bool, with_bound: bool = False) -> types.ModuleType:
+    mod = types.ModuleType("harness.checks")
+
+    def run_checks(results, workers=1):  # noqa: ANN001
+        rows = [{"case": c.name, "beta": c.beta, "eps_q": 12.5, "V0": 0.1, "delta_beta": 0.02} for c in results.cases]
+        curves = {"bound": {c.name: np.full(len(c.data["t"]), 1.0) for c in results.cases}} if with_bound else {}
+        return [FakeCheck("preconditions (39)", True, "beta >= 2", [{"beta": 2.0, "holds": True}]),
+                FakeCheck("bound (40)", passed, "delta serves every beta", rows, curves)]
+
+    mod.run_checks = run_checks
+    monkeypatch.setitem(sys.modules, "harness.checks", mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def results_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "res"
+    assert cli.main(["paper", *SHORT, "--betas", "2,4", "--no-check", "-o", str(out)]) == 0
+    return out
+
+
+# ------------------------------------------------------------------------------------------ help
+
+def test_help_explains_commands_and_exit_status(capsys):
+    rc, out, _ = run(capsys, "--help")
+    assert rc == 0
+    for word in ("paper", "run", "check", "main", "exit status", "h_lim", "--help"):
+        assert word in out
+    rc, out, _ = run(capsys, "run", "--help")
+    assert rc == 0 and "--allow-unstable-step" in out and "--plant" in out
+
+
+def test_bad_option_is_one_line_exit_2(capsys):
+    rc, _, err = run(capsys, "paper", "--betas", "two")
+    assert rc == 2 and "--betas" in one_line(err)
+    rc, _, err = run(capsys, "frobnicate")
+    assert rc == 2
+    one_line(err)
+
+
+# ------------------------------------------------------------------------------------- check cmd
+
+def test_check_passes_with_exit_0(results_dir, capsys, monkeypatch):
+    fake_checks(monkeypatch, True)
+    rc, out, err = run(capsys, "check", str(results_dir))
+    assert rc == 0, err
+    assert "PASS  bound (40)" in out and "2 of 2 checks pass" in out
+    assert not (results_dir / "report.md").exists()  # check writes nothing
+
+
+def test_check_fails_with_exit_1(results_dir, capsys, monkeypatch):
+    fake_checks(monkeypatch, False)
+    rc, out, err = run(capsys, "check", str(results_dir))
+    assert rc == 1
+    assert "FAIL  bound (40)" in out and "bound (40)" in one_line(err)
+
+
+def test_checks_unavailable_exit_1(results_dir, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "harness.checks", None)  # import fails
+    rc, _, err = run(capsys, "check", str(results_dir))
+    assert rc == 1 and "checks unavailable" in one_line(err)
+
+
+def test_crashing_checks_exit_1(results_dir, capsys, monkeypatch):
+    mod = fake_checks(monkeypatch, True)
+    mod.run_checks = lambda results: 1 / 0  # noqa: ARG005
+    rc, _, err = run(capsys, "check", str(results_dir))
+    assert rc == 1 and "ZeroDivisionError" in one_line(err)
+
+
+def test_check_on_a_folder_that_is_not_a_result(tmp_path, capsys):
+    rc, _, err = run(capsys, "check", str(tmp_path))
+    assert rc == 2 and "summary.json" in one_line(err)
+
+
+def test_report_renders_the_checks_and_plots(results_dir, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "copy"
+    shutil.copytree(results_dir, out)
+    fake_checks(monkeypatch, False, with_bound=True)
+    rc, _, _ = run(capsys, "report", str(out))
+    assert rc == 1
+    rep = (out / "report.md").read_text()
+    assert "**FAIL**: 1 of 2 checks pass" in rep
+    assert "| bound (40) | **FAIL** |" in rep and "eps_q" in rep and "delta_beta" in rep
+    assert "| caption_beta2 | 2 |" in rep and "h_lim [us]" in rep and "Wall time" in rep
+    for f in ("fig3_trajectory.png", "q_tilde_caption.png", "bound_caption.png", "inputs_caption.png"):
+        assert (out / f).is_file() and f"]({f})" in rep
+        assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_paper_run_end_to_end_exit_0(tmp_path, capsys, monkeypatch):
+    fake_checks(monkeypatch, True)
+    out = tmp_path / "p"
+    rc, stdout, err = run(capsys, "paper", *SHORT, "-o", str(out))
+    assert rc == 0, err
+    assert "co-simulation wall time" in stdout and (out / "report.md").is_file()
+    assert read_results(out).cases[0].name == "caption_beta2"
+
+
+# ----------------------------------------------------------------------------------- bad inputs
+
+def test_step_above_the_limit_refused_with_both_numbers(tmp_path, capsys):
+    rc, _, err = run(capsys, "paper", *SHORT, "--h", "2e-5", "-o", str(tmp_path / "o"))
+    line = one_line(err)
+    assert rc == 2
+    assert "h = 2e-05 s" in line and "h_lim = 9.80499e-06 s" in line
+    assert not (tmp_path / "o" / "summary.json").exists()
+    rc, _, err = run(capsys, "paper", *SHORT, "--h-fraction", "1.5", "-o", str(tmp_path / "o"))
+    assert rc == 2 and "h_lim" in one_line(err)
+
+
+def _scenario(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "s.json"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text,expect", [
+    ('{"T": 0.01, "betaz": [2]}', "betaz: unknown key"),
+    ('{"T": "five"}', "T: expected a number"),
+    ('{"T": NaN}', "NaN is not a number"),
+    ('{"T": -1}', "T: must be > 0"),
+    ('{"betas": [2, Infinity]}', "Infinity is not a number"),
+    ('{"betas": []}', "betas"),
+    ('{"cases": [{"name": "a", "q_tilde0_deg": [1]}]}', "cases[0].q_tilde0_deg"),
+    ('{"cases": [{"name": "a", "q_tilde0_deg": [1, 2], "q0_deg": [1, 2]}]}', "exactly one"),
+    ('{"step": {"h": true}}', "step.h: expected a number"),
+    ('{"plant": {"q0[1]": 1.0}}', "plant.q0[1]: cannot be set here"),
+    ('{"controller": {"beta": 3}}', "controller.beta: cannot be set here"),
+    ('{"trajectory": {"type": "spline"}}', "trajectory.type"),
+    ('{"trajectory": {"a": 2, "q_f": [1, 2]}}', "trajectory.q_f: unknown key"),
+    ('{"T": 0.01', "not valid JSON"),
+    ('[1, 2]', "expected a mapping"),
+])
+def test_scenario_errors_exit_2_one_line(tmp_path, capsys, text, expect):
+    rc, _, err = run(capsys, "run", str(_scenario(tmp_path, text)), "--no-check", "-o", str(tmp_path / "o"))
+    line = one_line(err)
+    assert rc == 2 and expect in line and "s.json" in line
+
+
+@pytest.mark.parametrize("text,expect", [
+    ('{"T": 0.002, "betas": [2], "plant": {"mass1": 1.0}}', "plant parameter 'mass1'"),
+    ('{"T": 0.002, "betas": [2], "plant": {"m1": -1.0}}', "m1"),
+    ('{"T": 0.002, "betas": [2], "controller": {"gamma_0": 0}}', "gamma_0"),
+])
+def test_parameter_errors_exit_2_one_line(tmp_path, capsys, text, expect):
+    rc, _, err = run(capsys, "run", str(_scenario(tmp_path, text)), "--no-check", "-o", str(tmp_path / "o"))
+    assert rc == 2 and expect in one_line(err)
+
+
+def test_missing_scenario_file(tmp_path, capsys):
+    rc, _, err = run(capsys, "run", str(tmp_path / "nope.json"))
+    assert rc == 2 and "no such scenario file" in one_line(err)
+
+
+def test_toml_scenario(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text('name = "t"\nT = 0.002\nbetas = [2]\n[[cases]]\nname = "z"\nq_tilde0_deg = [0, 0]\n')
+    rc, _, err = run(capsys, "run", str(p), "--no-check", "--no-progress", "-o", str(tmp_path / "o"))
+    assert rc == 0, err
+    assert read_results(tmp_path / "o").cases[0].name == "z_beta2"
+    p.write_text("T = nan\n")
+    rc, _, err = run(capsys, "run", str(p), "--no-check", "-o", str(tmp_path / "o"))
+    assert rc == 2 and "T: must be finite" in one_line(err)
+
+
+def test_swapped_fmus_exit_2(tmp_path, capsys):
+    rc, _, err = run(capsys, "paper", *SHORT, "--plant", str(master.DEFAULT_CONTROLLER),
+                     "--controller", str(master.DEFAULT_PLANT), "-o", str(tmp_path / "o"))
+    line = one_line(err)
+    assert rc == 2 and "swapped" in line and "oya_controller" in line
+
+
+def test_missing_fmu_exit_2(tmp_path, capsys):
+    rc, _, err = run(capsys, "paper", *SHORT, "--plant", str(tmp_path / "none.fmu"), "-o", str(tmp_path / "o"))
+    assert rc == 2 and "no such FMU file" in one_line(err)
+
+
+def test_not_a_zip_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.fmu"
+    bad.write_bytes(b"this is not an FMU\n" * 10)
+    rc, _, err = run(capsys, "paper", *SHORT, "--controller", str(bad), "-o", str(tmp_path / "o"))
+    assert rc == 2 and "not a zip" in one_line(err)
+
+
+def test_truncated_fmu_exit_2(tmp_path, capsys):
+    data = master.DEFAULT_PLANT.read_bytes()
+    bad = tmp_path / "trunc.fmu"
+    bad.write_bytes(data[: len(data) // 2])
+    rc, _, err = run(capsys, "paper", *SHORT, "--plant", str(bad), "-o", str(tmp_path / "o"))
+    line = one_line(err)
+    assert rc == 2 and "trunc.fmu" in line
+
+
+def test_fmu_lacking_a_connected_variable_exit_2(tmp_path, capsys):
+    src = master.DEFAULT_PLANT
+    bad = tmp_path / "renamed.fmu"
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(bad, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                data = data.replace(b'name="I_P[2]"', b'name="I_P_2"')
+            zout.writestr(item, data)
+    rc, _, err = run(capsys, "paper", *SHORT, "--plant", str(bad), "-o", str(tmp_path / "o"))
+    assert rc == 2 and "I_P[2]" in one_line(err)
+
+
+def test_unwritable_output_folder_exit_2(tmp_path, capsys):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    rc, _, err = run(capsys, "paper", *SHORT, "--no-check", "-o", str(f / "sub"))
+    assert rc == 2 and "cannot write the output folder" in one_line(err)
+    rc, _, err = run(capsys, "paper", *SHORT, "--no-check", "-o", str(f))
+    assert rc == 2 and "is a file" in one_line(err)
+
+
+def test_unknown_case_and_bad_override(tmp_path, capsys):
+    rc, _, err = run(capsys, "paper", "--cases", "nope", "--no-check", "-o", str(tmp_path / "o"))
+    assert rc == 2 and "no case 'nope'" in one_line(err)
+
+
+def test_summary_is_strict_json(results_dir):
+    doc = json.loads((results_dir / "summary.json").read_text(), parse_constant=lambda c: 1 / 0)
+    assert doc["complete"] is True and len(doc["cases"]) == 2
