@@ -1,0 +1,101 @@
+"""The constants of the bound (40) (harness/bound.py) against an independent computation.
+
+The rho's are recomputed here from the textbook two-link formulas (tests/textbook.py), partly in
+closed form: for this arm M depends on q2 only through cos q2, dM/dq2 = -sin q2 [[2h, h], [h, 0]]
+with h = m2 l1 lc2 + m_e l1 l2, so rho_f = (1 + sqrt 2) h / rho_Pm exactly.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from harness import bound
+from textbook import PAPER_TRUE, TextbookArm
+
+RHO_D1 = 0.3632
+
+
+@pytest.fixture(scope="module")
+def consts() -> bound.BoundConstants:
+    return bound.bound_constants(PAPER_TRUE, RHO_D1)
+
+
+def _grid(n: int) -> np.ndarray:
+    # contains 0 and pi, where the extrema of a function of cos q2 sit
+    return np.linspace(-math.pi, math.pi, n)
+
+
+def _coupling() -> float:
+    p = PAPER_TRUE
+    return p["m2"] * p["l1"] * p["lc2"] + p["m_e"] * p["l1"] * p["l2"]
+
+
+def test_rho_Pm_and_rho_m_are_the_extreme_eigenvalues(consts: bound.BoundConstants) -> None:
+    arm = TextbookArm(PAPER_TRUE)
+    eig = np.array([np.linalg.eigvalsh(arm.mass(np.array([0.0, q2]))) for q2 in _grid(2001)])
+    assert consts.rho_Pm == pytest.approx(eig[:, 0].min(), rel=1e-10)
+    assert consts.rho_m == pytest.approx(eig[:, 1].max() / eig[:, 0].min(), rel=1e-10)
+    assert consts.rho_m > 1.0  # P3 with rho_m (lower) = 1 after the normalisation (3)
+
+
+def test_rho_f_in_closed_form(consts: bound.BoundConstants) -> None:
+    assert consts.rho_f == pytest.approx((1 + math.sqrt(2)) * _coupling() / consts.rho_Pm, rel=1e-8)
+
+
+def test_rho_b_is_the_sup_of_the_coriolis_bilinear_form(consts: bound.BoundConstants) -> None:
+    arm = TextbookArm(PAPER_TRUE)
+    best = 0.0
+    for q2 in _grid(181):
+        for a in np.linspace(0.0, math.pi, 181):
+            x = np.array([math.cos(a), math.sin(a)])
+            C = arm.coriolis(np.array([0.0, q2]), x)  # B(q, x) y = C y: sup over unit y = |C|_2
+            best = max(best, float(np.linalg.norm(C, 2)))
+    # a sup: never below a grid value, and the grid comes close to it
+    assert consts.rho_b * consts.rho_Pm >= best * (1 - 1e-12)
+    assert consts.rho_b * consts.rho_Pm == pytest.approx(best, rel=1e-3)
+
+
+def test_rho_g1_is_the_sup_of_the_gravity_jacobian(consts: bound.BoundConstants) -> None:
+    p = PAPER_TRUE
+    a1 = (p["m1"] * p["lc1"] + (p["m2"] + p["m_e"]) * p["l1"]) * p["g"]
+    a2 = (p["m2"] * p["lc2"] + p["m_e"] * p["l2"]) * p["g"]
+    best = 0.0
+    for q1 in _grid(361):
+        for q2 in _grid(361):
+            s1, s12 = math.sin(q1), math.sin(q1 + q2)
+            dg = np.array([[-a1 * s1 - a2 * s12, -a2 * s12], [-a2 * s12, -a2 * s12]])
+            best = max(best, float(np.linalg.norm(dg, 2)))
+    assert consts.rho_g1 * consts.rho_Pm >= best * (1 - 1e-12)
+    assert consts.rho_g1 * consts.rho_Pm == pytest.approx(best, rel=1e-4)
+
+
+def test_eps_q_is_the_first_line_of_34(consts: bound.BoundConstants) -> None:
+    c = consts
+    rho_q4_sq = c.rho_m + c.rho_g1 + c.rho_f * RHO_D1  # (26)
+    assert c.rho_q4**2 == pytest.approx(rho_q4_sq, rel=1e-14)
+    assert c.eps_q == pytest.approx(3 * c.rho_m + c.rho_f + 4 * c.rho_b * RHO_D1 + 5 + rho_q4_sq, rel=1e-14)
+
+
+def test_initial_lyapunov_by_hand(consts: bound.BoundConstants) -> None:
+    q0 = np.radians([65.0, -40.0])
+    qt0 = np.radians([5.0, -5.0])
+    M = TextbookArm(PAPER_TRUE).mass(q0) / consts.rho_Pm
+    L = np.diag([PAPER_TRUE["L[1]"], PAPER_TRUE["L[2]"]])
+    expected = qt0 @ M @ qt0 + consts.eps_q * qt0 @ qt0 + qt0 @ L @ qt0
+    assert bound.initial_lyapunov(PAPER_TRUE, q0, qt0, consts) == pytest.approx(expected, rel=1e-12)
+    assert bound.initial_lyapunov(PAPER_TRUE, q0, np.zeros(2), consts) == 0.0
+
+
+def test_smallest_delta_is_the_smallest() -> None:
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 5.0, 2001)
+    beta, eps_q, V0 = 4.0, 40.0, 0.5
+    for _ in range(20):
+        qt_norm = np.abs(rng.normal(0.05, 0.03, t.size)) * np.exp(-rng.uniform(0, 3) * t)
+        delta = bound.smallest_delta(t, qt_norm, beta, eps_q, V0)
+        curve = bound.bound_curve(t, beta, eps_q, V0, delta)
+        assert np.all(qt_norm**2 <= curve * (1 + 1e-12))
+        if delta > 0:
+            assert np.any(qt_norm**2 > bound.bound_curve(t, beta, eps_q, V0, 0.999 * delta))
