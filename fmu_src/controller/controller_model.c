@@ -7,6 +7,7 @@
 #include <string.h>
 
 #include "casadi_work.h"
+#include "plant_params.h"
 #include "oya_controller_vars.h"
 #include "oya_eqs.h"
 #include "rled_gen.h"
@@ -26,30 +27,15 @@ enum { X_W = 0, X_QT = 2, X_INT = 4, X_Q0 = 6, X_I0 = 8, X_GP0 = 10, N_X = 12 };
 
 typedef struct {
     cas_work cw;
-    long p_vr[RLED_N_P];
-    double p[RLED_N_P];
+    plant_params pp; /* the nominal values: the *_hat parameters */
 } ctrl_work;
 
 static int alloc_work(fmu_instance *inst) {
-    static const char *const names[RLED_N_P] = RLED_PARAM_NAMES;
     static const cas_work_fn fns[] = {rled_mass_work, rled_gravity_work};
     ctrl_work *cw = (ctrl_work *)calloc(1, sizeof *cw);
     if (cw == NULL) return -1;
     inst->work = cw;
-    for (int i = 0; i < RLED_N_P; i++) {
-        /* the nominal value of plant parameter "L[1]" is "L_hat[1]", of "m_e" "m_e_hat" */
-        char name[64];
-        const char *br = strchr(names[i], '[');
-        if (br != NULL)
-            snprintf(name, sizeof name, "%.*s_hat%s", (int)(br - names[i]), names[i], br);
-        else
-            snprintf(name, sizeof name, "%s_hat", names[i]);
-        cw->p_vr[i] = fmu_find_var(inst->model, name);
-        if (cw->p_vr[i] < 0) {
-            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error, "nominal parameter %s has no variable", name);
-            return -1;
-        }
-    }
+    if (plant_params_map(inst, &cw->pp, "_hat") != 0) return -1;
     return cas_work_alloc(&cw->cw, fns, sizeof fns / sizeof fns[0]);
 }
 
@@ -63,12 +49,12 @@ static void free_work(fmu_instance *inst) {
 
 static ctrl_work *load_params(fmu_instance *inst) {
     ctrl_work *cw = (ctrl_work *)inst->work;
-    for (int i = 0; i < RLED_N_P; i++) cw->p[i] = inst->r[cw->p_vr[i]];
+    plant_params_load(inst, &cw->pp);
     return cw;
 }
 
 static void nominal_gravity(ctrl_work *cw, const double q[2], double gP[2]) {
-    const double *in[2] = {q, cw->p};
+    const double *in[2] = {q, cw->pp.p};
     double *out[1] = {gP};
     cas_call(&cw->cw, rled_gravity, in, 2, out, 1);
 }
@@ -76,7 +62,7 @@ static void nominal_gravity(ctrl_work *cw, const double q[2], double gP[2]) {
 static double lambda_min(ctrl_work *cw, double q2) {
     const double q[2] = {0.0, q2};
     double M[4];
-    const double *in[2] = {q, cw->p};
+    const double *in[2] = {q, cw->pp.p};
     double *out[1] = {M};
     cas_call(&cw->cw, rled_mass, in, 2, out, 1);
     /* smallest eigenvalue of the symmetric 2x2 M_P_hat */

@@ -10,6 +10,7 @@
 #endif
 
 #include "casadi_work.h"
+#include "plant_params.h"
 #include "rled_gen.h"
 #include "rled_params.h"
 #include "rled_plant_vars.h"
@@ -30,23 +31,15 @@ enum { X_Q = 0, X_QD = 2, X_I = 4 };
 
 typedef struct {
     cas_work cw;
-    long p_vr[RLED_N_P];
-    double p[RLED_N_P];
+    plant_params pp;
 } plant_work;
 
 static int alloc_work(fmu_instance *inst) {
-    static const char *const names[RLED_N_P] = RLED_PARAM_NAMES;
     static const cas_work_fn fns[] = {rled_rk4_work, rled_hold_work, rled_mass_work};
     plant_work *pw = (plant_work *)calloc(1, sizeof *pw);
     if (pw == NULL) return -1;
     inst->work = pw;
-    for (int i = 0; i < RLED_N_P; i++) {
-        pw->p_vr[i] = fmu_find_var(inst->model, names[i]);
-        if (pw->p_vr[i] < 0) {
-            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error, "model parameter %s has no variable", names[i]);
-            return -1;
-        }
-    }
+    if (plant_params_map(inst, &pw->pp, "") != 0) return -1;
     return cas_work_alloc(&pw->cw, fns, sizeof fns / sizeof fns[0]);
 }
 
@@ -60,7 +53,7 @@ static void free_work(fmu_instance *inst) {
 
 static plant_work *load_params(fmu_instance *inst) {
     plant_work *pw = (plant_work *)inst->work;
-    for (int i = 0; i < RLED_N_P; i++) pw->p[i] = inst->r[pw->p_vr[i]];
+    plant_params_load(inst, &pw->pp);
     return pw;
 }
 
@@ -70,7 +63,7 @@ static int check_parameters(fmu_instance *inst) {
     plant_work *pw = load_params(inst);
     for (int k = 0; k < 720; k++) {
         double q[2] = {0.0, 2.0 * M_PI * k / 720.0}, M[4];
-        const double *in[2] = {q, pw->p};
+        const double *in[2] = {q, pw->pp.p};
         double *out[1] = {M};
         cas_call(&pw->cw, rled_mass, in, 2, out, 1);
         if (!(M[0] > 0.0) || !(M[0] * M[3] - M[1] * M[2] > 0.0)) {
@@ -87,7 +80,7 @@ static int check_parameters(fmu_instance *inst) {
 static int init_state(fmu_instance *inst) {
     plant_work *pw = load_params(inst);
     double q0[2] = {inst->r[VR_q0_1], inst->r[VR_q0_2]}, I0[2], uh[2];
-    const double *in[2] = {q0, pw->p};
+    const double *in[2] = {q0, pw->pp.p};
     double *out[2] = {I0, uh};
     cas_call(&pw->cw, rled_hold, in, 2, out, 2);
     if (!fmu_all_finite(inst, I0, 2, "holding current I_P(0)")) return -1;
@@ -132,7 +125,7 @@ static int do_step(fmu_instance *inst, double t, double h) {
     dt = h / (double)n;
     memcpy(x, inst->x, sizeof x);
     for (long k = 0; k < n; k++) {
-        const double *in[5] = {x, u, tau, pw->p, &dt};
+        const double *in[5] = {x, u, tau, pw->pp.p, &dt};
         double *out[1] = {xn};
         cas_call(&pw->cw, rled_rk4, in, 5, out, 1);
         memcpy(x, xn, sizeof x);
