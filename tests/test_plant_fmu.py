@@ -829,6 +829,11 @@ def test_reset_returns_to_start_values(make_fmu: Callable[..., FmuLike], plant_m
 
 def test_log_categories_and_call_trace(make_fmu: Callable[..., FmuLike]) -> None:
     f = make_fmu("plant", logging_on=True)
+    # loggingOn turns on every category except the call trace, which is asked for by name
+    f.slave.setupExperiment(startTime=0.0)
+    assert not any(r.category == "logCalls" for r in f.log)
+    f.slave.reset()
+    f.slave.setDebugLogging(True, ["logCalls"])
     initialize(f)
     f.slave.doStep(0.0, 1e-3)
     calls = [r.message for r in f.log if r.category == "logCalls"]

@@ -205,7 +205,9 @@ FMU_EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuTy
         return NULL;
     }
     strcpy(inst->name, instanceName);
-    for (int j = 0; j < FMU_N_LOG_CATEGORIES; j++) inst->log_on[j] = loggingOn ? 1 : 0;
+    /* loggingOn turns on every category but the call trace, which is asked for by name
+     * (fmi2SetDebugLogging): tracing every call slows a tight co-simulation loop severalfold */
+    for (int j = 0; j < FMU_N_LOG_CATEGORIES; j++) inst->log_on[j] = loggingOn && j != FMU_LOGCALLS;
     inst->mode = FMU_MODE_INSTANTIATED;
     set_start_values(inst);
     LOG_CALL(inst, "fmi2Instantiate(\"%s\")", instanceName);
