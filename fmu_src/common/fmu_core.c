@@ -663,11 +663,30 @@ FMU_EXPORT fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2Va
 FMU_EXPORT fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                                   const fmi2Integer order[], const fmi2Real value[]) {
     fmu_instance *inst = (fmu_instance *)c;
-    (void)vr; (void)order; (void)value;
+    int (*hook)(fmu_instance *, unsigned, int, double, int);
     if (!allowed(inst, "fmi2SetRealInputDerivatives", MASK_SET)) return fmi2Error;
     if (nvr == 0) return fmi2OK;
-    LOG_ERROR(inst, "fmi2SetRealInputDerivatives: inputs are held, not interpolated (canInterpolateInputs=false)");
-    return fmi2Error;
+    hook = inst->model->set_input_derivative;
+    if (hook == NULL) {
+        LOG_ERROR(inst, "fmi2SetRealInputDerivatives: inputs are held, not interpolated (canInterpolateInputs=false)");
+        return fmi2Error;
+    }
+    if (!check_vrs(inst, "fmi2SetRealInputDerivatives", vr, nvr, value)) return fmi2Error;
+    if (order == NULL) {
+        LOG_ERROR(inst, "fmi2SetRealInputDerivatives: order is NULL");
+        return fmi2Error;
+    }
+    /* all or nothing, as fmi2SetReal */
+    for (size_t i = 0; i < nvr; i++) {
+        if (!isfinite(value[i])) {
+            LOG_ERROR(inst, "fmi2SetRealInputDerivatives: derivative %d of %s = %g refused: not finite", (int)order[i],
+                      inst->model->vars[vr[i]].name, value[i]);
+            return fmi2Error;
+        }
+        if (hook(inst, vr[i], (int)order[i], value[i], 0) != 0) return fmi2Error;
+    }
+    for (size_t i = 0; i < nvr; i++) hook(inst, vr[i], (int)order[i], value[i], 1);
+    return fmi2OK;
 }
 
 FMU_EXPORT fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,

@@ -67,6 +67,10 @@ typedef struct {
      * with the state unchanged and the reason logged: FMU_STEP_REFUSED when the step was refused
      * before any work (the instance stays usable), anything else puts it in the error state. */
     int (*do_step)(fmu_instance *inst, double t, double h);
+    /* Check (apply = 0) or store (apply = 1) the order-th time derivative of input vr for the
+     * next step; NULL when the model cannot interpolate its inputs. Return 0 when accepted,
+     * else log why. */
+    int (*set_input_derivative)(fmu_instance *inst, unsigned vr, int order, double value, int apply);
 } fmu_model_t;
 
 struct fmu_instance {

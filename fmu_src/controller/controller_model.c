@@ -17,9 +17,12 @@
 #define M_PI 3.14159265358979323846
 #endif
 
-/* x = [w (2), q_tilde held over the last step (2), integral of s_hat (2),
- *      latched q(0) (2), latched I_P(0) (2), g_P_hat(q(0)) (2)] */
-enum { X_W = 0, X_QT = 2, X_INT = 4, X_Q0 = 6, X_I0 = 8, X_GP0 = 10, N_X = 12 };
+/* x = [w (2), q_tilde at the end of the last step (2), integral of s_hat (2),
+ *      latched q(0) (2), latched I_P(0) (2), g_P_hat(q(0)) (2),
+ *      input derivatives for the next step: d^k q[i] / dt^k at X_DQ + 3 i + k - 1 (6),
+ *      and of q_d at X_DQD (6)] -- the derivatives are part of the FMU state, so a master
+ *      that rolls a step back finds them as they were. */
+enum { X_W = 0, X_QT = 2, X_INT = 4, X_Q0 = 6, X_I0 = 8, X_GP0 = 10, X_DQ = 12, X_DQD = 18, N_X = 24 };
 
 /* rho_Pm_hat: the q2 sweep and the golden-section refinement (M_P depends on q2 only) */
 #define RHO_SWEEP 720
@@ -208,14 +211,54 @@ static int calc_outputs(fmu_instance *inst) {
     return 0;
 }
 
+/* fmi2SetRealInputDerivatives: derivatives of q[i] and q_d[i], orders 1..3, for the next step */
+static int set_input_derivative(fmu_instance *inst, unsigned vr, int order, double value, int apply) {
+    int slot;
+    if (vr == VR_q_1 || vr == VR_q_2)
+        slot = X_DQ + OYA_POLY_ORDER * (int)(vr - VR_q_1);
+    else if (vr == VR_q_d_1 || vr == VR_q_d_2)
+        slot = X_DQD + OYA_POLY_ORDER * (int)(vr - VR_q_d_1);
+    else {
+        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                "fmi2SetRealInputDerivatives: %s takes no derivatives (only q[i] and q_d[i] do)",
+                inst->model->vars[vr].name);
+        return -1;
+    }
+    if (order < 1 || order > OYA_POLY_ORDER) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                "fmi2SetRealInputDerivatives: order %d of %s refused (1 to %d)", order,
+                inst->model->vars[vr].name, OYA_POLY_ORDER);
+        return -1;
+    }
+    if (apply) inst->x[slot + order - 1] = value;
+    return 0;
+}
+
 static int do_step(fmu_instance *inst, double t, double h) {
     double *x = inst->x;
     oya_law law;
-    double qt[2], w[2], s_hat[2], w_next[2], integ[2] = {x[X_INT], x[X_INT + 1]};
+    double qt[2], w[2], s_hat[2], w_next[2], integ[2] = {x[X_INT], x[X_INT + 1]}, qt_end[2];
+    double a[2][OYA_POLY_ORDER];
+    int poly = 0;
     make_law(inst, &law);
     q_tilde(inst, qt);
     oya_observer_at(&law, &x[X_W], &x[X_QT], qt, w, s_hat);
-    oya_advance(&law, h, w, qt, w_next, integ);
+    for (int i = 0; i < 2; i++) {
+        double fact = 1.0;
+        for (int k = 1; k <= OYA_POLY_ORDER; k++) {
+            fact *= k;
+            /* Taylor coefficient of q_tilde = q - q_d */
+            a[i][k - 1] = (x[X_DQ + OYA_POLY_ORDER * i + k - 1] - x[X_DQD + OYA_POLY_ORDER * i + k - 1]) / fact;
+            poly |= a[i][k - 1] != 0.0;
+        }
+    }
+    if (poly) {
+        oya_advance_poly(&law, h, w, qt, a, w_next, integ, qt_end);
+    } else { /* inputs held: bit for bit the held-input solution */
+        oya_advance(&law, h, w, qt, w_next, integ);
+        qt_end[0] = qt[0];
+        qt_end[1] = qt[1];
+    }
     if (!isfinite(w_next[0]) || !isfinite(w_next[1]) || !isfinite(integ[0]) || !isfinite(integ[1])) {
         fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
                 "fmi2DoStep: the observer state became non-finite in [%g, %g]; the step is refused", t, t + h);
@@ -223,13 +266,15 @@ static int do_step(fmu_instance *inst, double t, double h) {
     }
     for (int i = 0; i < 2; i++) {
         x[X_W + i] = w_next[i];
-        x[X_QT + i] = qt[i];
+        x[X_QT + i] = qt_end[i];
         x[X_INT + i] = integ[i];
     }
+    /* derivatives hold for one step: the next one starts from held inputs unless set again */
+    for (int j = X_DQ; j < X_DQD + 2 * OYA_POLY_ORDER; j++) x[j] = 0.0;
     return 0;
 }
 
 const fmu_model_t FMU_MODEL = {
     MODEL_IDENTIFIER_STR, MODEL_GUID, N_VARS, MODEL_VARS, N_X,
-    alloc_work, free_work, check_parameters, init_state, calc_outputs, do_step,
+    alloc_work, free_work, check_parameters, init_state, calc_outputs, do_step, set_input_derivative,
 };

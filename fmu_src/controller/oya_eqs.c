@@ -60,3 +60,55 @@ void oya_advance(const oya_law *law, double h, const double w_now[OYA_N], const 
         w_next[i] = w_now[i] * (1.0 + em1);
     }
 }
+
+/* phi_k(z) = sum_j z^j / (j + k)!, k = 0..N_PHI-1: the series for |z| < 2 (where the recurrence
+ * would cancel), else phi_0 = e^z and phi_{k+1} = (phi_k - 1/k!) / z. */
+#define N_PHI (OYA_POLY_ORDER + 2)
+static void phi_functions(double z, double phi[N_PHI]) {
+    if (fabs(z) < 2.0) {
+        for (int k = 0; k < N_PHI; k++) {
+            double term = 1.0, sum = 0.0;
+            for (int j = 1; j <= k; j++) term /= j; /* 1/k! */
+            for (int j = 0; j < 60 && fabs(term) > 1e-300; j++) {
+                sum += term;
+                term *= z / (double)(j + k + 1);
+            }
+            phi[k] = sum;
+        }
+    } else {
+        double fact = 1.0; /* k! */
+        phi[0] = exp(z);
+        for (int k = 0; k + 1 < N_PHI; k++) {
+            phi[k + 1] = (phi[k] - 1.0 / fact) / z;
+            fact *= (double)(k + 1);
+        }
+    }
+}
+
+void oya_advance_poly(const oya_law *law, double h, const double w_now[OYA_N], const double qt[OYA_N],
+                      const double a[OYA_N][OYA_POLY_ORDER], double w_next[OYA_N], double int_s_hat[OYA_N],
+                      double qt_end[OYA_N]) {
+    const double ge = law->k.gamma_e, c = (ge + 1.0) / law->beta;
+    double phi[N_PHI];
+    phi_functions(-ge * h, phi);
+    for (int i = 0; i < OYA_N; i++) {
+        /* (15) in w: w' = -gamma_e w + c q_tilde'(tau), q_tilde' = sum_k k a_k tau^(k-1):
+         *   w(h)       = e^(-gamma_e h) w + c sum_k k! a_k h^k phi_k
+         *   int_0^h w  = h phi_1 w + c sum_k k! a_k h^(k+1) phi_(k+1)
+         *   int_0^h q_tilde = qt h + sum_k a_k h^(k+1) / (k+1)                                */
+        double w = phi[0] * w_now[i], iw = h * phi[1] * w_now[i], iq = qt[i] * h, end = qt[i];
+        double hk = 1.0, kfact = 1.0;
+        for (int k = 1; k <= OYA_POLY_ORDER; k++) {
+            const double ak = a[i][k - 1];
+            hk *= h;
+            kfact *= k;
+            w += c * kfact * ak * hk * phi[k];
+            iw += c * kfact * ak * hk * h * phi[k + 1];
+            iq += ak * hk * h / (k + 1);
+            end += ak * hk;
+        }
+        w_next[i] = w;
+        int_s_hat[i] += iq + iw;
+        qt_end[i] = end;
+    }
+}

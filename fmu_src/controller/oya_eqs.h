@@ -45,4 +45,15 @@ void oya_control_30(const oya_law *law, const double s_hat[OYA_N], const double 
 void oya_advance(const oya_law *law, double h, const double w_now[OYA_N], const double qt[OYA_N],
                  double w_next[OYA_N], double int_s_hat[OYA_N]);
 
+/* Highest order of input derivative the observer integrates exactly (q_tilde cubic in a step). */
+#define OYA_POLY_ORDER 3
+
+/* As oya_advance, for q_tilde(t + tau) = qt + sum_k a[i][k-1] tau^k over the step (k = 1..3:
+ * a is the k-th derivative / k!). Exact: w' = -gamma_e w + ((gamma_e+1)/beta) q_tilde'(tau) is
+ * linear with a polynomial forcing, solved with the phi-functions of exponential integrators.
+ * qt_end receives q_tilde(t + h), the value the observer saw last. */
+void oya_advance_poly(const oya_law *law, double h, const double w_now[OYA_N], const double qt[OYA_N],
+                      const double a[OYA_N][OYA_POLY_ORDER], double w_next[OYA_N], double int_s_hat[OYA_N],
+                      double qt_end[OYA_N]);
+
 #endif

@@ -173,7 +173,8 @@ def render_xml(spec: Spec) -> str:
     )
     out.append(
         f'  <CoSimulation modelIdentifier={quoteattr(f["modelIdentifier"])}'
-        ' canHandleVariableCommunicationStepSize="true" canInterpolateInputs="false"'
+        ' canHandleVariableCommunicationStepSize="true"'
+        f' canInterpolateInputs="{"true" if f.get("canInterpolateInputs") else "false"}"'
         ' maxOutputDerivativeOrder="0" canRunAsynchronuously="false"'
         ' canBeInstantiatedOnlyOncePerProcess="false" canNotUseMemoryManagementFunctions="true"'
         ' canGetAndSetFMUstate="true" canSerializeFMUstate="true"'

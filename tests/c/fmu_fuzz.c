@@ -1724,7 +1724,9 @@ static void op_status(rng_t *R, inst_t *I) {
 }
 
 static void op_derivatives(rng_t *R, inst_t *I) {
-    fmi2ValueReference vr[3] = {0, 1, (fmi2ValueReference)I->L->n};
+    /* the first entry names no variable: any call with n > 0 is illegal on both FMUs (the
+     * controller accepts derivatives of q and q_d, tested in tests/test_controller_fmu.py) */
+    fmi2ValueReference vr[3] = {(fmi2ValueReference)I->L->n, 1, 0};
     fmi2Integer order[3] = {1, 2, 0};
     double v[3] = {1.0, NAN, -1.0};
     size_t n = rchance(R, 0.4) ? 0 : 1 + rbelow(R, 3);
