@@ -143,13 +143,17 @@ def bound_constants(plant: dict[str, float], rho_d1: float) -> BoundConstants:
 
 
 def initial_lyapunov(plant: dict[str, float], q0: np.ndarray, q_tilde0: np.ndarray,
-                     consts: BoundConstants) -> float:
-    """V(0) of (41)-(42); see the module docstring for which terms vanish."""
+                     consts: BoundConstants, q_d_dot0: np.ndarray = (0.0, 0.0), beta: float = 1.0) -> float:
+    """V(0) of (41)-(42); see the module docstring for which terms vanish. With a reference
+    that does not start at rest, s(0) = q_tilde(0) - q_d_dot(0)/beta (8) and
+    s_tilde(0) = -q_d_dot(0)/beta (s_hat(0) = q_tilde(0) still)."""
     p = model.param_vector(plant)
     M = np.array(_symbolic()["M"](q0, p)) / consts.rho_Pm
     L = np.diag([plant["L[1]"], plant["L[2]"]])
     qt = np.asarray(q_tilde0, dtype=float)
-    return float(qt @ M @ qt + consts.eps_q * qt @ qt + qt @ L @ qt)
+    s0 = qt - np.asarray(q_d_dot0, dtype=float) / beta
+    st0 = s0 - qt
+    return float(s0 @ M @ s0 + st0 @ M @ st0 + consts.eps_q * qt @ qt + qt @ L @ qt)
 
 
 def bound_curve(t: np.ndarray, beta: float, eps_q: float, V0: float, delta: float) -> np.ndarray:

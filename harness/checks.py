@@ -6,8 +6,8 @@ Each check returns a `Check`; `run_checks` runs them all. Criteria (stated once,
 - bound (40): per initial-error case, eps_q and V(0) from harness.bound, and for each beta the
   smallest delta_beta that makes (40) hold at every recorded time. Pass when delta_beta does
   not grow with beta: for every beta,
-      delta_beta <= (1 + DELTA_GROWTH_TOL) delta_min + eps_q beta Q_RES^2,
-  delta_min being the delta of the smallest beta. The last term is a growth too small to see:
+      delta_beta <= (1 + DELTA_GROWTH_TOL) delta_first + eps_q beta Q_RES^2,
+  delta_first being the delta of the smallest beta. The last term is a growth too small to see:
   it moves the bound's offset delta / (eps_q beta) by less than Q_RES^2, Q_RES = 1e-3 deg (with
   q_tilde(0) != 0, delta is zero up to round-off of order 1e-10 for every beta). Then one delta
   (the largest of them) serves every beta tried.
@@ -16,9 +16,9 @@ Each check returns a `Check`; `run_checks` runs them all. Criteria (stated once,
 - Corollary 1: for every case, ||q_tilde(T)|| <= COROLLARY_FRACTION * max ||q_tilde|| and still
   decreasing: the max of ||q_tilde|| over the last tenth of the run is below the max over the
   tenth before it.
-- monolithic agreement: an independent stiff solution (harness.monolithic: scipy Radau on one
-  ODE of the symbolic plant and a separate Python transcription of the controller) matches the
-  co-simulation: max_t |q_tilde_cosim(t) - q_tilde_mono(t)| <= MONO_TOL * max_t |q_tilde_mono|.
+- monolithic agreement: an independent stiff solution (harness.monolithic: CVODES, or Radau for
+  a CSV trajectory, on one ODE of the symbolic plant and a separate Python transcription of the
+  controller) matches the co-simulation: max_t |q_tilde_cosim(t) - q_tilde_mono(t)| <= MONO_TOL * max_t |q_tilde_mono|.
 """
 from __future__ import annotations
 
@@ -89,9 +89,12 @@ def bound_table(results) -> dict[tuple[float, ...], list[dict[str, Any]]]:  # no
                 cache[ck] = bound.bound_constants(plant, ck[1])
             consts = cache[ck]
             qt0 = np.radians(np.asarray(c.q_tilde0_deg, dtype=float))
-            V0 = bound.initial_lyapunov(plant, np.asarray(c.q0, dtype=float), qt0, consts)
-            t = np.asarray(c.data["t"])
-            delta = bound.smallest_delta(t, np.asarray(c.data["q_tilde_norm"]), c.beta, consts.eps_q, V0)
+            qdd0 = [float(c.data["q_d_dot[1]"][0]), float(c.data["q_d_dot[2]"][0])]
+            V0 = bound.initial_lyapunov(plant, np.asarray(c.q0, dtype=float), qt0, consts, qdd0, c.beta)
+            # the recorded rows and the exact peak over every step
+            t = np.append(c.data["t"], c.extrema["t_max_q_tilde_norm"])
+            n = np.append(c.data["q_tilde_norm"], c.extrema["max_q_tilde_norm"])
+            delta = bound.smallest_delta(t, n, c.beta, consts.eps_q, V0)
             rows.append({"case": c.name, "beta": c.beta, "eps_q": consts.eps_q, "V0": V0,
                          "delta_beta": delta, "rho_d1": consts.rho_d1})
         out[key] = rows
@@ -104,10 +107,10 @@ def check_bound(results, table=None) -> Check:  # noqa: ANN001
     curves: dict[str, np.ndarray] = {}
     by_name = {c.name: c for c in results.cases}
     for key, group in table.items():
-        d_min = group[0]["delta_beta"]
+        d_first = group[0]["delta_beta"]
         worst = max(r["delta_beta"] for r in group)
         for r in group:
-            allowed = (1 + DELTA_GROWTH_TOL) * d_min + r["eps_q"] * r["beta"] * Q_RES**2
+            allowed = (1 + DELTA_GROWTH_TOL) * d_first + r["eps_q"] * r["beta"] * Q_RES**2
             good = r["delta_beta"] <= allowed
             ok &= good
             rows.append({**r, "q_tilde0_deg": list(key), "allowed": allowed, "no_growth": good})
@@ -174,6 +177,8 @@ def check_monolithic(results, workers: int = 1) -> Check:  # noqa: ANN001
 
 
 def run_checks(results, workers: int = 1) -> list[Check]:  # noqa: ANN001
+    if not results.cases:
+        return [Check("cases", False, "the results hold no case: nothing to check")]
     table = bound_table(results)
     return [
         check_preconditions(results),

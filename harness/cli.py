@@ -142,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("results", help="results folder (with summary.json)")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks")
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    from harness import ssp  # the ssp subcommand (harness/ssp.py)
+    ssp.add_parser(sub, _Parser, argparse.SUPPRESS)
     return p
 
 
@@ -346,6 +348,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return verdict(checks, note)
         if args.command == "report":
             return finish(Path(args.results), args.checks_workers or 1)
+        if args.command == "ssp":
+            from harness import ssp
+            return ssp.cli_main(args)
         parser.error(f"unknown command {args.command!r}")
     except (InputError, ScenarioError, ResultsError, TrajectoryError) as exc:
         if _DEBUG:

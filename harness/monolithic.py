@@ -52,14 +52,15 @@ def _split(z):  # noqa: ANN001, ANN202
     return z[:nx], z[nx:], z[:2], z[4:6]
 
 
-def _cvodes(ctrl: OyaReference, p: list[float], z0: np.ndarray, ref, t_eval: np.ndarray) -> np.ndarray:  # noqa: ANN001
+def _cvodes(ctrl: OyaReference, p: list[float], z0: np.ndarray, ref, t_eval: np.ndarray,  # noqa: ANN001
+            tau: list[float]) -> np.ndarray:
     rhs = model.numeric_functions()["rled_rhs"]
     z = ca.SX.sym("z", z0.size)
     t = ca.SX.sym("t")
     x, c, q, I_P = _split(z)
     q_d, q_d_dot = ref.symbolic(t)
     u_P, _ = ctrl.output(c, q, I_P, q_d, q_d_dot)
-    ode = ca.vertcat(rhs(x, u_P, ca.DM.zeros(model.N_Q), p), ctrl.derivative(c, q, q_d))
+    ode = ca.vertcat(rhs(x, u_P, ca.DM(tau), p), ctrl.derivative(c, q, q_d))
     F = ca.integrator("closed_loop", "cvodes", {"x": z, "t": t, "ode": ode}, float(t_eval[0]),
                       [float(s) for s in t_eval[1:]],
                       {"reltol": RTOL, "abstol": ATOL, "max_num_steps": 10_000_000})
@@ -67,15 +68,16 @@ def _cvodes(ctrl: OyaReference, p: list[float], z0: np.ndarray, ref, t_eval: np.
     return np.column_stack([z0, out]).T
 
 
-def _radau(ctrl: OyaReference, p: list[float], z0: np.ndarray, ref: Reference, t_eval: np.ndarray) -> np.ndarray:
+def _radau(ctrl: OyaReference, p: list[float], z0: np.ndarray, ref: Reference, t_eval: np.ndarray,
+           tau: list[float]) -> np.ndarray:
     rhs = model.numeric_functions()["rled_rhs"]
-    zero = np.zeros(model.N_Q)
+    tau_dist = np.asarray(tau, dtype=float)
 
     def f(t: float, z: np.ndarray) -> np.ndarray:
         x, c, q, I_P = _split(z)
         q_d, q_d_dot = ref(t)
         u_P, _ = ctrl.output(c, q, I_P, q_d, q_d_dot)
-        xdot = np.array(rhs(x, u_P, zero, p)).ravel()
+        xdot = np.array(rhs(x, u_P, tau_dist, p)).ravel()
         return np.concatenate([xdot, np.asarray(ctrl.derivative(c, q, q_d), dtype=float)])
 
     sol = solve_ivp(f, (float(t_eval[0]), float(t_eval[-1])), z0, method="Radau", t_eval=t_eval,
@@ -86,13 +88,14 @@ def _radau(ctrl: OyaReference, p: list[float], z0: np.ndarray, ref: Reference, t
 
 
 def simulate(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray, ref: Reference,
-             t_eval: np.ndarray) -> dict[str, np.ndarray]:
-    """Closed loop from rest at q0 (held by u_hold) over t_eval[0] = 0 .. t_eval[-1]."""
+             t_eval: np.ndarray, tau_dist: tuple[float, float] = (0.0, 0.0)) -> dict[str, np.ndarray]:
+    """Closed loop from rest at q0 (held by u_hold) over t_eval[0] = 0 .. t_eval[-1], with the
+    constant disturbance torque tau_dist (Remark 3)."""
     q0 = np.asarray(q0, dtype=float)
     t_eval = np.asarray(t_eval, dtype=float)
     ctrl, p, z0 = _setup(plant, controller, q0, ref)
     solve = _cvodes if hasattr(ref, "symbolic") else _radau
-    Z = solve(ctrl, p, z0, ref, t_eval)
+    Z = solve(ctrl, p, z0, ref, t_eval, [float(v) for v in tau_dist])
     q_d = np.asarray(ref.evaluate(t_eval)[0]) if hasattr(ref, "evaluate") else np.array([ref(s)[0] for s in t_eval])
     return {"t": t_eval, "q": Z[:, :2], "q_tilde": Z[:, :2] - q_d, "q_dot": Z[:, 2:4], "I_P": Z[:, 4:6]}
 
@@ -101,4 +104,5 @@ def simulate_case(case, t_eval: np.ndarray) -> dict[str, np.ndarray]:  # noqa: A
     """The monolithic solution of one recorded co-simulation case, at the given times."""
     return simulate({k: float(v) for k, v in case.plant_parameters.items()},
                     {k: float(v) for k, v in case.controller_parameters.items()},
-                    np.asarray(case.q0, dtype=float), case.reference(), np.asarray(t_eval, dtype=float))
+                    np.asarray(case.q0, dtype=float), case.reference(), np.asarray(t_eval, dtype=float),
+                    case.extra.get("tau_dist", [0.0, 0.0]))

@@ -319,6 +319,8 @@ class Scenario:
             if len(set(d["betas"])) != len(d["betas"]):
                 raise ScenarioError(f"{src}: --betas: each beta once, got {d['betas']}")
         if cases is not None:
+            if not cases:
+                raise ScenarioError(f"{src}: --cases: give at least one case name")
             known = [c["name"] for c in d["cases"]]
             for c in cases:
                 if c not in known:
@@ -370,4 +372,6 @@ def from_dict(raw: dict[str, Any], src: str = "scenario", base_dir: Path | None 
 
 
 def case_name(group: str, beta: float) -> str:
-    return f"{group}_beta{beta:g}"
+    """"caption_beta2"; the full repr where :g would round (so that two betas never share a name)."""
+    short = f"{beta:g}"
+    return f"{group}_beta{short if float(short) == beta else repr(float(beta))}"

@@ -65,7 +65,8 @@ typedef struct {
     int (*calc_outputs)(fmu_instance *inst);
     /* Advance the internal state from t to t + h with inputs held. On failure return non-zero
      * with the state unchanged and the reason logged: FMU_STEP_REFUSED when the step was refused
-     * before any work (the instance stays usable), anything else puts it in the error state. */
+     * before any work (the FMU stays consistent and accepts a shorter step, though a strict master
+     * treats this fmi2Error like any other), anything else puts it in the error state. */
     int (*do_step)(fmu_instance *inst, double t, double h);
     /* Check (apply = 0) or store (apply = 1) the order-th time derivative of input vr for the
      * next step; NULL when the model cannot interpolate its inputs. Return 0 when accepted,

@@ -38,6 +38,9 @@ DISPLAY_UNITS: dict[str, dict[str, float]] = {"rad": {"deg": 180.0 / math.pi}}
 
 CAUSALITIES = ("parameter", "calculatedParameter", "input", "output", "local")
 VARIABILITIES = ("fixed", "tunable", "continuous")
+# FMI 2.0, section 2.2.7: the combinations of causality and variability that are allowed here
+ALLOWED_VARIABILITY = {"parameter": {"fixed", "tunable"}, "calculatedParameter": {"fixed", "tunable"},
+                       "input": {"continuous"}, "output": {"continuous"}, "local": set(VARIABILITIES)}
 NO_MIN = -1.0e300
 NO_MAX = 1.0e300
 
@@ -126,6 +129,8 @@ def check_var(path: Path, v: Var) -> None:
         raise SpecError(f"{where}: causality {v.causality!r}")
     if v.variability not in VARIABILITIES:
         raise SpecError(f"{where}: variability {v.variability!r}")
+    if v.variability not in ALLOWED_VARIABILITY[v.causality]:
+        raise SpecError(f"{where}: a {v.causality} cannot be {v.variability}")
     if v.unit is not None and v.unit not in UNITS:
         raise SpecError(f"{where}: unit {v.unit!r} has no definition in mdgen.UNITS")
     needs_start = v.causality in ("parameter", "input")
@@ -251,6 +256,9 @@ def unknown_xml(spec: Spec, v: Var) -> str:
     idx = spec.variables.index(v) + 1
     if v.dependencies is None:
         return f'<Unknown index="{idx}"/>'
+    for d in v.dependencies:
+        if spec.variables[spec.index_of(d) - 1].causality != "input":
+            raise SpecError(f"{v.name}: depends on {d}, which is not an input")
     deps = " ".join(str(spec.index_of(d)) for d in v.dependencies)
     kinds = " ".join("dependent" for _ in v.dependencies)
     if not deps:
