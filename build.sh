@@ -27,6 +27,7 @@ if [ ! -x "$VENV/bin/python" ] || ! cmp -s requirements.txt "$VENV/.requirements
 fi
 
 "$VENV/bin/python" fmu_src/tools/build_fmus.py
+"$VENV/bin/python" -m harness.fastloop build   # the C stepping kernel -> build/kernel/libfastloop.so
 
 case "$cmd" in
   build) ;;

@@ -84,7 +84,8 @@ def bound_table(results) -> dict[tuple[float, ...], list[dict[str, Any]]]:  # no
         rows = []
         for c in cases:
             plant = {k: float(v) for k, v in c.plant_parameters.items()}
-            ck = (tuple(sorted(plant.items())), round(rho_d1_of(c), 12))
+            # the constants depend on the model's parameters and rho_d1, not on q0
+            ck = (tuple(bound.model.param_vector(plant)), round(rho_d1_of(c), 12))
             if ck not in cache:
                 cache[ck] = bound.bound_constants(plant, ck[1])
             consts = cache[ck]

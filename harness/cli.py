@@ -121,6 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--progress", dest="progress", action="store_true", default=None,
                        help="show progress on stderr even when it is not a terminal")
         g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+        sp.add_argument("--coupling", choices=("gauss-seidel", "jacobi", "newton"),
+                        help="coupling scheme (default: the scenario's, gauss-seidel): explicit Gauss-Seidel "
+                             "below h_lim; Jacobi (libcosim's) below about h_lim/2; newton: strong coupling "
+                             "with rollback, macro steps up to step.newton_max_factor h_lim")
+        sp.add_argument("--loop", choices=("c", "python"),
+                        help="explicit schemes: the compiled stepping loop (default) or the pure Python "
+                             "reference loop (bitwise the same results)")
         sp.add_argument("--no-check", action="store_true", help="only simulate: no checks, plots or report")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks (default: --jobs)")
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
@@ -142,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("results", help="results folder (with summary.json)")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks")
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    sp = sub.add_parser("bench", help="benchmark the masters (harness/bench.py; -h for its options)",
+                        add_help=False)
+    sp.add_argument("bench_args", nargs=argparse.REMAINDER)
     from harness import ssp  # the ssp subcommand (harness/ssp.py)
     ssp.add_parser(sub, _Parser, argparse.SUPPRESS)
     return p
@@ -268,6 +278,16 @@ def remove_temp(out: Path) -> None:
             pass
 
 
+COUPLING_TEXT = {
+    "gauss-seidel": "gauss-seidel: plant outputs -> controller inputs -> controller u_P -> plant; "
+                    "zero-order hold, t_k = k h (a digital controller sampled at 1/h)",
+    "jacobi": "jacobi (libcosim's scheme): the plant gets the controller's u_P one step late; "
+              "zero-order hold, t_k = k h",
+    "newton": "newton: implicit coupling solved by Newton with rollback, controller inputs as cubic "
+              "Hermite curves over each macro step (approximates the continuous-time closed loop)",
+}
+
+
 def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: str | None) -> int:
     from harness import master
     from harness.results import atomic_write_bytes, write_summary
@@ -278,7 +298,8 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     scen = scen.with_overrides(T=args.T, betas=args.betas,
                                cases=[c for c in args.cases.split(",") if c] if args.cases else None,
                                h=args.h, h_fraction=args.h_fraction,
-                               allow_unstable=True if args.allow_unstable_step else None)
+                               allow_unstable=True if args.allow_unstable_step else None,
+                               coupling=args.coupling)
     out = Path(args.out) if args.out else DEFAULT_RESULTS / (default_name or scen.name)
     fmus = master.check_fmus(args.plant, args.controller)
     prepare_out(out)
@@ -290,7 +311,8 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
         except OSError as exc:
             raise InputError(f"{src}: cannot read the trajectory file ({exc.strerror or exc})") from None
         traj_file = "trajectory.csv"
-    plans = master.make_plans(scen, out, args.plant, args.controller, trajectory_file=traj_file)
+    plans = master.make_plans(scen, out, args.plant, args.controller, trajectory_file=traj_file,
+                              loop=args.loop)
     cores = available_cores()
     jobs = args.jobs or cores
     jobs = max(1, min(jobs, len(plans)))
@@ -310,8 +332,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
         remove_temp(out)  # a terminated worker may leave a temporary file behind
     wall = time.perf_counter() - t0
     write_summary(out, scen.to_dict(), summaries, fmus=fmus, wall_s=wall, jobs=jobs, cores=cores,
-                  coupling="gauss-seidel: plant outputs -> controller inputs -> controller u_P -> plant; "
-                           "zero-order hold, t_k = k h")
+                  coupling=COUPLING_TEXT[plans[0].coupling])
     for s in summaries:
         ex = s["extrema"]
         print(f"  {s['name']:<20} max ||q_tilde|| = {ex['max_q_tilde_norm_deg']:8.4f} deg at t = "
@@ -329,6 +350,10 @@ _DEBUG = False
 
 def main(argv: Sequence[str] | None = None) -> int:
     global _DEBUG
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"]:  # its own options (argparse's REMAINDER would not pass --help on)
+        from harness import bench
+        return bench.main(argv[1:])
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

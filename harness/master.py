@@ -45,13 +45,32 @@ it with an RunError naming the time, the call and the FMU's message.
 The hot loop calls the FMUs' fmi2GetReal/fmi2SetReal/fmi2DoStep (fmpy's ctypes functions of the
 FMU2Slave) with precomputed value-reference arrays and pointers into one block buffer, so every
 value at every step lands in a numpy array without Python copying; the extrema over every step
-and the decimated recording are then taken with numpy per block.
+and the decimated recording are then taken with numpy per block. Two implementations of the
+block, selected by CasePlan.loop: "c" (default) the C kernel harness/kernel/fastloop.c through
+harness/fastloop.py, which gets the same function pointers, components, value references, h and
+k0 and makes exactly the same FMI calls in the same order into the same buffer (so the results
+are bitwise the same; tests/test_fastpath.py); "python" the reference loop in this file
+(py_block). A failing call is reported identically by both (row, call index 0..5, status).
+
+Jacobi coupling (CasePlan.coupling = "jacobi"; default "gauss-seidel"), libcosim's scheme: at
+t_k the plant gets the u_P the controller gives from its state at t_k and its inputs of t_{k-1}
+(read before its inputs are updated; at t_0 this is u_P(0)), so the controller's answer to the
+measurement y(t_k) reaches the plant one step late; the buffer still records the controller's
+u_P after its inputs of t_k are set. The current
+then follows the two-step recursion I_{k+1} = a I_k - b I_{k-1}, a = e^{-Rh/L},
+b = (gamma_I/R)(1 - a), stable iff b < 1:
+
+    h < h_lim_J = min_i (L_i/R_i) ln(gamma_I/(gamma_I - R_i))   (about L/gamma_I, half of h_lim)
+
+(h_limit_jacobi). For a Jacobi plan h_lim IS h_lim_J: the default h is h_fraction * h_lim_J and a
+requested h above it is refused.
 """
 from __future__ import annotations
 
 import ctypes
 import hashlib
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -249,6 +268,9 @@ class CasePlan:
     gamma_I: float = 0.0
     step_note: str = ""
     warnings: list[str] = field(default_factory=list)
+    coupling: str = "gauss-seidel"   # or "jacobi", "newton" (COUPLINGS)
+    newton_max_factor: float = 300.0  # newton: the longest macro step, in h_lim
+    loop: str = "c"                  # "c": the C kernel (harness/fastloop.py); "python": the reference loop
 
     def make_trajectory(self) -> trajmod.Trajectory:
         base = Path(self.trajectory_base) if self.trajectory_base else None
@@ -264,13 +286,32 @@ def h_limit(L: list[float], R: list[float], gamma_I: float) -> float:
     return out
 
 
+def h_limit_jacobi(L: list[float], R: list[float], gamma_I: float) -> float:
+    """The Jacobi coupling's limit h_J = min_i (L_i/R_i) ln(gamma_I/(gamma_I - R_i)) (inf when gamma_I <= R_i).
+
+    With the plant fed u_P(t_{k-1}) = -gamma_I I_{k-1} the current obeys the two-step recursion
+    I_{k+1} = a I_k - b I_{k-1}, a = e^{-Rh/L}, b = (gamma_I/R)(1 - a), i.e. z^2 - a z + b = 0.
+    Both roots lie inside the unit circle iff |b| < 1 and |a| < 1 + b (Jury); with 0 < a < 1 and
+    b > 0 that is b < 1, i.e. h < (L/R) ln(gamma_I/(gamma_I - R)); at the limit the roots are a
+    complex pair of modulus sqrt(b) = 1 (an oscillation at the boundary). For gamma_I >> R this is
+    about L/gamma_I, half the Gauss-Seidel limit (about 2 L/gamma_I).
+    """
+    out = math.inf
+    for Li, Ri in zip(L, R):
+        if gamma_I > Ri:
+            out = min(out, (Li / Ri) * math.log(gamma_I / (gamma_I - Ri)))
+    return out
+
+
 def choose_step(T: float, h_lim: float, h_requested: float | None, h_fraction: float,
-                allow_unstable: bool, what: str = "") -> tuple[float, int, str]:
-    """(h, n_steps, note): h = T / n <= the target, n an integer; InputError above h_lim."""
+                allow_unstable: bool, what: str = "", coupling: str = "gauss-seidel") -> tuple[float, int, str]:
+    """(h, n_steps, note): h = T / n <= the target, n an integer; InputError above h_lim
+    (h_lim: the limit of the coupling scheme, h_limit or h_limit_jacobi)."""
     pre = f"{what}: " if what else ""
+    scheme = "explicit" if coupling != "jacobi" else "Jacobi (plant fed u_P(t_{k-1}))"
     if h_requested is not None:
         if h_requested > h_lim and not allow_unstable:
-            raise InputError(f"{pre}h = {h_requested:.6g} s is above the stability limit of the explicit "
+            raise InputError(f"{pre}h = {h_requested:.6g} s is above the stability limit of the {scheme} "
                              f"coupling h_lim = {h_lim:.6g} s; use h <= {h_lim:.6g} s "
                              f"(or --allow-unstable-step to run it anyway)")
         target, note = h_requested, f"requested h = {h_requested:.6g} s"
@@ -304,9 +345,19 @@ def recording_stride(T: float, h: float, max_rows: int, max_dt: float) -> int:
 
 
 def make_plans(scenario, out_dir: Path, plant_path: str | Path, controller_path: str | Path,
-               trajectory_file: str | None = None) -> list[CasePlan]:
-    """One CasePlan per (initial-error case, beta), with h_lim and h from the FMUs themselves."""
+               trajectory_file: str | None = None, coupling: str | None = None,
+               loop: str | None = None) -> list[CasePlan]:
+    """One CasePlan per (initial-error case, beta), with h_lim and h from the FMUs themselves.
+
+    coupling: "gauss-seidel" (default) or "jacobi" (else the scenario's step.coupling, if any);
+    loop: "c" (default: the C kernel) or "python" (the reference loop); else $HARNESS_LOOP."""
     d = scenario.data
+    coupling = coupling or d["step"].get("coupling") or "gauss-seidel"
+    loop = loop or os.environ.get("HARNESS_LOOP") or "c"
+    if coupling not in COUPLINGS:
+        raise InputError(f"coupling {coupling!r}: expected one of {', '.join(COUPLINGS)}")
+    if loop not in LOOPS:
+        raise InputError(f"loop {loop!r}: expected one of {', '.join(LOOPS)}")
     spec = d["trajectory"]
     base = str(scenario.base_dir) if scenario.base_dir else None
     try:
@@ -339,7 +390,8 @@ def make_plans(scenario, out_dir: Path, plant_path: str | Path, controller_path:
                 trajectory_description=desc, divergence=dict(d["divergence"]),
                 h_requested=d["step"]["h"], h_fraction=d["step"]["h_fraction"],
                 allow_unstable=d["step"]["allow_unstable"], max_rows=d["recording"]["max_rows"],
-                max_dt=d["recording"]["max_dt"], log_per_decade=d["recording"]["log_per_decade"], csv=str(Path(out_dir) / f"{name}.csv")))
+                max_dt=d["recording"]["max_dt"], log_per_decade=d["recording"]["log_per_decade"], csv=str(Path(out_dir) / f"{name}.csv"),
+                coupling=coupling, loop=loop, newton_max_factor=d["step"].get("newton_max_factor", 300.0)))
     for plan in plans:
         prepare(plan)
     return plans
@@ -361,6 +413,11 @@ class Coupled:
     gamma_I: float
     u0: list[float]
     warnings: list[str] = field(default_factory=list)
+    h_lim_jacobi: float = math.inf
+
+    def limit(self, coupling: str) -> float:
+        """The stability limit of the given coupling scheme."""
+        return self.h_lim_jacobi if coupling == "jacobi" else self.h_lim
 
     def runaway_limits(self, div: dict[str, float]) -> dict[str, float]:
         """The effective limits: the absolute ones or scale_factor x the initial scale."""
@@ -435,7 +492,7 @@ def initialise(plan: CasePlan, instance_suffix: str = "", logging_on: bool = Fal
         R = [plant_parameters["R[1]"], plant_parameters["R[2]"]]
         warnings = [str(r) for f in (P, C) for r in f.log if r.status == 1]
         return Coupled(P, C, y0, u_hold, plant_parameters, controller_parameters,
-                       h_limit(L, R, gamma_I), gamma_I, u0, warnings)
+                       h_limit(L, R, gamma_I), gamma_I, u0, warnings, h_limit_jacobi(L, R, gamma_I))
     except BaseException:
         for f in (C, P):
             try:
@@ -449,11 +506,16 @@ def prepare(plan: CasePlan) -> CasePlan:
     """Fill in h_lim, h, n_steps and the recording stride (initialises the FMUs once)."""
     cp = initialise(plan, "_plan")
     try:
-        plan.h_lim, plan.gamma_I, plan.warnings = cp.h_lim, cp.gamma_I, list(cp.warnings)
+        plan.h_lim, plan.gamma_I, plan.warnings = cp.limit(plan.coupling), cp.gamma_I, list(cp.warnings)
     finally:
         cp.free()
-    plan.h, plan.n_steps, plan.step_note = choose_step(plan.T, plan.h_lim, plan.h_requested, plan.h_fraction,
-                                                       plan.allow_unstable, plan.name)
+    if plan.coupling == "newton":  # macro steps grow from h_lim to newton_max_factor h_lim
+        plan.h = min(plan.newton_max_factor * plan.h_lim, plan.T)
+        plan.n_steps = max(1, math.ceil(plan.T / plan.h))  # at least: the policy starts small
+        plan.step_note = f"Newton, macro steps from h_lim up to {plan.newton_max_factor:g} h_lim"
+    else:
+        plan.h, plan.n_steps, plan.step_note = choose_step(plan.T, plan.h_lim, plan.h_requested, plan.h_fraction,
+                                                           plan.allow_unstable, plan.name, plan.coupling)
     plan.stride = recording_stride(plan.T, plan.h, plan.max_rows, plan.max_dt)
     return plan
 
@@ -482,11 +544,15 @@ class _Failed(Exception):
 def simulate(plan: CasePlan, progress: Callable[[int], None] | None = None,
              record_every_step: bool = False) -> Simulated:
     """Run one case; the recorded rows and the summary entry (without writing anything)."""
+    if plan.coupling == "newton":
+        from harness import newton
+        return newton.simulate(plan, h_first=plan.h_lim, h_max=plan.h)
     t_wall = time.perf_counter()
     cp = initialise(plan, f"_{plan.index}")
-    if abs(cp.h_lim - plan.h_lim) > 1e-12 * plan.h_lim:
+    if abs(cp.limit(plan.coupling) - plan.h_lim) > 1e-12 * plan.h_lim:
         cp.free()
-        raise RunError(f"{plan.name}: h_lim changed between planning and running ({plan.h_lim} vs {cp.h_lim})")
+        raise RunError(f"{plan.name}: h_lim changed between planning and running "
+                       f"({plan.h_lim} vs {cp.limit(plan.coupling)})")
     try:
         rows, ex = _loop(plan, cp, progress, 1 if record_every_step else plan.stride,
                          log_indices(plan.n_steps, plan.log_per_decade))
@@ -496,7 +562,7 @@ def simulate(plan: CasePlan, progress: Callable[[int], None] | None = None,
     wall = time.perf_counter() - t_wall
     summary = {
         "name": plan.name, "group": plan.group, "beta": plan.beta, "q_tilde0_deg": plan.q_tilde0_deg,
-        "h": plan.h, "h_lim": plan.h_lim, "h_note": plan.step_note, "n_steps": plan.n_steps, "T": plan.T,
+        "h": plan.h, "h_lim": plan.h_lim, "coupling": plan.coupling, "loop": plan.loop, "h_note": plan.step_note, "n_steps": plan.n_steps, "T": plan.T,
         "t_end": plan.n_steps * plan.h, "wall_s": wall, "us_per_step": wall / plan.n_steps * 1e6,
         "stride": 1 if record_every_step else plan.stride, "rows": int(rows.shape[0]),
         "csv": Path(plan.csv).name, "plant_parameters": cp.plant_parameters,
@@ -528,8 +594,16 @@ def _raw(fmu: Fmu) -> tuple[Any, Any, Any]:
     return _GETSET(addr["fmi2GetReal"]), _GETSET(addr["fmi2SetReal"]), _DOSTEP(addr["fmi2DoStep"])
 
 
+# the FMI calls of one step, by the index the loops report (0..5)
+_CALLS = [lambda P, C: (P, "fmi2GetReal"), lambda P, C: (C, "fmi2SetReal"), lambda P, C: (C, "fmi2GetReal"),
+          lambda P, C: (P, "fmi2SetReal"), lambda P, C: (C, "fmi2DoStep"), lambda P, C: (P, "fmi2DoStep")]
+LOOPS = ("c", "python")
+COUPLINGS = ("gauss-seidel", "jacobi", "newton")
+
+
 def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
-          stride: int, log_k: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+          stride: int, log_k: np.ndarray,
+          block_hook: Callable[[int, np.ndarray, Any], None] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     P, C = cp.plant, cp.controller
     n, h = plan.n_steps, plan.h
     traj = plan.make_trajectory()
@@ -539,10 +613,12 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
     buf = (ctypes.c_double * (N * W))()
     arr = np.ctypeslib.as_array(buf).reshape(N, W)
     base = ctypes.addressof(buf)
-    # plain addresses into the block buffer, one per row (buf stays alive for the whole loop)
-    p_pout = [base + 8 * (W * j + OFF_PLANT_OUT) for j in range(N)]
-    p_cin = [base + 8 * (W * j + OFF_CTRL_IN) for j in range(N)]
-    p_cout = [base + 8 * (W * j + OFF_CTRL_OUT) for j in range(N)]
+    # plain addresses into the block buffer, one per row (buf stays alive for the whole loop);
+    # only the Python loop needs them
+    rows_n = N if plan.loop == "python" else 0
+    p_pout = [base + 8 * (W * j + OFF_PLANT_OUT) for j in range(rows_n)]
+    p_cin = [base + 8 * (W * j + OFF_CTRL_IN) for j in range(rows_n)]
+    p_cout = [base + 8 * (W * j + OFF_CTRL_OUT) for j in range(rows_n)]
     VR = ctypes.c_uint
     keep = [(VR * 6)(*P.vrs(PLANT_OUT)), (VR * 8)(*C.vrs(CTRL_IN)), (VR * 4)(*C.vrs(CTRL_OUT)),
             (VR * 2)(*P.vrs(PLANT_IN))]
@@ -550,42 +626,35 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
     pget, pset, pstep = _raw(P)
     cget, cset, cstep = _raw(C)
     pc, cc = P.slave.component, C.slave.component
+    jacobi = plan.coupling == "jacobi"
+    u_prev = (ctypes.c_double * 2)()   # Jacobi: the u_P held for the plant over the next step
+    a_uprev = ctypes.addressof(u_prev)
 
-    i_q, i_qd, i_I, i_u = (_I["q[1]"], _I["q[2]"]), (_I["q_d[1]"], _I["q_d[2]"]), \
-        (_I["I_P[1]"], _I["I_P[2]"]), (_I["u_P[1]"], _I["u_P[2]"])
-    max_qt, t_max_qt = -1.0, 0.0
-    peak_u = np.zeros(2)
-    peak_I = np.zeros(2)
-    kept: list[np.ndarray] = []
-    qt_T = math.nan
-
-    k0 = 0
-    while k0 <= n:
-        k1 = min(k0 + N, n + 1)          # rows k0 .. k1-1; row n is the final point (no step)
-        m = k1 - k0
-        ks = np.arange(k0, k1, dtype=np.int64)
-        ts = ks * h                      # t_k = k h, exactly as k * h
-        qd, qdd = traj.evaluate(ts)
-        arr[:m, 6:8] = qd
-        arr[:m, 8:10] = qdd
-        tl = ts.tolist()
-        steps = m if k1 <= n else m - 1  # full steps in this block
-        failed: _Failed | None = None
+    def py_block(steps: int, m: int, tl: list[float]) -> _Failed | None:
+        """The reference loop over one block (the C kernel makes exactly these calls)."""
         j = 0
         try:
             for j in range(steps):
                 st = pget(pc, v_pout, 6, p_pout[j])
                 if st > 1:
                     raise _Failed(j, 0, P, "fmi2GetReal", st)
+                if jacobi:  # libcosim's scheme: u_P of the controller's state at t_k, inputs of t_(k-1)
+                    st = cget(cc, v_cout, 2, a_uprev)
+                    if st > 1:
+                        raise _Failed(j, 2, C, "fmi2GetReal", st)
+                    st = pset(pc, v_pin, 2, a_uprev)
+                    if st > 1:
+                        raise _Failed(j, 3, P, "fmi2SetReal", st)
                 st = cset(cc, v_cin, 8, p_cin[j])
                 if st > 1:
                     raise _Failed(j, 1, C, "fmi2SetReal", st)
                 st = cget(cc, v_cout, 4, p_cout[j])
                 if st > 1:
                     raise _Failed(j, 2, C, "fmi2GetReal", st)
-                st = pset(pc, v_pin, 2, p_cout[j])
-                if st > 1:
-                    raise _Failed(j, 3, P, "fmi2SetReal", st)
+                if not jacobi:
+                    st = pset(pc, v_pin, 2, p_cout[j])
+                    if st > 1:
+                        raise _Failed(j, 3, P, "fmi2SetReal", st)
                 t = tl[j]
                 st = cstep(cc, t, h, 1)
                 if st > 1:
@@ -605,13 +674,52 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
                 if st > 1:
                     raise _Failed(j, 2, C, "fmi2GetReal", st)
         except _Failed as f:
-            failed = f
+            return f
+        return None
+
+    kern = None
+    if plan.loop == "c":
+        from harness import fastloop
+        try:
+            kern = fastloop.Kernel(P.slave, C.slave, (P.vrs(PLANT_OUT), C.vrs(CTRL_IN), C.vrs(CTRL_OUT),
+                                                      P.vrs(PLANT_IN)),
+                                   W, (OFF_PLANT_OUT, OFF_CTRL_IN, OFF_CTRL_OUT, 0), h, jacobi)
+        except fastloop.KernelError as exc:
+            raise InputError(f"{plan.name}: {exc}") from None
+    elif plan.loop != "python":
+        raise InputError(f"{plan.name}: loop = {plan.loop!r}: expected 'c' or 'python'")
+
+    i_q, i_qd, i_I, i_u = (_I["q[1]"], _I["q[2]"]), (_I["q_d[1]"], _I["q_d[2]"]), \
+        (_I["I_P[1]"], _I["I_P[2]"]), (_I["u_P[1]"], _I["u_P[2]"])
+    max_qt, t_max_qt = -1.0, 0.0
+    peak_u = np.zeros(2)
+    peak_I = np.zeros(2)
+    kept: list[np.ndarray] = []
+    qt_T = math.nan
+
+    k0 = 0
+    while k0 <= n:
+        k1 = min(k0 + N, n + 1)          # rows k0 .. k1-1; row n is the final point (no step)
+        m = k1 - k0
+        ks = np.arange(k0, k1, dtype=np.int64)
+        ts = ks * h                      # t_k = k h, exactly as k * h
+        qd, qdd = traj.evaluate(ts)
+        arr[:m, 6:8] = qd
+        arr[:m, 8:10] = qdd
+        steps = m if k1 <= n else m - 1  # full steps in this block
+        if kern is not None:
+            r = kern.block(k0, m, steps, base)
+            failed = None if r is None else _Failed(int(r.j), int(r.call), *_CALLS[int(r.call)](P, C), int(r.status))
+        else:
+            failed = py_block(steps, m, ts.tolist())
         valid = m if failed is None else failed.j
         blk = arr[:m]
+        if block_hook is not None:  # tests: the raw block buffer, before any check
+            block_hook(k0, blk.copy(), None if failed is None else (failed.j, failed.call, failed.status))
         # divergence: first offending row over the complete rows (and the valid part of the failed row)
         _check_block(plan, blk, ks, h, valid, failed, lim)
         if failed is not None:
-            t_f = tl[failed.j]
+            t_f = float(ts[failed.j])
             raise RunError(f"{plan.name}: the {'plant' if failed.who is P else 'controller'} FMU's {failed.what} "
                            f"returned {'Fatal' if failed.status == 4 else 'Error'} at t = {t_f:.9g} s "
                            f"(step {k0 + failed.j}): {_last_error(failed.who)}")
@@ -621,16 +729,17 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
         nrm = np.sqrt(e1 * e1 + e2 * e2)
         jm = int(np.argmax(nrm))
         if nrm[jm] > max_qt:
-            max_qt, t_max_qt = float(nrm[jm]), float(tl[jm])
-        peak_u = np.maximum(peak_u, np.abs(blk[:, list(i_u)]).max(axis=0))
-        peak_I = np.maximum(peak_I, np.abs(blk[:, list(i_I)]).max(axis=0))
+            max_qt, t_max_qt = float(nrm[jm]), float(ts[jm])
+        peak_u = np.maximum(peak_u, np.abs(blk[:, i_u[0]:i_u[1] + 1]).max(axis=0))
+        peak_I = np.maximum(peak_I, np.abs(blk[:, i_I[0]:i_I[1] + 1]).max(axis=0))
         if k1 == n + 1:
             qt_T = float(nrm[-1])
         # the decimated recording: every stride-th step, the log-spaced ones and the last one
-        mask = (ks % stride == 0) | (ks == n)
         lk = log_k[(log_k >= k0) & (log_k < k1)]
-        mask[lk - k0] = True
-        sel = np.nonzero(mask)[0]
+        parts = [np.arange(-(-k0 // stride) * stride, k1, stride, dtype=np.int64), lk]
+        if k1 == n + 1:
+            parts.append(np.array([n], dtype=np.int64))
+        sel = np.unique(np.concatenate(parts)) - k0
         if sel.size:
             rec = np.empty((sel.size, len(COLUMNS)))
             rec[:, 0] = ts[sel]
@@ -658,6 +767,14 @@ def _check_block(plan: CasePlan, blk: np.ndarray, ks: np.ndarray, h: float, vali
                  failed: _Failed | None, lim: dict[str, float]) -> None:
     """Raise DivergenceError at the first row with a non-finite or runaway value."""
     cols = _PLANT_COLS + _CTRL_COLS
+    if failed is None:  # the common case first: every value finite and within its limit
+        bound = np.full(len(cols), np.finfo(float).max)
+        for name, key, idx in _LIMITS:
+            for i in idx:
+                bound[cols.index(i)] = min(lim[key], bound[cols.index(i)])
+        with np.errstate(invalid="ignore"):
+            if (np.abs(blk[:valid, cols]) <= bound).all():
+                return
     full = blk[:valid, cols]
     bad = ~np.isfinite(full)
     for name, key, idx in _LIMITS:

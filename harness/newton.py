@@ -28,6 +28,7 @@ import ctypes
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -227,11 +228,14 @@ def simulate(plan: master.CasePlan, h_first: float, h_max: float) -> master.Simu
         warnings = [str(r) for f in (cp.plant, cp.controller) for r in f.log if r.status == 1]
         cp.free()
     wall = time.perf_counter() - t_wall
+    ex["max_q_tilde_norm_deg"] = math.degrees(ex["max_q_tilde_norm"])
+    ex["q_tilde_norm_T_deg"] = math.degrees(ex["q_tilde_norm_T"])
     summary = {
         "name": plan.name, "group": plan.group, "beta": plan.beta, "q_tilde0_deg": plan.q_tilde0_deg,
-        "h": h_max, "h_lim": cp.h_lim, "coupling": "newton", "h_first": h_first, "n_steps": counts.macro_steps,
+        "h": h_max, "h_lim": cp.h_lim, "coupling": "newton", "loop": "python", "h_note": plan.step_note,
+        "h_first": h_first, "n_steps": counts.macro_steps, "us_per_step": wall / max(1, counts.macro_steps) * 1e6,
         "T": plan.T, "t_end": float(rows[-1, 0]), "wall_s": wall, "stride": 1, "rows": int(rows.shape[0]),
-        "csv": plan.csv.rsplit("/", 1)[-1], "plant_parameters": cp.plant_parameters,
+        "csv": Path(plan.csv).name, "plant_parameters": cp.plant_parameters,
         "controller_parameters": cp.controller_parameters, "q0": plan.q0, "q_d0": plan.q_d0,
         "u_bar": cp.u_hold, "I_P0": [cp.y0["I_P[1]"], cp.y0["I_P[2]"]], "tau_dist": plan.tau_dist,
         "trajectory": plan.trajectory_description, "extrema": ex, "warnings": warnings[:50],

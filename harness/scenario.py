@@ -25,7 +25,11 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
                  default: the FMU's start values, Section IV's design and NOMINAL plant. beta
                  comes from "betas" and u_bar[i] from the plant's u_hold[i]: not settable here.
     tau_dist     [0, 0]  constant disturbance torque on the plant (N m, Remark 3).
-    step         {"h": null, "h_fraction": 0.5, "allow_unstable": false}
+    step         {"h": null, "h_fraction": 0.5, "allow_unstable": false, "coupling": "gauss-seidel",
+                  "newton_max_factor": 300}
+                 coupling: "gauss-seidel" (explicit, the default), "jacobi" (libcosim's scheme) or
+                 "newton" (strong coupling, harness/newton.py: macro steps up to
+                 newton_max_factor h_lim);
                  communication step: h in s, or null for h_fraction * h_lim (rounded down so that
                  T/h is an integer); an h above h_lim is refused unless allow_unstable.
     recording    {"max_rows": 10000, "max_dt": 1e-3, "log_per_decade": 100}
@@ -73,7 +77,8 @@ DEFAULTS: dict[str, Any] = {
     "plant": {},
     "controller": {},
     "tau_dist": [0.0, 0.0],
-    "step": {"h": None, "h_fraction": 0.5, "allow_unstable": False},
+    "step": {"h": None, "h_fraction": 0.5, "allow_unstable": False, "coupling": "gauss-seidel",
+             "newton_max_factor": 300.0},
     "recording": {"max_rows": 10000, "max_dt": 1e-3, "log_per_decade": 100},
     "divergence": {"max_abs_I_P": 1e5, "max_abs_u_P": 1e10, "max_abs_q": 100.0, "scale_factor": 100.0},
 }
@@ -246,6 +251,11 @@ def normalise(raw: Any, src: str = "scenario", base_dir: Path | None = None) -> 
             out["step"]["h_fraction"] = _number(st["h_fraction"], src, "step.h_fraction", positive=True)
         if "allow_unstable" in st:
             out["step"]["allow_unstable"] = _bool(st["allow_unstable"], src, "step.allow_unstable")
+        if "coupling" in st:
+            out["step"]["coupling"] = _coupling(st["coupling"], src, "step.coupling")
+        if "newton_max_factor" in st:
+            out["step"]["newton_max_factor"] = _number(st["newton_max_factor"], src, "step.newton_max_factor",
+                                                       positive=True)
     if "recording" in raw:
         rc = _mapping(raw["recording"], src, "recording", set(DEFAULTS["recording"]))
         if "max_rows" in rc:
@@ -264,6 +274,15 @@ def normalise(raw: Any, src: str = "scenario", base_dir: Path | None = None) -> 
             out["divergence"][k] = _number(v, src, f"divergence.{k}", positive=True)
     check_step(out, src)
     return out
+
+
+COUPLINGS = ("gauss-seidel", "jacobi", "newton")
+
+
+def _coupling(v: Any, src: str, what: str) -> str:
+    if not isinstance(v, str) or v not in COUPLINGS:
+        raise ScenarioError(f"{src}: {what}: expected one of {', '.join(COUPLINGS)}, got {v!r}")
+    return v
 
 
 def check_step(d: dict[str, Any], src: str) -> None:
@@ -304,10 +323,13 @@ class Scenario:
 
     def with_overrides(self, *, T: float | None = None, betas: list[float] | None = None,
                        cases: list[str] | None = None, h: float | None = None,
-                       h_fraction: float | None = None, allow_unstable: bool | None = None) -> "Scenario":
+                       h_fraction: float | None = None, allow_unstable: bool | None = None,
+                       coupling: str | None = None) -> "Scenario":
         """The scenario with command-line overrides applied (validated like the file)."""
         d = copy.deepcopy(self.data)
         src = "command line"
+        if coupling is not None:
+            d["step"]["coupling"] = _coupling(coupling, src, "--coupling")
         if T is not None:
             d["T"] = _number(T, src, "--T", positive=True)
             if d["T"] > MAX_T:

@@ -178,6 +178,7 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     pool = ctx.Pool(processes=jobs, initializer=_worker_init, initargs=(q,))
+    pending: dict[int, Any] = {}
     try:
         order = sorted(plans, key=lambda p: -p.n_steps)
         pending = {p.index: pool.apply_async(_worker_run, (p,)) for p in order}
@@ -198,6 +199,10 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
                     on_case_done(out)
         pool.join()
     except KeyboardInterrupt:
+        # a case whose worker has already returned is finished, even if not yet collected
+        for i, a in list(pending.items()):
+            if a.ready() and a.successful():
+                results[i] = a.get()
         pool.terminate()
         pool.join()
         raise Interrupted([plans_by(plans, i).name for i in sorted(results)],

@@ -97,12 +97,6 @@ def test_libcosim_direct_matches_the_jacobi_run(jacobi_plan):
     assert interop.max_rel_diff(rows[1:], gs[1:]) > 1e-3
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "harness/master.py's coupling='jacobi' (work in progress) feeds the plant u_P(t_k-1) = "
-    "g(x_c(t_k-1), y(t_k-1)), the whole output one step late; libcosim feeds g(x_c(t_k), y(t_k-1)) "
-    "(the output read after the controller's step, before its inputs change): the plant's outputs "
-    "differ by 0.5 %. Fix: in the Jacobi mode read u_P and set it on the plant BEFORE setting the "
-    "controller's new inputs (then remove this marker)."))
 def test_libcosim_matches_the_harness_jacobi_mode(jacobi_plan):
     rows = interop.run_libcosim(jacobi_plan)
     harness_jacobi, src = interop.harness_rows(jacobi_plan, "jacobi")

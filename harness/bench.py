@@ -1,0 +1,403 @@
+"""``python -m harness bench``: the cost per communication step of several masters on the RLED
+pair, and the FMUs' own compute (issue 5).
+
+Setup: the paper's case "caption" at beta = 2, h = 0.5 h_lim rounded DOWN to whole nanoseconds
+(libcosim's clock is an integer number of ns; every master gets the same h), N steps (default
+2e5) from t = 0, each master timed over R repetitions (default 5) with fresh, initialised FMUs;
+the initialisation is not timed. Masters:
+
+  c_loop      the limit: the C kernel calling fmi2GetReal/SetReal/DoStep of the fmpy-loaded FMUs
+              directly, in the master's order, no recording (harness/kernel/fastloop.c fl_bare)
+  fast        our master's fast path: master._loop with loop="c" (the kernel per block of 8192
+              steps, the reference per block with numpy, extrema, decimated recording, checks)
+  python      our master's pure Python reference loop (loop="python"), same recording
+  fmpy_naive  a naive fmpy loop: slave.getReal/setReal/doStep with Python lists every step
+  libcosim    libcosimpy (libcosim's fixed-step algorithm): both FMUs, the 6 connections, the
+              reference held at q_d(0) (not connected). libcosim's fixed-step master steps all
+              slaves in parallel from the values of the previous communication point: a Jacobi
+              coupling (the controller's u_P reaches the plant one step later), not our
+              Gauss-Seidel; at h = 0.5 h_lim that is at the Jacobi limit, so this run is only a
+              cost figure and its trajectory is not compared
+  container   a container FMU made by ``fmucontainer -sequential`` (fmu-manipulation-toolbox) of
+              the two FMUs with the 6 links, its internal step = h, run through fmpy: per step
+              one fmi2SetReal of the reference and one fmi2DoStep, through fmpy's ctypes
+              function pointers as our master calls them
+
+FMU compute: N calls of each FMU's fmi2DoStep alone at h = 1e-6 s, timed in C (fl_time_dostep),
+inputs held; and the floor of the plant's DoStep: its one RK4 sub-step (h <= h_max) is one call of
+the generated rled_rk4 (4 right-hand-side evaluations), timed alone in C from the plant FMU's own
+sources/rled_gen.c compiled as the FMU compiles it (-std=c11 -O2).
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import math
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import zipfile
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from harness import fastloop, master, scenario
+
+ROOT = master.ROOT
+DEFAULT_OUT = ROOT / "results" / "bench.json"
+MASTERS = ("c_loop", "fast", "python", "fmpy_naive", "libcosim", "container")
+
+
+def bench_plan(beta: float, n: int, loop: str, out_dir: Path) -> master.CasePlan:
+    """The paper's caption case at beta, h = 0.5 h_lim rounded down to whole ns, n steps."""
+    d = {"T": 5.0, "betas": [beta], "cases": [{"name": "caption", "q_tilde0_deg": [5.0, -5.0]}]}
+    (plan,) = master.make_plans(scenario.from_dict(d), out_dir, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER,
+                                loop=loop)
+    h_ns = math.floor(0.5 * plan.h_lim * 1e9)
+    plan.h = h_ns * 1e-9
+    plan.n_steps = n
+    plan.T = n * plan.h
+    plan.stride = master.recording_stride(plan.T, plan.h, plan.max_rows, plan.max_dt)
+    return plan
+
+
+def _timed(fn: Callable[[], Any]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------------------------ masters
+
+def run_c_loop(plan: master.CasePlan) -> float:
+    cp = master.initialise(plan, "_bench")
+    try:
+        k = fastloop.Kernel(cp.plant.slave, cp.controller.slave,
+                            (cp.plant.vrs(master.PLANT_OUT), cp.controller.vrs(master.CTRL_IN),
+                             cp.controller.vrs(master.CTRL_OUT), cp.plant.vrs(master.PLANT_IN)),
+                            master.W, (master.OFF_PLANT_OUT, master.OFF_CTRL_IN, master.OFF_CTRL_OUT, 0),
+                            plan.h, False)
+        res: list = []
+        w = _timed(lambda: res.append(k.bare(0, plan.n_steps)))
+        if res[0] is not None:
+            raise RuntimeError(f"c_loop: call {res[0].call} failed at step {res[0].j}")
+        return w
+    finally:
+        cp.free()
+
+
+def run_master_loop(plan: master.CasePlan) -> float:
+    cp = master.initialise(plan, "_bench")
+    try:
+        return _timed(lambda: master._loop(plan, cp, None, plan.stride,
+                                           master.log_indices(plan.n_steps, plan.log_per_decade)))
+    finally:
+        cp.free()
+
+
+def run_fmpy_naive(plan: master.CasePlan) -> float:
+    cp = master.initialise(plan, "_bench")
+    try:
+        P, C = cp.plant.slave, cp.controller.slave
+        v_pout, v_cin = cp.plant.vrs(master.PLANT_OUT), cp.controller.vrs(master.CTRL_IN)
+        v_cout, v_pin = cp.controller.vrs(master.CTRL_OUT), cp.plant.vrs(master.PLANT_IN)
+        h, n = plan.h, plan.n_steps
+        ts = np.arange(n) * h
+        qd, qdd = plan.make_trajectory().evaluate(ts)
+        ref = np.hstack([qd, qdd]).tolist()
+        tl = ts.tolist()
+
+        def loop() -> None:
+            for k in range(n):
+                y = P.getReal(v_pout)
+                C.setReal(v_cin, list(y[2:6]) + ref[k])
+                u = C.getReal(v_cout)
+                P.setReal(v_pin, list(u[:2]))
+                C.doStep(tl[k], h)
+                P.doStep(tl[k], h)
+        return _timed(loop)
+    finally:
+        cp.free()
+
+
+def run_libcosim(plan: master.CasePlan) -> float:
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimSlave import CosimLocalSlave
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    log_output_level(CosimLogLevel.ERROR)
+    cp = master.initialise(plan, "_probe")   # u_hold and the variable references
+    try:
+        u_hold, vr_p, vr_c = cp.u_hold, dict(cp.plant.vr), dict(cp.controller.vr)
+    finally:
+        cp.free()
+    h_ns = round(plan.h * 1e9)
+    ex = CosimExecution.from_step_size(step_size=h_ns)
+    ip = ex.add_local_slave(CosimLocalSlave(fmu_path=str(Path(plan.plant_path).resolve()), instance_name="plant"))
+    ic = ex.add_local_slave(CosimLocalSlave(fmu_path=str(Path(plan.controller_path).resolve()),
+                                            instance_name="controller"))
+    for name, v in (("q0[1]", plan.q0[0]), ("q0[2]", plan.q0[1])):
+        ex.real_initial_value(ip, vr_p[name], v)
+    qd0, qdd0 = plan.make_trajectory()(0.0)
+    for name, v in (("beta", plan.beta), ("u_bar[1]", u_hold[0]), ("u_bar[2]", u_hold[1]),
+                    ("q_d[1]", qd0[0]), ("q_d[2]", qd0[1]), ("q_d_dot[1]", qdd0[0]), ("q_d_dot[2]", qdd0[1])):
+        ex.real_initial_value(ic, vr_c[name], float(v))
+    for fr, fv, to, tv in master.CONNECTIONS:
+        src, dst = (ip, ic) if fr == "plant" else (ic, ip)
+        sv, dv = (vr_p, vr_c) if fr == "plant" else (vr_c, vr_p)
+        ex.connect_real_variables(src, sv[fv], dst, dv[tv])
+    ok = ex.step(1)          # initialisation and the first step, not timed
+    if not ok:
+        raise RuntimeError("libcosim: the first step failed")
+    res: list = []
+    w = _timed(lambda: res.append(ex.step(plan.n_steps)))
+    if not res[0]:
+        raise RuntimeError("libcosim: stepping failed")
+    ex.stop()
+    return w
+
+
+CONTAINER_CSV = """rule;from_fmu;from_port;to_fmu;to_port
+FMU;rled_plant.fmu;;;
+FMU;oya_controller.fmu;;;
+""" + "".join(f"LINK;{'rled_plant' if a == 'plant' else 'oya_controller'}.fmu;{b};"
+              f"{'rled_plant' if c == 'plant' else 'oya_controller'}.fmu;{d}\n"
+              for a, b, c, d in master.CONNECTIONS) + "".join(
+    f"INPUT;;{n};oya_controller.fmu;{n}\n" for n in master.CTRL_IN[4:]) + "".join(
+    f"OUTPUT;rled_plant.fmu;{n};;\n" for n in ("q[1]", "q[2]", "I_P[1]", "I_P[2]"))
+
+
+def make_container(plan: master.CasePlan, work: Path) -> Path:
+    """fmucontainer -sequential of the two FMUs, internal step h; the container's path."""
+    work.mkdir(parents=True, exist_ok=True)
+    shutil.copy(plan.plant_path, work / "rled_plant.fmu")
+    shutil.copy(plan.controller_path, work / "oya_controller.fmu")
+    (work / "pair.csv").write_text(CONTAINER_CSV)
+    exe = Path(sys.executable).parent / "fmucontainer"
+    cmd = [str(exe), "-container", f"pair.csv:{plan.h!r}", "-sequential", "-auto-parameter", "-fmu-directory", "."]
+    r = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+    out = work / "pair.fmu"
+    if r.returncode != 0 or not out.is_file():
+        raise RuntimeError(f"fmucontainer failed: {(r.stderr or r.stdout).strip()[-500:]}")
+    return out
+
+
+def run_container(plan: master.CasePlan, fmu_path: Path, u_hold: list[float]) -> float:
+    from harness.fmu import load
+    f = load(fmu_path, "container")
+    try:
+        s = f.slave
+        sets = {"rled_plant.q0[1]": plan.q0[0], "rled_plant.q0[2]": plan.q0[1],
+                "oya_controller.beta": plan.beta, "oya_controller.u_bar[1]": u_hold[0],
+                "oya_controller.u_bar[2]": u_hold[1]}
+        sets = {k: v for k, v in sets.items() if k in f.vr}
+        f.set(sets)
+        s.setupExperiment(startTime=0.0)
+        s.enterInitializationMode()
+        s.exitInitializationMode()
+        h, n = plan.h, plan.n_steps
+        ts = np.arange(n) * h
+        qd, qdd = plan.make_trajectory().evaluate(ts)
+        ref = np.ascontiguousarray(np.hstack([qd, qdd]))
+        vr = (ctypes.c_uint * 4)(*f.vrs(master.CTRL_IN[4:]))
+        _, cset, cstep = master._raw(f)
+        comp = s.component
+        a_vr, base = ctypes.addressof(vr), ref.ctypes.data
+        tl = ts.tolist()
+
+        def loop() -> None:
+            for k in range(n):
+                if cset(comp, a_vr, 4, base + 32 * k) > 1 or cstep(comp, tl[k], h, 1) > 1:
+                    raise RuntimeError(f"container: failed at step {k}: {f.messages(2)[-1:]}")
+        w = _timed(loop)
+        return w
+    finally:
+        try:
+            f.slave.terminate()
+        except Exception:  # noqa: BLE001
+            pass
+        f.free()
+
+
+# ------------------------------------------------------------------------------- FMU compute
+
+def dostep_ns(plan: master.CasePlan, h: float, n: int) -> dict[str, float]:
+    cp = master.initialise(plan, "_dostep")
+    try:
+        lib = fastloop.library()
+        out = {}
+        # the controller's u_P(0) on the plant, like the loop's first step
+        cp.plant.set({"u_P[1]": cp.u0[0], "u_P[2]": cp.u0[1]})
+        for key, f in (("controller", cp.controller), ("plant", cp.plant)):
+            fm = fastloop.fmi_functions(f.slave)
+            t0 = time.perf_counter()
+            st = lib.fl_time_dostep(ctypes.byref(fm), 0.0, h, n)
+            w = time.perf_counter() - t0
+            if st:
+                raise RuntimeError(f"{key} fmi2DoStep failed ({st}) while timing")
+            out[key] = w / n * 1e9
+        return out
+    finally:
+        cp.free()
+
+
+def rk4_floor_ns(plan: master.CasePlan, n: int, work: Path) -> dict[str, Any]:
+    """ns per rled_rk4 call, compiled from the plant FMU's sources/ like the FMU."""
+    src = work / "plant_sources"
+    with zipfile.ZipFile(plan.plant_path) as z:
+        z.extractall(src)
+    s = src / "sources"
+    so = work / "rk4floor.so"
+    gen_o, drv_o = work / "rled_gen.o", work / "rk4_floor.o"
+    for cmd in (["gcc", "-std=c11", "-O2", "-fPIC", f"-I{s}", "-c", str(s / "rled_gen.c"), "-o", str(gen_o)],
+                ["gcc", "-std=c11", "-O2", "-fPIC", "-Wall", "-Wextra", "-Werror", f"-I{s}", "-c",
+                 str(fastloop.SRC_DIR / "rk4_floor.c"), "-o", str(drv_o)],
+                ["gcc", "-shared", "-o", str(so), str(gen_o), str(drv_o), "-lm"]):
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode:
+            raise RuntimeError(f"{' '.join(cmd)}: {r.stderr.strip()[-400:]}")
+    lib = ctypes.CDLL(str(so))
+    sizes = (ctypes.c_longlong * 5)()
+    lib.fl_rk4_sizes(sizes)
+    nx, nu, nt, npar = sizes[0], sizes[1], sizes[2], sizes[3]
+    cp = master.initialise(plan, "_rk4")
+    try:
+        pp = cp.plant_parameters
+        x0 = [plan.q0[0], plan.q0[1], 0.0, 0.0, cp.y0["I_P[1]"], cp.y0["I_P[2]"]][:nx]
+        u = cp.u0[:nu]
+    finally:
+        cp.free()
+    D = ctypes.c_double
+    x = (D * nx)(*x0)
+    ua = (D * nu)(*u)
+    tau = (D * nt)()
+    # the parameter vector's layout is the generator's; physical values (1.0 where unknown) only
+    # keep the arithmetic in the normal range: the cost does not depend on them
+    par = (D * npar)(*([1.0] * npar))
+    lib.fl_rk4_time.restype = D
+    lib.fl_rk4_time.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                ctypes.c_void_p, D]
+    if nx > 64:
+        raise RuntimeError(f"rled_rk4 has {nx} states (the driver takes at most 64)")
+    w = lib.fl_rk4_time(n, ctypes.addressof(x), ctypes.addressof(ua), ctypes.addressof(tau),
+                        ctypes.addressof(par), 1e-6)
+    del pp
+    return {"ns_per_rk4_substep": w / n * 1e9, "rhs_evaluations_per_substep": 4,
+            "ns_per_rhs_evaluation": w / n * 1e9 / 4, "n_params": int(npar)}
+
+
+# ---------------------------------------------------------------------------------------- main
+
+def _stats(xs: list[float]) -> dict[str, Any]:
+    return {"median": statistics.median(xs), "min": min(xs), "max": max(xs),
+            "spread": (max(xs) - min(xs)), "runs": xs}
+
+
+def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list[str] | None = None,
+              dostep_calls: int = 1_000_000, log: Callable[[str], None] = print) -> dict[str, Any]:
+    work = Path(tempfile.mkdtemp(prefix="harness-bench-"))
+    try:
+        plan_c = bench_plan(beta, steps, "c", work)
+        plan_py = bench_plan(beta, steps, "python", work)
+        log(f"bench: RLED pair, caption case, beta = {beta:g}, h = {plan_c.h * 1e9:.0f} ns "
+            f"(0.5 h_lim = {0.5 * plan_c.h_lim * 1e9:.1f} ns, rounded down to whole ns), {steps:,} steps, "
+            f"{reps} repetitions")
+        cp = master.initialise(plan_c, "_uhold")
+        u_hold = list(cp.u_hold)
+        cp.free()
+        runners: dict[str, Callable[[], float]] = {
+            "c_loop": lambda: run_c_loop(plan_c), "fast": lambda: run_master_loop(plan_c),
+            "python": lambda: run_master_loop(plan_py), "fmpy_naive": lambda: run_fmpy_naive(plan_py),
+            "libcosim": lambda: run_libcosim(plan_c)}
+        notes: dict[str, str] = {
+            "libcosim": "libcosimpy fixed-step execution: Jacobi-like (every slave steps from the previous "
+                        "communication point's values; u_P reaches the plant one step late); reference held "
+                        "at q_d(0); cost only, trajectory not compared",
+            "container": "fmucontainer -sequential, internal step = h; per step one fmi2SetReal (reference) + "
+                         "one fmi2DoStep through fmpy's ctypes pointers"}
+        try:
+            cont = make_container(plan_c, work / "container")
+            runners["container"] = lambda: run_container(plan_c, cont, u_hold)
+        except Exception as exc:  # noqa: BLE001
+            notes["container"] = f"not run: {exc}"
+        results: dict[str, Any] = {}
+        for name in MASTERS:
+            if only and name not in only:
+                continue
+            if name not in runners:
+                log(f"  {name:<11} skipped: {notes.get(name)}")
+                continue
+            try:
+                us = [runners[name]() / steps * 1e6 for _ in range(reps)]
+            except Exception as exc:  # noqa: BLE001
+                notes[name] = f"failed: {type(exc).__name__}: {exc}"
+                log(f"  {name:<11} failed: {exc}")
+                continue
+            results[name] = _stats(us)
+            log(f"  {name:<11} {results[name]['median']:8.3f} us/step  "
+                f"(min {results[name]['min']:.3f}, max {results[name]['max']:.3f})")
+        ref_fast = results.get("fast", {}).get("median")
+        ref_c = results.get("c_loop", {}).get("median")
+        for r in results.values():
+            r["ratio_to_fast"] = r["median"] / ref_fast if ref_fast else None
+            r["ratio_to_c_loop"] = r["median"] / ref_c if ref_c else None
+        log("")
+        log(f"  {'master':<11} {'us/step':>9} {'spread':>8} {'x fast':>8} {'x C loop':>9}")
+        for name, r in results.items():
+            log(f"  {name:<11} {r['median']:9.3f} {r['spread']:8.3f} {r['ratio_to_fast'] or math.nan:8.2f} "
+                f"{r['ratio_to_c_loop'] or math.nan:9.2f}")
+        for name, note in notes.items():
+            log(f"  note {name}: {note}")
+        compute = dostep_ns(plan_c, 1e-6, dostep_calls)
+        try:
+            floor = rk4_floor_ns(plan_c, dostep_calls, work)
+        except Exception as exc:  # noqa: BLE001
+            floor = {"error": str(exc)}
+        compute_out = {"h": 1e-6, "calls": dostep_calls, "ns_per_plant_dostep": compute["plant"],
+                       "ns_per_controller_dostep": compute["controller"], "plant_floor": floor}
+        if "ns_per_rk4_substep" in floor:
+            compute_out["plant_dostep_over_floor"] = compute["plant"] / floor["ns_per_rk4_substep"]
+        log("")
+        log(f"  FMU compute at h = 1e-6 s ({dostep_calls:,} calls each, timed in C): plant fmi2DoStep "
+            f"{compute['plant']:.0f} ns, controller fmi2DoStep {compute['controller']:.0f} ns")
+        if "ns_per_rk4_substep" in floor:
+            log(f"  plant floor: one RK4 sub-step (rled_rk4, 4 RHS evaluations) {floor['ns_per_rk4_substep']:.0f} ns "
+                f"({floor['ns_per_rhs_evaluation']:.0f} ns per RHS); plant DoStep / floor = "
+                f"{compute_out['plant_dostep_over_floor']:.2f}")
+        else:
+            log(f"  plant floor: not measured ({floor.get('error')})")
+        return {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                            "cpus": os.cpu_count(), "python": platform.python_version()},
+                "setup": {"case": plan_c.name, "beta": beta, "h": plan_c.h, "h_lim": plan_c.h_lim, "steps": steps,
+                          "repetitions": reps, "coupling_ours": "gauss-seidel"},
+                "us_per_step": results, "notes": notes, "fmu_compute": compute_out}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m harness bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("-o", "--out", default=str(DEFAULT_OUT), help="JSON output (default: results/bench.json)")
+    p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition")
+    p.add_argument("--reps", type=int, default=5, help="repetitions per master (at least 5 for the issue)")
+    p.add_argument("--beta", type=float, default=2.0)
+    p.add_argument("--only", help=f"comma-separated subset of {', '.join(MASTERS)}")
+    p.add_argument("--dostep-calls", type=int, default=1_000_000)
+    a = p.parse_args(argv)
+    res = run_bench(a.steps, a.reps, a.beta, [x for x in a.only.split(",") if x] if a.only else None,
+                    a.dostep_calls)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2) + "\n")
+    print(f"bench: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,166 @@
+"""ctypes binding of the C stepping kernel (harness/kernel/fastloop.c).
+
+The kernel runs the master's inner loop (harness/master.py) in C: it calls the FMUs' own
+fmi2GetReal / fmi2SetReal / fmi2DoStep, the function pointers of the libraries fmpy loaded,
+with the components fmpy instantiated, in exactly the order of the Python reference loop, and
+writes the same block buffer. fmpy still extracts, loads, instantiates and initialises.
+
+The shared library is built by ``./build.sh`` (``python -m harness.fastloop build``) into
+``build/kernel/libfastloop.so`` with ``gcc -O2 -Wall -Wextra -Werror``; when it is missing or
+older than its sources it is (re)built on first use (atomically, so parallel workers may race).
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+SRC_DIR = Path(__file__).resolve().parent / "kernel"
+SOURCES = [SRC_DIR / "fastloop.c", SRC_DIR / "fastloop.h"]
+DEFAULT_LIB = ROOT / "build" / "kernel" / "libfastloop.so"
+CFLAGS = ["-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC"]
+
+
+class KernelError(RuntimeError):
+    """The kernel cannot be built or loaded."""
+
+
+def build(out: Path = DEFAULT_LIB, cc: str | None = None) -> Path:
+    """Compile the kernel into out (atomically); the path."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".libfastloop.", suffix=".so", dir=out.parent)
+    os.close(fd)
+    cmd = [cc or os.environ.get("CC", "gcc"), *CFLAGS, str(SRC_DIR / "fastloop.c"), "-o", tmp]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise KernelError(f"building the kernel failed: {' '.join(cmd)}\n{r.stderr.strip()}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def _stale(lib: Path) -> bool:
+    if not lib.is_file():
+        return True
+    m = lib.stat().st_mtime
+    return any(s.stat().st_mtime > m for s in SOURCES)
+
+
+class fl_fmu(ctypes.Structure):
+    _fields_ = [("comp", ctypes.c_void_p), ("get", ctypes.c_void_p), ("set", ctypes.c_void_p),
+                ("step", ctypes.c_void_p)]
+
+
+class fl_config(ctypes.Structure):
+    _fields_ = [("plant", fl_fmu), ("ctrl", fl_fmu),
+                ("vr_pout", ctypes.c_void_p), ("vr_cin", ctypes.c_void_p), ("vr_cout", ctypes.c_void_p),
+                ("vr_pin", ctypes.c_void_p),
+                ("n_pout", ctypes.c_size_t), ("n_cin", ctypes.c_size_t), ("n_cout", ctypes.c_size_t),
+                ("n_pin", ctypes.c_size_t), ("width", ctypes.c_size_t), ("off_pout", ctypes.c_size_t),
+                ("off_cin", ctypes.c_size_t), ("off_cout", ctypes.c_size_t), ("off_u", ctypes.c_size_t),
+                ("h", ctypes.c_double), ("jacobi", ctypes.c_int)]
+
+
+class fl_result(ctypes.Structure):
+    _fields_ = [("failed", ctypes.c_int), ("j", ctypes.c_longlong), ("call", ctypes.c_int),
+                ("status", ctypes.c_int)]
+
+
+_LIB: Any = None
+
+
+def library(path: Path | None = None) -> Any:
+    """The loaded kernel (built first if missing or stale)."""
+    global _LIB
+    if _LIB is not None and path is None:
+        return _LIB
+    lib_path = Path(path or os.environ.get("HARNESS_FASTLOOP_LIB", DEFAULT_LIB))
+    if _stale(lib_path):
+        try:
+            build(lib_path)
+        except (OSError, KernelError) as exc:
+            raise KernelError(f"the C kernel {lib_path} is missing and cannot be built: {exc} "
+                              f"(run ./build.sh, or use the Python loop)") from None
+    lib = ctypes.CDLL(str(lib_path))
+    P = ctypes.POINTER
+    lib.fl_block.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong,
+                             ctypes.c_void_p, ctypes.c_void_p, P(fl_result)]
+    lib.fl_block.restype = ctypes.c_int
+    lib.fl_bare.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p,
+                            ctypes.c_void_p, P(fl_result)]
+    lib.fl_bare.restype = ctypes.c_int
+    lib.fl_time_dostep.argtypes = [P(fl_fmu), ctypes.c_double, ctypes.c_double, ctypes.c_longlong]
+    lib.fl_time_dostep.restype = ctypes.c_int
+    if path is None:
+        _LIB = lib
+    return lib
+
+
+def fmi_functions(slave: Any) -> fl_fmu:
+    """The component and the fmi2GetReal/SetReal/DoStep addresses of an fmpy FMU2Slave."""
+    f = slave._functions
+    addr = {n: ctypes.cast(f[n], ctypes.c_void_p).value for n in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep")}
+    comp = slave.component
+    comp = comp if isinstance(comp, int) else ctypes.cast(comp, ctypes.c_void_p).value
+    return fl_fmu(comp, addr["fmi2GetReal"], addr["fmi2SetReal"], addr["fmi2DoStep"])
+
+
+class Kernel:
+    """One coupled pair's configuration, ready to run blocks."""
+
+    def __init__(self, plant_slave: Any, ctrl_slave: Any, vrs: tuple[list[int], list[int], list[int], list[int]],
+                 width: int, offsets: tuple[int, int, int, int], h: float, jacobi: bool) -> None:
+        self.lib = library()
+        VR = ctypes.c_uint
+        self._vr = [(VR * len(v))(*v) for v in vrs]
+        c = fl_config()
+        c.plant, c.ctrl = fmi_functions(plant_slave), fmi_functions(ctrl_slave)
+        c.vr_pout, c.vr_cin, c.vr_cout, c.vr_pin = (ctypes.addressof(a) for a in self._vr)
+        c.n_pout, c.n_cin, c.n_cout, c.n_pin = (len(v) for v in vrs)
+        c.width = width
+        c.off_pout, c.off_cin, c.off_cout, c.off_u = offsets
+        c.h, c.jacobi = h, int(bool(jacobi))
+        self.cfg = c
+        self.u_prev = (ctypes.c_double * len(vrs[3]))()
+        self.res = fl_result()
+        self._cfg_p = ctypes.byref(self.cfg)
+        self._res_p = ctypes.byref(self.res)
+
+    def block(self, k0: int, m: int, steps: int, buf_addr: int) -> fl_result | None:
+        """Run one block; None on success, else the failure (row j, call 0..5, status)."""
+        if self.lib.fl_block(self._cfg_p, k0, m, steps, buf_addr, ctypes.addressof(self.u_prev), self._res_p):
+            return self.res
+        return None
+
+    def bare(self, k0: int, steps: int) -> fl_result | None:
+        row = (ctypes.c_double * self.cfg.width)()
+        if self.lib.fl_bare(self._cfg_p, k0, steps, ctypes.addressof(row), ctypes.addressof(self.u_prev),
+                            self._res_p):
+            return self.res
+        return None
+
+
+def main(argv: list[str]) -> int:
+    if argv[:1] == ["build"]:
+        out = Path(argv[1]) if len(argv) > 1 else DEFAULT_LIB
+        try:
+            print(f"fastloop: {build(out)}")
+        except KernelError as exc:
+            sys.stderr.write(f"{exc}\n")
+            return 1
+        return 0
+    sys.stderr.write("usage: python -m harness.fastloop build [OUT.so]\n")
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
