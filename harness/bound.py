@@ -84,15 +84,12 @@ def _symbolic() -> dict[str, ca.Function]:
     }
 
 
-def _unit(angle: float) -> np.ndarray:
-    return np.array([np.cos(angle), np.sin(angle)])
-
-
-def _sup(fun, grid_axes: list[np.ndarray]) -> float:
-    """sup of fun(z) over a periodic box: the best of a grid, refined by Nelder-Mead."""
+def _sup(fun, grid_fun, grid_axes: list[np.ndarray]) -> float:  # noqa: ANN001
+    """sup of fun(z) over a periodic box: the best of a grid (grid_fun: all points at once),
+    refined by Nelder-Mead from there."""
     mesh = np.meshgrid(*grid_axes, indexing="ij")
     pts = np.stack([m.ravel() for m in mesh], axis=1)
-    vals = np.array([fun(z) for z in pts])
+    vals = np.asarray(grid_fun(pts), dtype=float)
     z0 = pts[int(np.argmax(vals))]
     res = minimize(lambda z: -fun(z), z0, method="Nelder-Mead",
                    options={"xatol": 1e-10, "fatol": 1e-13, "maxiter": 4000})
@@ -103,10 +100,30 @@ def _turn(n: int) -> np.ndarray:
     return np.linspace(-np.pi, np.pi, n)
 
 
+def _batch(f: ca.Function, p: list[float], *cols: np.ndarray) -> np.ndarray:
+    """f(*cols, p) at n points in one mapped call (each col an (n, k) array): (n, rows, columns)."""
+    n = cols[0].shape[0]
+    out = np.array(f.map(n)(*[np.asarray(c, dtype=float).T for c in cols], np.tile(np.asarray(p)[:, None], (1, n))))
+    return out.reshape(f.size1_out(0), n, f.size2_out(0)).transpose(1, 0, 2)
+
+
+def _units(angles: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.cos(angles), np.sin(angles)])
+
+
+def _bilinear_norms(f: ca.Function, p: list[float], pts: np.ndarray) -> np.ndarray:
+    """sup over unit y of |f(q, x, y)| (a spectral norm) at points (q1, q2, angle of x)."""
+    n = pts.shape[0]
+    Q, X = pts[:, :2], _units(pts[:, 2])
+    cols = [_batch(f, p, Q, X, np.tile(e, (n, 1))) for e in np.eye(2)]
+    return np.linalg.norm(np.concatenate(cols, axis=2), ord=2, axis=(1, 2))
+
+
 def min_eig_mass(p: list[float]) -> float:
     """rho_Pm = min over q of lambda_min(M_P(q))."""
     M = _symbolic()["M"]
-    return -_sup(lambda z: -float(np.linalg.eigvalsh(np.array(M(z, p)))[0]), [_turn(GRID), _turn(GRID)])
+    return -_sup(lambda z: -float(np.linalg.eigvalsh(np.array(M(z, p)))[0]),
+                 lambda pts: -np.linalg.eigvalsh(_batch(M, p, pts))[:, 0], [_turn(GRID), _turn(GRID)])
 
 
 def bound_constants(plant: dict[str, float], rho_d1: float) -> BoundConstants:
@@ -116,25 +133,17 @@ def bound_constants(plant: dict[str, float], rho_d1: float) -> BoundConstants:
     fn = _symbolic()
     rho_Pm = min_eig_mass(p)
     rho_m = _sup(lambda z: float(np.linalg.eigvalsh(np.array(fn["M"](z, p)))[-1]),
+                 lambda pts: np.linalg.eigvalsh(_batch(fn["M"], p, pts))[:, -1],
                  [_turn(GRID), _turn(GRID)]) / rho_Pm
-
-    def b_norm(z: np.ndarray) -> float:
-        # sup over unit y of |B(q, x) y| is the spectral norm of B(q, x)
-        q, x = z[:2], _unit(z[2])
-        cols = [np.array(fn["Bxy"](q, x, e, p)).ravel() for e in np.eye(2)]
-        return float(np.linalg.norm(np.column_stack(cols), 2))
-
     angles = np.linspace(0.0, np.pi, ANGLE_GRID)
     coarse = [_turn(GRID // 4), _turn(GRID // 4), angles]
-    rho_b = _sup(b_norm, coarse) / rho_Pm
-
-    def f_norm(z: np.ndarray) -> float:
-        q, a = z[:2], _unit(z[2])
-        cols = [np.array(fn["f"](q, a, e, p)).ravel() for e in np.eye(2)]
-        return float(np.linalg.norm(np.column_stack(cols), 2))
-
-    rho_f = _sup(f_norm, coarse) / rho_Pm
+    # sup over unit y of |B(q, x) y|, |f(q, a, b)| over unit b: spectral norms of the matrices
+    rho_b = _sup(lambda z: float(_bilinear_norms(fn["Bxy"], p, z[None, :])[0]),
+                 lambda pts: _bilinear_norms(fn["Bxy"], p, pts), coarse) / rho_Pm
+    rho_f = _sup(lambda z: float(_bilinear_norms(fn["f"], p, z[None, :])[0]),
+                 lambda pts: _bilinear_norms(fn["f"], p, pts), coarse) / rho_Pm
     rho_g1 = _sup(lambda z: float(np.linalg.norm(np.array(fn["dg"](z, p)), 2)),
+                  lambda pts: np.linalg.norm(_batch(fn["dg"], p, pts), ord=2, axis=(1, 2)),
                   [_turn(GRID), _turn(GRID)]) / rho_Pm
     rho_q4 = float(np.sqrt(rho_m + rho_g1 + rho_f * rho_d1))      # (26)
     eps_q = 3 * rho_m + rho_f + 4 * rho_b * rho_d1 + 5 + rho_q4**2  # (34), first line
