@@ -353,7 +353,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:  # its own options (argparse's REMAINDER would not pass --help on)
         from harness import bench
-        return bench.main(argv[1:])
+        try:
+            return bench.main(argv[1:])
+        except (MasterError, ValueError, OSError) as exc:
+            sys.stderr.write(f"harness: error: {exc}\n")
+            return EXIT_BAD_INPUT
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

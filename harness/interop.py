@@ -13,10 +13,8 @@ has direct feedthrough):
                   [t_k, t_k+1) with u = g(x_c(t_k), y(t_{k-1})): one step of delay on the
                   measurement. The current loop I_{k+1} = a I_k - b I_{k-1} (a = e^(-Rh/L),
                   b = (gamma_I/R)(1 - a)) is stable only for b < 1, i.e. h < (L/R) ln(gamma_I /
-                  (gamma_I - R)) ~ L/gamma_I: about half of the Gauss-Seidel h_lim.
-                  (harness/master.py's coupling="jacobi", as of this writing, delays the WHOLE
-                  output instead, u = g(x_c(t_k-1), y(t_k-1)): same limit, but not libcosim's
-                  numbers; tests/test_interop.py holds that as an expected failure.)
+                  (gamma_I - R)) ~ L/gamma_I: about half of the Gauss-Seidel h_lim. The
+                  master's coupling="jacobi" is this scheme.
 ``plant-first``   fmucontainer -sequential with the plant listed first: the plant steps with u,
                   its new outputs y(t_k+1) are passed on, the controller steps [t_k, t_k+1) with
                   y(t_k+1), and u is read after its step: u_k = g(x_c(t_k), y(t_k)), as in
@@ -199,21 +197,14 @@ def loop(plan: master.CasePlan, scheme: str, clock: str = "harness") -> np.ndarr
 
 def harness_rows(plan: master.CasePlan, coupling: str = "gauss-seidel") -> tuple[np.ndarray, str]:
     """The harness master's own run of the plan, every step, as ROW_COLUMNS rows, and where the
-    rows came from. ``coupling="jacobi"`` uses the master's Jacobi mode when harness/master.py has
-    one (a ``coupling`` field of CasePlan); without one it falls back to ``loop(plan, "jacobi")``
-    (a STOP-GAP, named in the second return value so that the tests say which one ran). Note:
-    the master records u_P as computed at t_k, which in its Jacobi mode is not the u_P applied
-    over [t_k, t_k+1): compare the plant's columns."""
-    if coupling == "gauss-seidel":
-        sim = master.simulate(plan, record_every_step=True)
-        return _from_csv_columns(sim.rows), "harness.master.simulate (gauss-seidel)"
-    if coupling == "jacobi":
-        if "coupling" in getattr(master.CasePlan, "__dataclass_fields__", {}):
-            plan = master.prepare(master.CasePlan(**{**master.plan_dict(plan), "coupling": "jacobi"}))
-            sim = master.simulate(plan, record_every_step=True)
-            return _from_csv_columns(sim.rows), "harness.master.simulate (jacobi)"
-        return loop(plan, "jacobi"), "STOP-GAP harness.interop.loop(plan, 'jacobi') (master has no Jacobi mode yet)"
-    raise ValueError(f"coupling: 'gauss-seidel' or 'jacobi', got {coupling!r}")
+    rows came from. Note: the master records u_P as computed at t_k, which in its Jacobi mode is
+    not the u_P applied over [t_k, t_k+1): compare the plant's columns."""
+    if coupling not in ("gauss-seidel", "jacobi"):
+        raise ValueError(f"coupling: 'gauss-seidel' or 'jacobi', got {coupling!r}")
+    if coupling != plan.coupling:
+        plan = master.prepare(master.CasePlan(**{**master.plan_dict(plan), "coupling": coupling}))
+    sim = master.simulate(plan, record_every_step=True)
+    return _from_csv_columns(sim.rows), f"harness.master.simulate ({coupling})"
 
 
 def _from_csv_columns(rec: np.ndarray) -> np.ndarray:

@@ -509,6 +509,9 @@ def prepare(plan: CasePlan) -> CasePlan:
         plan.h_lim, plan.gamma_I, plan.warnings = cp.limit(plan.coupling), cp.gamma_I, list(cp.warnings)
     finally:
         cp.free()
+    if plan.coupling == "newton" and plan.h_requested is not None:
+        raise InputError(f"{plan.name}: a fixed step h does not apply to the Newton coupling (its macro "
+                         f"steps grow up to step.newton_max_factor h_lim)")
     if plan.coupling == "newton":  # macro steps grow from h_lim to newton_max_factor h_lim
         plan.h = min(plan.newton_max_factor * plan.h_lim, plan.T)
         plan.n_steps = max(1, math.ceil(plan.T / plan.h))  # at least: the policy starts small
@@ -546,7 +549,7 @@ def simulate(plan: CasePlan, progress: Callable[[int], None] | None = None,
     """Run one case; the recorded rows and the summary entry (without writing anything)."""
     if plan.coupling == "newton":
         from harness import newton
-        return newton.simulate(plan, h_first=plan.h_lim, h_max=plan.h)
+        return newton.simulate(plan, h_first=min(plan.h_lim, plan.h), h_max=plan.h)
     t_wall = time.perf_counter()
     cp = initialise(plan, f"_{plan.index}")
     if abs(cp.limit(plan.coupling) - plan.h_lim) > 1e-12 * plan.h_lim:
@@ -789,7 +792,8 @@ def _check_block(plan: CasePlan, blk: np.ndarray, ks: np.ndarray, h: float, vali
     elif failed is not None:
         # the failed row: the plant outputs are valid if the failure came after reading them,
         # the controller outputs if after reading those
-        part = (_PLANT_COLS if failed.call >= 1 else []) + (_CTRL_COLS if failed.call >= 3 else [])
+        ctrl_from = 4 if plan.coupling == "jacobi" else 3  # Jacobi's call 3 comes before the controller row
+        part = (_PLANT_COLS if failed.call >= 1 else []) + (_CTRL_COLS if failed.call >= ctrl_from else [])
         r = failed.j
         for c in part:
             v = blk[r, c]

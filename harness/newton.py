@@ -20,7 +20,8 @@ and halved, at most MAX_HALVINGS times in a row; then the run stops with a clear
 What it models: the explicit master is a digital implementation sampled at 1/h; this one
 approximates the continuous-time closed loop that Theorem 2 is about (the controller sees the
 continuous q(t), reconstructed by the master from the plant's q and q_dot at the step ends; the
-control law itself never uses q_dot). Extrema are taken at the macro-step ends.
+control law itself never uses q_dot). Extrema are taken at the macro-step ends; the peak of
+||q_tilde|| also at 8 interior points of each step, on the cubics the controller saw.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from fmpy.fmi1 import FMICallException
 
 from harness import master
 from harness.master import PLANT_OUT, RunError
@@ -86,7 +88,7 @@ class _State:
 
 
 class NewtonMaster:
-    def __init__(self, cp: master.Coupled, traj, tau_dist: list[float]) -> None:  # noqa: ANN001
+    def __init__(self, cp: master.Coupled, traj) -> None:  # noqa: ANN001
         self.P, self.C = cp.plant, cp.controller
         self.traj = traj
         self.counts = Counts()
@@ -113,15 +115,15 @@ class NewtonMaster:
         self.P.slave.doStep(t, H)
         self.counts.plant_steps += 1
         y1 = self.plant_outputs()
-        qd0, qdd0 = ref0
-        qd1, qdd1 = ref1
+        qd0, qd_dot0 = ref0
+        qd1, qd_dot1 = ref1
         dq = hermite_derivatives(y0[2:4], y0[0:2], y1[2:4], y1[0:2], H)
-        dd = hermite_derivatives(qd0, qdd0, qd1, qdd1, H)
+        dd = hermite_derivatives(qd0, qd_dot0, qd1, qd_dot1, H)
         self.C.slave.setRealInputDerivatives(self.c_der_vr, self.c_der_order,
                                              [*dq[0], *dq[1], *dd[0], *dd[1]])
         self.C.slave.doStep(t, H)
         self.counts.controller_steps += 1
-        self.C.slave.setReal(self.c_in, [*y1[2:4], *y1[4:6], *qd1, *qdd1])
+        self.C.slave.setReal(self.c_in, [*y1[2:4], *y1[4:6], *qd1, *qd_dot1])
         out = np.array(self.C.slave.getReal(self.c_out))
         return out[:2], out, y1
 
@@ -133,18 +135,23 @@ class NewtonMaster:
         rollback = False
         for _ in range(MAX_ITER):
             self.counts.newton_iterations += 1
-            uc, out, y1 = self.evaluate(t, H, u, y0, ref0, ref1, rollback)
-            rollback = True
-            r = u - uc
-            if np.all(np.isfinite(r)) and np.linalg.norm(r) <= NEWTON_TOL * (1.0 + np.linalg.norm(u)):
-                return u, out, y1
-            J = np.empty((2, 2))
-            for j in range(2):
-                du = FD_REL * (1.0 + abs(u[j]))
-                up = u.copy()
-                up[j] += du
-                ucp, _, _ = self.evaluate(t, H, up, y0, ref0, ref1, True)
-                J[:, j] = ((up - ucp) - r) / du
+            try:  # an FMU refusing a wild iterate is a non-convergence: roll back and halve
+                uc, out, y1 = self.evaluate(t, H, u, y0, ref0, ref1, rollback)
+                rollback = True
+                r = u - uc
+                if not np.all(np.isfinite(r)):
+                    break
+                if np.linalg.norm(r) <= NEWTON_TOL * (1.0 + np.linalg.norm(u)):
+                    return u, out, y1
+                J = np.empty((2, 2))
+                for j in range(2):
+                    du = FD_REL * (1.0 + abs(u[j]))
+                    up = u.copy()
+                    up[j] += du
+                    ucp, _, _ = self.evaluate(t, H, up, y0, ref0, ref1, True)
+                    J[:, j] = ((up - ucp) - r) / du
+            except FMICallException:
+                break
             try:
                 step = np.linalg.solve(J, r)
             except np.linalg.LinAlgError:
@@ -162,17 +169,34 @@ class NewtonMaster:
         self.sC.free()
 
 
-def run(cp: master.Coupled, traj, T: float, h_first: float, h_max: float, tau_dist: list[float],  # noqa: ANN001
+INTERIOR = np.linspace(0.0, 1.0, 10)[1:-1]  # where the peak of ||q_tilde|| is also looked for
+
+
+def interior_peak(y0: np.ndarray, y1: np.ndarray, ref0, ref1, t: float, H: float) -> tuple[float, float]:  # noqa: ANN001
+    """max ||q_tilde|| (and its time) at 8 interior points of a macro step, on the Hermite cubics
+    of q (through the plant's q, q_dot) and of q_d (through the reference) that the controller saw."""
+    tau = INTERIOR * H
+    powers = np.vstack([tau, tau**2 / 2.0, tau**3 / 6.0])          # Taylor terms of orders 1-3
+    dq = hermite_derivatives(y0[2:4], y0[0:2], y1[2:4], y1[0:2], H)
+    dd = hermite_derivatives(ref0[0], ref0[1], ref1[0], ref1[1], H)
+    qt = (y0[2:4] - ref0[0])[:, None] + (dq - dd) @ powers       # (2, n)
+    n = np.hypot(qt[0], qt[1])
+    k = int(np.argmax(n))
+    return float(n[k]), float(t + tau[k])
+
+
+def run(cp: master.Coupled, traj, T: float, h_first: float, h_max: float,  # noqa: ANN001
         progress: Callable[[float], None] | None = None) -> tuple[np.ndarray, dict, Counts]:
     """Run [0, T]; the rows (results.COLUMNS, one per macro step) and the extrema."""
-    nm = NewtonMaster(cp, traj, tau_dist)
+    nm = NewtonMaster(cp, traj)
+    peak = (0.0, 0.0)
     try:
         y = nm.plant_outputs()
-        qd, qdd = traj(0.0)
-        nm.C.slave.setReal(nm.c_in, [*y[2:4], *y[4:6], *qd, *qdd])
+        qd, qd_dot = traj(0.0)
+        nm.C.slave.setReal(nm.c_in, [*y[2:4], *y[4:6], *qd, *qd_dot])
         out = np.array(nm.C.slave.getReal(nm.c_out))
         u = out[:2].copy()
-        rows = [_row(0.0, qd, qdd, y, out)]
+        rows = [_row(0.0, qd, qd_dot, y, out)]
         t, H, halvings = 0.0, h_first, 0
         while t < T * (1.0 - 1e-14):
             Hs = min(H, T - t)
@@ -186,11 +210,13 @@ def run(cp: master.Coupled, traj, T: float, h_first: float, h_max: float, tau_di
                 H = Hs / 2.0
                 continue
             halvings = 0
+            y_start = y
             u, out, y = res
+            peak = max(peak, interior_peak(y_start, y, traj(t), traj(t + Hs), t, Hs))
             t = t + Hs
             nm.counts.macro_steps += 1
-            qd, qdd = traj(t)
-            rows.append(_row(t, qd, qdd, y, out))
+            qd, qd_dot = traj(t)
+            rows.append(_row(t, qd, qd_dot, y, out))
             if not np.all(np.isfinite(rows[-1])):
                 raise RunError(f"Newton master: non-finite values at t = {t:.9g} s")
             H = min(2.0 * Hs, h_max)
@@ -199,20 +225,22 @@ def run(cp: master.Coupled, traj, T: float, h_first: float, h_max: float, tau_di
     finally:
         nm.free()
     arr = np.array(rows)
-    return arr, _extrema(arr), nm.counts
+    return arr, _extrema(arr, peak), nm.counts
 
 
-def _row(t: float, qd: np.ndarray, qdd: np.ndarray, y: np.ndarray, out: np.ndarray) -> list[float]:
+def _row(t: float, qd: np.ndarray, qd_dot: np.ndarray, y: np.ndarray, out: np.ndarray) -> list[float]:
     q = y[2:4]
-    return [t, qd[0], qd[1], qdd[0], qdd[1], q[0], q[1], y[0], y[1], y[4], y[5], out[0], out[1], out[2], out[3],
-            math.hypot(q[0] - qd[0], q[1] - qd[1])]
+    return [t, qd[0], qd[1], qd_dot[0], qd_dot[1], q[0], q[1], y[0], y[1], y[4], y[5], out[0], out[1], out[2],
+            out[3], math.hypot(q[0] - qd[0], q[1] - qd[1])]
 
 
-def _extrema(arr: np.ndarray) -> dict:
+def _extrema(arr: np.ndarray, interior: tuple[float, float]) -> dict:
+    """Peaks at the macro-step ends; for ||q_tilde|| also inside the steps (interior_peak)."""
     col = {c: i for i, c in enumerate(COLUMNS)}
     n = arr[:, col["q_tilde_norm"]]
     k = int(np.argmax(n))
-    return {"max_q_tilde_norm": float(n[k]), "t_max_q_tilde_norm": float(arr[k, 0]),
+    peak = max((float(n[k]), float(arr[k, 0])), interior)
+    return {"max_q_tilde_norm": peak[0], "t_max_q_tilde_norm": peak[1],
             "q_tilde_norm_T": float(n[-1]),
             "peak_abs_u_P": [float(np.max(np.abs(arr[:, col[f"u_P[{i}]"]]))) for i in (1, 2)],
             "peak_abs_I_P": [float(np.max(np.abs(arr[:, col[f"I_P[{i}]"]]))) for i in (1, 2)]}
@@ -223,7 +251,7 @@ def simulate(plan: master.CasePlan, h_first: float, h_max: float) -> master.Simu
     t_wall = time.perf_counter()
     cp = master.initialise(plan, f"_{plan.index}")
     try:
-        rows, ex, counts = run(cp, plan.make_trajectory(), plan.T, h_first, h_max, plan.tau_dist)
+        rows, ex, counts = run(cp, plan.make_trajectory(), plan.T, h_first, h_max)
     finally:
         warnings = [str(r) for f in (cp.plant, cp.controller) for r in f.log if r.status == 1]
         cp.free()
@@ -232,7 +260,8 @@ def simulate(plan: master.CasePlan, h_first: float, h_max: float) -> master.Simu
     ex["q_tilde_norm_T_deg"] = math.degrees(ex["q_tilde_norm_T"])
     summary = {
         "name": plan.name, "group": plan.group, "beta": plan.beta, "q_tilde0_deg": plan.q_tilde0_deg,
-        "h": h_max, "h_lim": cp.h_lim, "coupling": "newton", "loop": "python", "h_note": plan.step_note,
+        "h": float(np.max(np.diff(rows[:, 0]))), "h_max": h_max, "h_lim": cp.h_lim, "coupling": "newton",
+        "loop": "python", "h_note": plan.step_note,
         "h_first": h_first, "n_steps": counts.macro_steps, "us_per_step": wall / max(1, counts.macro_steps) * 1e6,
         "T": plan.T, "t_end": float(rows[-1, 0]), "wall_s": wall, "stride": 1, "rows": int(rows.shape[0]),
         "csv": Path(plan.csv).name, "plant_parameters": cp.plant_parameters,

@@ -52,7 +52,7 @@ def test_the_newton_master_matches_the_monolithic_solution(tmp_path: Path) -> No
 def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) -> None:
     plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
     cp = master.initialise(plan, "_rb")
-    nm = newton.NewtonMaster(cp, plan.make_trajectory(), plan.tau_dist)
+    nm = newton.NewtonMaster(cp, plan.make_trajectory())
     try:
         y = nm.plant_outputs()
         qd, qdd = nm.traj(0.0)
@@ -77,29 +77,43 @@ def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) ->
 
 
 def test_the_step_policy_recovers_from_a_non_convergence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One evaluation fails after it has stepped both FMUs (as an FMU refusing a wild iterate
+    would): the master must roll both back and halve; an FMU refuses a doStep whose time is not
+    its own, so a missing rollback cannot go unnoticed."""
     plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
     ref = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
-    real = newton.NewtonMaster.macro_step
+    real = newton.NewtonMaster.evaluate
     failed: list[float] = []
 
-    def flaky(self, t, H, u, y):  # noqa: ANN001, ANN202
-        if t > 0.01 and not failed:  # one forced failure, after the start
+    def flaky(self, t, H, u, y0, ref0, ref1, rollback):  # noqa: ANN001, ANN202
+        out = real(self, t, H, u, y0, ref0, ref1, rollback)
+        if t > 0.01 and not failed:
             failed.append(t)
-            self.sP.save()
-            self.sC.save()
-            self.P.slave.setReal(self.p_u, list(u))
-            self.P.slave.doStep(t, H)  # leave the FMUs somewhere else: the master must roll back
-            self.sP.restore()
-            self.sC.restore()
-            return None
-        return real(self, t, H, u, y)
+            raise newton.FMICallException("fmi2DoStep", 3)
+        return out
 
-    monkeypatch.setattr(newton.NewtonMaster, "macro_step", flaky)
+    monkeypatch.setattr(newton.NewtonMaster, "evaluate", flaky)
     sim = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     assert failed and sim.summary["counts"]["halvings"] == 1
     assert sim.rows[-1, 0] == pytest.approx(0.05, rel=1e-12)
     q_ref, q = ref.rows[-1, 5:7], sim.rows[-1, 5:7]
     assert np.max(np.abs(q - q_ref)) < 1e-4 * np.max(np.abs(ref.rows[:, 15]))
+
+
+def test_the_accepted_state_is_that_of_the_converged_u(tmp_path: Path) -> None:
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
+    cp = master.initialise(plan, "_acc")
+    nm = newton.NewtonMaster(cp, plan.make_trajectory())
+    try:
+        y = nm.plant_outputs()
+        u = np.array(nm.C.slave.getReal(nm.c_out))[:2]
+        res = nm.macro_step(0.0, 20 * plan.h_lim, u, y)
+        assert res is not None
+        assert np.array_equal(np.array(nm.P.slave.getReal(nm.p_u)), res[0])
+        assert np.array_equal(nm.plant_outputs(), res[2])
+    finally:
+        nm.free()
+        cp.free()
 
 
 def test_no_convergence_stops_with_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -211,6 +211,8 @@ static int calc_outputs(fmu_instance *inst) {
     return 0;
 }
 
+_Static_assert(VR_q_2 == VR_q_1 + 1 && VR_q_d_2 == VR_q_d_1 + 1, "q[i], q_d[i] have contiguous value references");
+
 /* fmi2SetRealInputDerivatives: derivatives of q[i] and q_d[i], orders 1..3, for the next step */
 static int set_input_derivative(fmu_instance *inst, unsigned vr, int order, double value, int apply) {
     int slot;
