@@ -26,6 +26,9 @@ if [ ! -x "$VENV/bin/python" ] || ! cmp -s requirements.txt "$VENV/.requirements
   cp requirements.txt "$VENV/.requirements.installed"
 fi
 
+# the venv's tools (cmake from PyPI for `fmpy compile`, fmutool, fmucontainer) come first
+export PATH="$PWD/$VENV/bin:$PATH"
+
 "$VENV/bin/python" fmu_src/tools/build_fmus.py
 "$VENV/bin/python" -m harness.fastloop build   # the C stepping kernel -> build/kernel/libfastloop.so
 
