@@ -71,6 +71,10 @@ def cases_rows(results: Results) -> list[dict[str, Any]]:
             "||q_tilde(T)|| [deg]": ex["q_tilde_norm_T"] * DEG,
             "peak |u_P| [V]": ex["peak_abs_u_P"], "peak |I_P| [A]": ex["peak_abs_I_P"],
         })
+        counts = c.extra.get("counts")
+        if counts:  # the Newton master's work
+            rows[-1].update({"plant steps": counts["plant_steps"], "rollbacks": counts["rollbacks"],
+                             "Newton iterations": counts["newton_iterations"], "halvings": counts["halvings"]})
     return rows
 
 
@@ -124,7 +128,8 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
             L += [f"### {p.title}", "", f"![{p.title}]({p.file})", "", p.caption, ""]
     c0 = results.cases[0] if results.cases else None
     L += ["## How the numbers were made", "",
-          "- Co-simulation master `harness/master.py` (fmpy, FMU2Slave level): Gauss-Seidel coupling ordered by "
+          f"- Coupling scheme of this run: {results.summary.get('coupling', 'gauss-seidel')}.",
+          "- The default master `harness/master.py` (fmpy, FMU2Slave level): Gauss-Seidel coupling ordered by "
           "the declared dependencies. At each t_k = k h: read the plant's q, I_P; set them and the reference "
           "q_d(t_k), q_d_dot(t_k) on the controller; read its u_P(t_k) (direct feedthrough); set it on the "
           "plant; step both to t_k + h. A sampled-data loop with zero-order hold.",
