@@ -719,8 +719,10 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
         blk = arr[:m]
         if block_hook is not None:  # tests: the raw block buffer, before any check
             block_hook(k0, blk.copy(), None if failed is None else (failed.j, failed.call, failed.status))
+        # one pass for the divergence check and the peaks: NaN propagates into the maxima
+        amax = np.abs(blk[:valid, :W]).max(axis=0) if valid else np.zeros(W)
         # divergence: first offending row over the complete rows (and the valid part of the failed row)
-        _check_block(plan, blk, ks, h, valid, failed, lim)
+        _check_block(plan, blk, ks, h, valid, failed, lim, amax)
         if failed is not None:
             t_f = float(ts[failed.j])
             raise RunError(f"{plan.name}: the {'plant' if failed.who is P else 'controller'} FMU's {failed.what} "
@@ -733,8 +735,8 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
         jm = int(np.argmax(nrm))
         if nrm[jm] > max_qt:
             max_qt, t_max_qt = float(nrm[jm]), float(ts[jm])
-        peak_u = np.maximum(peak_u, np.abs(blk[:, i_u[0]:i_u[1] + 1]).max(axis=0))
-        peak_I = np.maximum(peak_I, np.abs(blk[:, i_I[0]:i_I[1] + 1]).max(axis=0))
+        peak_u = np.maximum(peak_u, amax[i_u[0]:i_u[1] + 1])
+        peak_I = np.maximum(peak_I, amax[i_I[0]:i_I[1] + 1])
         if k1 == n + 1:
             qt_T = float(nrm[-1])
         # the decimated recording: every stride-th step, the log-spaced ones and the last one
@@ -767,17 +769,17 @@ _LIMITS = [("I_P", "max_abs_I_P", (_I["I_P[1]"], _I["I_P[2]"])),
 
 
 def _check_block(plan: CasePlan, blk: np.ndarray, ks: np.ndarray, h: float, valid: int,
-                 failed: _Failed | None, lim: dict[str, float]) -> None:
-    """Raise DivergenceError at the first row with a non-finite or runaway value."""
+                 failed: _Failed | None, lim: dict[str, float], amax: np.ndarray) -> None:
+    """Raise DivergenceError at the first row with a non-finite or runaway value (amax: the
+    block's max |value| per column over the valid rows, NaN where a NaN occurs)."""
     cols = _PLANT_COLS + _CTRL_COLS
     if failed is None:  # the common case first: every value finite and within its limit
         bound = np.full(len(cols), np.finfo(float).max)
         for name, key, idx in _LIMITS:
             for i in idx:
                 bound[cols.index(i)] = min(lim[key], bound[cols.index(i)])
-        with np.errstate(invalid="ignore"):
-            if (np.abs(blk[:valid, cols]) <= bound).all():
-                return
+        if (amax[cols] <= bound).all():  # False for NaN
+            return
     full = blk[:valid, cols]
     bad = ~np.isfinite(full)
     for name, key, idx in _LIMITS:
