@@ -99,3 +99,32 @@ def test_smallest_delta_is_the_smallest() -> None:
         assert np.all(qt_norm**2 <= curve * (1 + 1e-12))
         if delta > 0:
             assert np.any(qt_norm**2 > bound.bound_curve(t, beta, eps_q, V0, 0.999 * delta))
+
+
+def test_the_controller_starts_where_V0_assumes(make_fmu, consts: bound.BoundConstants) -> None:  # noqa: ANN001
+    """V(0) takes s_tilde(0) = 0 and I_tilde_F(0) = q_tilde(0): check both on the controller FMU
+    itself at t = 0 (q_dot(0) = q_d_dot(0) = 0, so s(0) = q_tilde(0) by (8))."""
+    f = make_fmu("controller")
+    q0, qd0 = np.radians([65.0, -40.0]), np.radians([60.0, -45.0])
+    f.set({"u_bar[1]": 9.7, "u_bar[2]": 2.3})
+    f.slave.setupExperiment(startTime=0.0)
+    f.slave.enterInitializationMode()
+    f.set({"q[1]": q0[0], "q[2]": q0[1], "q_d[1]": qd0[0], "q_d[2]": qd0[1], "I_P[1]": 4.0, "I_P[2]": 1.0})
+    f.slave.exitInitializationMode()
+    s_hat = np.array(f.get(["s_hat[1]", "s_hat[2]"]))
+    u = np.array(f.get(["u_P[1]", "u_P[2]"])) - [9.7, 2.3]
+    beta, g_s, g_I, rho = f.get(["beta", "gamma_s", "gamma_I", "rho_Pm_hat"])
+    K_N_hat = np.array(f.get(["K_PN_hat[1]", "K_PN_hat[2]"])) / rho
+    R_hat = np.array(f.get(["R_hat[1]", "R_hat[2]"]))
+    qt0 = q0 - qd0
+    assert np.allclose(s_hat, qt0, rtol=1e-14)            # s_tilde(0) = s(0) - s_hat(0) = 0
+    # (30) at t = 0 with I = 0, g_hat(q(0)) = 0: u = -beta gamma_s Gamma_I s_hat(0); then (14), (16)
+    Gamma_I = (g_I + R_hat) / K_N_hat
+    s_hat_from_u = -u / (beta * g_s * Gamma_I)
+    I_Fd0 = -beta * g_s * s_hat_from_u / K_N_hat
+    I_tilde_F0 = K_N_hat * (0.0 - I_Fd0) / (beta * g_s)
+    assert np.allclose(I_tilde_F0, qt0, rtol=1e-12)
+    M = TextbookArm(PAPER_TRUE).mass(q0) / consts.rho_Pm
+    L = np.diag([PAPER_TRUE["L[1]"], PAPER_TRUE["L[2]"]])
+    expected = s_hat @ M @ s_hat + consts.eps_q * qt0 @ qt0 + I_tilde_F0 @ L @ I_tilde_F0
+    assert bound.initial_lyapunov(PAPER_TRUE, q0, qt0, consts) == pytest.approx(expected, rel=1e-12)
