@@ -46,14 +46,19 @@ static int one_step(const fl_config *c, long long k, long long j, double *row, d
     return 0;
 }
 
-int fl_block(const fl_config *cfg, long long k0, long long m, long long steps, double *buf,
-             double *u_prev, fl_result *res)
+static void no_failure(fl_result *res)
 {
-    long long j;
     res->failed = 0;
     res->j = 0;
     res->call = -1;
     res->status = 0;
+}
+
+int fl_block(const fl_config *cfg, long long k0, long long m, long long steps, double *buf,
+             double *u_prev, fl_result *res)
+{
+    long long j;
+    no_failure(res);
     for (j = 0; j < steps; j++) {
         if (one_step(cfg, k0 + j, j, buf + (size_t)j * cfg->width, u_prev, 1, res))
             return 1;
@@ -70,10 +75,7 @@ int fl_bare(const fl_config *cfg, long long k0, long long steps, double *row, do
             fl_result *res)
 {
     long long j;
-    res->failed = 0;
-    res->j = 0;
-    res->call = -1;
-    res->status = 0;
+    no_failure(res);
     for (j = 0; j < steps; j++) {
         if (one_step(cfg, k0 + j, j, row, u_prev, 1, res))
             return 1;
