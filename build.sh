@@ -31,6 +31,7 @@ export PATH="$PWD/$VENV/bin:$PATH"
 
 "$VENV/bin/python" fmu_src/tools/build_fmus.py
 "$VENV/bin/python" -m harness.fastloop build   # the C stepping kernel -> build/kernel/libfastloop.so
+"$VENV/bin/python" -m harness.newton_kernel build   # the Newton master's kernel -> build/kernel/libnewton.so
 
 case "$cmd" in
   build) ;;

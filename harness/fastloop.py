@@ -30,13 +30,14 @@ class KernelError(RuntimeError):
     """The kernel cannot be built or loaded."""
 
 
-def build(out: Path = DEFAULT_LIB, cc: str | None = None) -> Path:
-    """Compile the kernel into out (atomically); the path."""
+def build(out: Path = DEFAULT_LIB, cc: str | None = None, source: Path = SRC_DIR / "fastloop.c") -> Path:
+    """Compile a kernel source (default: fastloop.c) into the shared library out (atomically);
+    the path."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".libfastloop.", suffix=".so", dir=out.parent)
     os.close(fd)
-    cmd = [cc or os.environ.get("CC", "gcc"), *CFLAGS, str(SRC_DIR / "fastloop.c"), "-o", tmp]
+    cmd = [cc or os.environ.get("CC", "gcc"), *CFLAGS, str(source), "-o", tmp]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
@@ -48,11 +49,12 @@ def build(out: Path = DEFAULT_LIB, cc: str | None = None) -> Path:
     return out
 
 
-def _stale(lib: Path) -> bool:
+def stale(lib: Path, sources: list[Path] = SOURCES) -> bool:
+    """The library is missing or older than one of its sources."""
     if not lib.is_file():
         return True
     m = lib.stat().st_mtime
-    return any(s.stat().st_mtime > m for s in SOURCES)
+    return any(s.stat().st_mtime > m for s in sources)
 
 
 class fl_fmu(ctypes.Structure):
@@ -84,7 +86,7 @@ def library(path: Path | None = None) -> Any:
     if _LIB is not None and path is None:
         return _LIB
     lib_path = Path(path or os.environ.get("HARNESS_FASTLOOP_LIB", DEFAULT_LIB))
-    if _stale(lib_path):
+    if stale(lib_path):
         try:
             build(lib_path)
         except (OSError, KernelError) as exc:

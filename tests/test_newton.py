@@ -2,23 +2,25 @@
 agreement with the monolithic solution at macro steps hundreds of times h_lim."""
 from __future__ import annotations
 
+import ctypes
 from pathlib import Path
 
 import numpy as np
 import pytest
+from fmpy.fmi2 import FMU2Slave
 
-from harness import master, monolithic, newton
+from harness import master, monolithic, newton, newton_kernel
 from harness.scenario import load_scenario
 
 MULT = 300.0  # macro step / h_lim
 
 
-def plans(tmp: Path, T: float, betas: list[float], cases: list[str]) -> list[master.CasePlan]:
+def plans(tmp: Path, T: float, betas: list[float], cases: list[str], loop: str = "c") -> list[master.CasePlan]:
     sc = load_scenario(None)
     sc.data["T"] = T
     sc.data["betas"] = betas
     sc.data["cases"] = [c for c in sc.data["cases"] if c["name"] in cases]
-    return master.make_plans(sc, tmp, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER)
+    return master.make_plans(sc, tmp, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER, loop=loop)
 
 
 def test_hermite_derivatives_reproduce_a_cubic() -> None:
@@ -80,7 +82,7 @@ def test_the_step_policy_recovers_from_a_non_convergence(tmp_path: Path, monkeyp
     """One evaluation fails after it has stepped both FMUs (as an FMU refusing a wild iterate
     would): the master must roll both back and halve; an FMU refuses a doStep whose time is not
     its own, so a missing rollback cannot go unnoticed."""
-    plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"], loop="python")[0]
     ref = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     real = newton.NewtonMaster.evaluate
     failed: list[float] = []
@@ -117,7 +119,182 @@ def test_the_accepted_state_is_that_of_the_converged_u(tmp_path: Path) -> None:
 
 
 def test_no_convergence_stops_with_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
-    monkeypatch.setattr(newton.NewtonMaster, "macro_step", lambda self, t, H, u, y: None)
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"], loop="python")[0]
+    monkeypatch.setattr(newton.NewtonMaster, "macro_step", lambda self, *a, **k: None)
     with pytest.raises(master.RunError, match="no convergence at t = 0"):
         newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+
+
+# ------------------------------------------------------------- the C kernel against the reference
+
+def both(plan: master.CasePlan) -> dict[str, master.Simulated | tuple[type, str]]:
+    """The run with each loop: the Simulated, or (exception type, message)."""
+    out: dict = {}
+    for loop in ("c", "python"):
+        plan.loop = loop
+        try:
+            out[loop] = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+        except Exception as exc:  # noqa: BLE001
+            out[loop] = (type(exc), str(exc))
+    return out
+
+
+def assert_same(out: dict) -> None:
+    c, py = out["c"], out["python"]
+    assert isinstance(c, master.Simulated) and isinstance(py, master.Simulated), (c, py)
+    assert c.rows.shape == py.rows.shape
+    assert np.array_equal(c.rows, py.rows)
+    assert c.summary["extrema"] == py.summary["extrema"]
+    assert c.summary["counts"] == py.summary["counts"]
+    assert (c.summary["loop"], py.summary["loop"]) == ("c", "python")
+
+
+def test_the_c_kernel_equals_the_python_reference_bitwise(tmp_path: Path) -> None:
+    for plan in plans(tmp_path, 0.05, [2.0, 10.0], ["zero", "caption"]):
+        out = both(plan)
+        assert_same(out)
+        assert out["c"].summary["counts"]["macro_steps"] == out["c"].rows.shape[0] - 1
+
+
+def test_the_c_kernel_equals_the_python_reference_with_halvings(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(newton, "MAX_ITER", 2)  # too few iterations for the long steps: they are halved
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
+    out = both(plan)
+    assert_same(out)
+    assert out["c"].summary["counts"]["halvings"] >= 5
+
+
+def test_the_c_kernel_continues_across_row_buffers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"], loop="c")[0]
+    ref = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    monkeypatch.setattr(newton, "ROWS_BLOCK", 3)
+    monkeypatch.setattr(newton, "REF_CAP", 2)
+    fills: list[int] = []
+    real_evaluate = newton.Reference.evaluate
+    monkeypatch.setattr(newton.Reference, "evaluate", lambda self, n: (fills.append(n), real_evaluate(self, n)))
+    sim = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    assert np.array_equal(sim.rows, ref.rows) and sim.summary["counts"] == ref.summary["counts"]
+    assert len(fills) >= sim.summary["counts"]["macro_steps"] // 2 and max(fills) == 2
+
+
+def test_no_convergence_gives_the_same_clear_error_from_the_c_kernel(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(newton, "NEWTON_TOL", -1.0)  # never converged
+    out = both(plans(tmp_path, 0.05, [2.0], ["caption"])[0])
+    assert out["c"] == out["python"]
+    exc_type, msg = out["c"]
+    assert exc_type is master.RunError
+    assert msg.startswith("Newton master: no convergence at t = 0 s even with a macro step of ")
+    assert msg.endswith(f"after {newton.MAX_HALVINGS} halvings")
+
+
+DOSTEP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int)
+GETSTATE = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p)
+
+
+def test_an_fmu_error_in_the_c_kernel_is_a_non_convergence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The plant's fmi2DoStep reports an error once, after it has stepped (t > 0.01): both loops
+    roll back and halve, with the same rows and counts."""
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
+    plan.loop = "c"
+    ref = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    failed: list[tuple[str, float]] = []
+    keep: list = []
+    real_functions = newton_kernel.fmu_functions
+
+    def functions(slave):  # noqa: ANN001, ANN202
+        f = real_functions(slave)
+        if slave.instanceName.startswith("plant"):
+            real = DOSTEP(f.step)
+
+            def step(c, t, h, flag):  # noqa: ANN001, ANN202
+                st = real(c, t, h, flag)
+                if t > 0.01 and not any(w == "c" for w, _ in failed):
+                    failed.append(("c", t))
+                    return 3
+                return st
+            keep.append(DOSTEP(step))
+            f.step = ctypes.cast(keep[-1], ctypes.c_void_p).value
+        return f
+
+    monkeypatch.setattr(newton_kernel, "fmu_functions", functions)
+    real_do_step = FMU2Slave.doStep
+
+    def do_step(self, t, h, *a):  # noqa: ANN001, ANN202
+        real_do_step(self, t, h, *a)
+        if self.instanceName.startswith("plant") and t > 0.01 and not any(w == "python" for w, _ in failed):
+            failed.append(("python", t))
+            raise newton.FMICallException("fmi2DoStep", 3)
+
+    monkeypatch.setattr(FMU2Slave, "doStep", do_step)
+    out = both(plan)
+    assert [w for w, _ in failed] == ["c", "python"] and failed[0][1] == failed[1][1]
+    assert_same(out)
+    sim = out["c"]
+    assert sim.summary["counts"]["halvings"] == 1
+    assert sim.rows[-1, 0] == pytest.approx(0.05, rel=1e-12)
+    q_ref, q = ref.rows[-1, 5:7], sim.rows[-1, 5:7]
+    assert np.max(np.abs(q - q_ref)) < 1e-4 * np.max(np.abs(ref.rows[:, 15]))
+
+
+def test_a_failing_state_save_stops_the_c_kernel(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"], loop="c")[0]
+    keep: list = []
+    calls = [0]
+    real_functions = newton_kernel.fmu_functions
+
+    def functions(slave):  # noqa: ANN001, ANN202
+        f = real_functions(slave)
+        if slave.instanceName.startswith("controller"):
+            real = GETSTATE(f.get_state)
+
+            def get_state(c, p):  # noqa: ANN001, ANN202
+                calls[0] += 1
+                return 3 if calls[0] == 5 else real(c, p)
+            keep.append(GETSTATE(get_state))
+            f.get_state = ctypes.cast(keep[-1], ctypes.c_void_p).value
+        return f
+
+    monkeypatch.setattr(newton_kernel, "fmu_functions", functions)
+    with pytest.raises(master.RunError, match=r"oya_controller\.fmu: fmi2GetFMUstate failed"):
+        newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    assert calls[0] == 5
+
+
+class _Failing:
+    """A trajectory whose evaluate() fails beyond t = 0.01 (the kernel's callback must pass it on)."""
+
+    def __init__(self, traj) -> None:  # noqa: ANN001
+        self.traj = traj
+
+    def evaluate(self, t):  # noqa: ANN001, ANN201
+        if np.max(t) > 0.01:
+            raise ValueError("trajectory failed")
+        return self.traj.evaluate(t)
+
+    def __call__(self, t: float):  # noqa: ANN204
+        qd, qdd = self.evaluate(np.array([float(t)]))
+        return qd[0], qdd[0]
+
+
+def test_a_failing_reference_is_raised_from_both_loops(tmp_path: Path) -> None:
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
+    make = plan.make_trajectory
+    plan.make_trajectory = lambda: _Failing(make())  # type: ignore[method-assign]
+    out = both(plan)
+    assert out["c"] == out["python"] == (ValueError, "trajectory failed")
+
+
+def test_the_reference_table_is_the_trajectory_at_the_step_ends(tmp_path: Path) -> None:
+    plan = plans(tmp_path, 0.05, [2.0], ["zero"])[0]
+    sim = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    qd, qdd = plan.make_trajectory().evaluate(sim.rows[:, 0])  # (a lookup off by one entry: ~1e-4)
+    np.testing.assert_allclose(sim.rows[:, 1:3], qd, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(sim.rows[:, 3:5], qdd, rtol=1e-13, atol=1e-300)
+
+
+def test_the_newton_kernel_builds_with_the_warnings_as_errors(tmp_path: Path) -> None:
+    lib = newton_kernel.build(tmp_path / "libnewton.so")
+    assert lib.is_file()
+    assert not newton_kernel.fastloop.stale(lib, newton_kernel.SOURCES)

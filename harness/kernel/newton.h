@@ -1,0 +1,104 @@
+/* newton: the Newton (strong-coupling) master's loop in C (see harness/newton.py, the Python
+ * reference, and harness/newton_kernel.py, the ctypes binding).
+ *
+ * All macro steps of a run: per macro step [t, t + H], the implicit-Euler coupling r(u) = u - C(u)
+ * solved by Newton with a finite-difference Jacobian and rollback through fmi2GetFMUstate /
+ * fmi2SetFMUstate, the controller's inputs q and q_d given as cubic Hermite curves through
+ * fmi2SetRealInputDerivatives (orders 1-3); the step policy (doubling up to h_max, halving on a
+ * non-convergence, at most max_halvings in a row); one row (harness.results.COLUMNS) per accepted
+ * macro step; the interior peak of ||q_tilde|| and the counts. The FMUs are called through their
+ * own FMI functions (the pointers of the libraries fmpy loaded), in exactly the order of the
+ * Python reference, with the same scalar arithmetic (compiled without floating-point
+ * contraction), so that both give bitwise the same rows, peak and counts.
+ *
+ * The kernel keeps no global state: everything lives in the caller's nw_config and nw_state.
+ */
+#ifndef NEWTON_H
+#define NEWTON_H
+
+#include <stddef.h>
+
+typedef int (*nw_getset)(void *c, const unsigned int *vr, size_t nvr, double *value);
+typedef int (*nw_dostep)(void *c, double t, double h, int no_set_prior_state);
+typedef int (*nw_getstate)(void *c, void **state);   /* fmi2GetFMUstate, fmi2FreeFMUstate */
+typedef int (*nw_setstate)(void *c, void *state);    /* fmi2SetFMUstate */
+typedef int (*nw_setder)(void *c, const unsigned int *vr, size_t nvr, const int *order, const double *value);
+/* the reference q_d, q_d_dot at the times ref[5 i] (i < n) into ref[5 i + 1 .. 5 i + 4]; 0: done */
+typedef int (*nw_ref_eval)(long long n);
+
+typedef struct {
+    void *comp;              /* fmi2Component */
+    nw_getset get;           /* fmi2GetReal */
+    nw_getset set;           /* fmi2SetReal (const double *, same ABI) */
+    nw_dostep step;          /* fmi2DoStep */
+    nw_getstate get_state;   /* fmi2GetFMUstate */
+    nw_setstate set_state;   /* fmi2SetFMUstate */
+    nw_getstate free_state;  /* fmi2FreeFMUstate */
+    nw_setder set_der;       /* fmi2SetRealInputDerivatives */
+} nw_fmu;
+
+typedef struct {
+    nw_fmu plant, ctrl;
+    unsigned int vr_pout[6];   /* plant: q_dot[1], q_dot[2], q[1], q[2], I_P[1], I_P[2] */
+    unsigned int vr_pu[2];     /* plant: u_P[1], u_P[2] */
+    unsigned int vr_cin[8];    /* controller: q[1..2], I_P[1..2], q_d[1..2], q_d_dot[1..2] */
+    unsigned int vr_cout[4];   /* controller: u_P[1..2], s_hat[1..2] */
+    unsigned int vr_cder[12];  /* controller: q[1] x3, q[2] x3, q_d[1] x3, q_d[2] x3 */
+    int der_order[12];         /* 1, 2, 3, ... */
+    double T, h_max;
+    double tol;                /* converged when |r| <= tol (1 + |u|) */
+    double fd_rel;             /* Jacobian perturbation fd_rel (1 + |u_j|) */
+    int max_iter, max_halvings;
+    /* the reference table, rows of 5: t, q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]; the kernel writes
+     * the times (those the step policy will ask for if no step fails), ref_eval the values */
+    double *ref;
+    long long ref_cap;
+    nw_ref_eval ref_eval;
+} nw_config;
+
+/* nw_run's status (and nw_state.error) */
+enum {
+    NW_DONE = 0,          /* t reached T */
+    NW_MORE = 1,          /* the row buffer is full: call nw_run again */
+    NW_NO_CONVERGENCE = 2,/* more than max_halvings halvings in a row at err_t (last step err_H) */
+    NW_NON_FINITE = 3,    /* a non-finite value in the row at err_t */
+    NW_STATE_FAILED = 4,  /* fmi2GetFMUstate (err_call 0) / fmi2SetFMUstate (1) of err_fmu failed */
+    NW_REF_FAILED = 5     /* ref_eval returned non-zero */
+};
+
+typedef struct {
+    /* the run so far; set by the caller before the first nw_run: t = 0, H = h_first, u, y, out
+     * and ref at t = 0, everything else 0 */
+    double t, H;
+    double u[2];               /* u_P at t (the next Newton start) */
+    double y[6];               /* plant outputs at t (vr_pout) */
+    double out[4];             /* controller outputs at t (vr_cout) */
+    double ref[4];             /* q_d, q_d_dot at t */
+    long long halvings;        /* in a row */
+    void *state_plant, *state_ctrl;   /* the FMU states (fmi2GetFMUstate overwrites them in place) */
+    long long ref_n, ref_cur;  /* the reference table: entries, cursor */
+    /* counts */
+    long long plant_steps, controller_steps, rollbacks, newton_iterations, macro_steps, halvings_total;
+    /* max ||q_tilde|| at the interior points of the steps, and its time */
+    double peak, t_peak;
+    /* the failure (status >= 2) */
+    int error, err_fmu, err_call;   /* err_fmu: 0 plant, 1 controller */
+    double err_t, err_H;
+} nw_state;
+
+/* Continue the run: accepted macro steps as rows of 16 doubles (harness.results.COLUMNS) into
+ * rows[0 .. cap), their number into *n_rows; at most max_steps macro steps (progress); returns
+ * NW_DONE, NW_MORE (the buffer is full or max_steps were done) or an error. */
+int nw_run(const nw_config *cfg, nw_state *st, double *rows, long long cap, long long max_steps,
+           long long *n_rows);
+
+/* Free the FMU states of st (fmi2FreeFMUstate); returns the first status != 0 or 0. */
+int nw_release(const nw_config *cfg, nw_state *st);
+
+/* The FMU-work floor of a run: n_macro times (save both states; then per evaluation: restore both
+ * states unless it is the first, plant fmi2DoStep(t0, H), controller fmi2DoStep(t0, H); a final
+ * restore), n_eval evaluations in all, spread evenly. Leaves both FMUs at their state at t0;
+ * returns the first failing status or 0. */
+int nw_floor(const nw_config *cfg, nw_state *st, double t0, double H, long long n_macro, long long n_eval);
+
+#endif

@@ -1,0 +1,166 @@
+"""ctypes binding of the Newton master's C kernel (harness/kernel/newton.c, newton.h).
+
+The kernel runs all macro steps of a Newton run (harness/newton.py has the Python reference and
+the description): it calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep /
+fmi2GetFMUstate / fmi2SetFMUstate / fmi2SetRealInputDerivatives, the function pointers of the
+libraries fmpy loaded, with the components fmpy instantiated. The reference trajectory stays in
+Python: the kernel writes the times the step policy will ask for into a table and calls back
+(``ref_eval``) for q_d, q_d_dot there, through the same harness.newton.Reference code the Python
+path uses.
+
+The shared library is built by ``./build.sh`` (``python -m harness.newton_kernel build``) into
+``build/kernel/libnewton.so`` with harness.fastloop.build; when it is missing or older than its
+sources it is (re)built on first use (atomically).
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from harness import fastloop
+from harness.fastloop import KernelError
+
+SRC = fastloop.SRC_DIR / "newton.c"
+SOURCES = [SRC, fastloop.SRC_DIR / "newton.h"]
+DEFAULT_LIB = fastloop.ROOT / "build" / "kernel" / "libnewton.so"
+
+NW_DONE, NW_MORE, NW_NO_CONVERGENCE, NW_NON_FINITE, NW_STATE_FAILED, NW_REF_FAILED = range(6)
+COLS = 16  # harness.results.COLUMNS
+
+REF_EVAL = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_longlong)
+_V = ctypes.c_void_p
+
+
+class nw_fmu(ctypes.Structure):
+    _fields_ = [("comp", _V), ("get", _V), ("set", _V), ("step", _V), ("get_state", _V), ("set_state", _V),
+                ("free_state", _V), ("set_der", _V)]
+
+
+class nw_config(ctypes.Structure):
+    _fields_ = [("plant", nw_fmu), ("ctrl", nw_fmu),
+                ("vr_pout", ctypes.c_uint * 6), ("vr_pu", ctypes.c_uint * 2), ("vr_cin", ctypes.c_uint * 8),
+                ("vr_cout", ctypes.c_uint * 4), ("vr_cder", ctypes.c_uint * 12), ("der_order", ctypes.c_int * 12),
+                ("T", ctypes.c_double), ("h_max", ctypes.c_double), ("tol", ctypes.c_double),
+                ("fd_rel", ctypes.c_double), ("max_iter", ctypes.c_int), ("max_halvings", ctypes.c_int),
+                ("ref", _V), ("ref_cap", ctypes.c_longlong), ("ref_eval", _V)]
+
+
+D, LL = ctypes.c_double, ctypes.c_longlong
+
+
+class nw_state(ctypes.Structure):
+    _fields_ = [("t", D), ("H", D), ("u", D * 2), ("y", D * 6), ("out", D * 4), ("ref", D * 4),
+                ("halvings", LL), ("state_plant", _V), ("state_ctrl", _V), ("ref_n", LL), ("ref_cur", LL),
+                ("plant_steps", LL), ("controller_steps", LL), ("rollbacks", LL), ("newton_iterations", LL),
+                ("macro_steps", LL), ("halvings_total", LL), ("peak", D), ("t_peak", D),
+                ("error", ctypes.c_int), ("err_fmu", ctypes.c_int), ("err_call", ctypes.c_int),
+                ("err_t", D), ("err_H", D)]
+
+
+FMI_NAMES = {"get": "fmi2GetReal", "set": "fmi2SetReal", "step": "fmi2DoStep", "get_state": "fmi2GetFMUstate",
+             "set_state": "fmi2SetFMUstate", "free_state": "fmi2FreeFMUstate",
+             "set_der": "fmi2SetRealInputDerivatives"}
+
+
+def fmu_functions(slave: Any) -> nw_fmu:
+    """The component and FMI function addresses of an fmpy FMU2Slave (see FMI_NAMES)."""
+    f = slave._functions
+    comp = slave.component
+    comp = comp if isinstance(comp, int) else ctypes.cast(comp, ctypes.c_void_p).value
+    return nw_fmu(comp, *(ctypes.cast(f[n], ctypes.c_void_p).value for n in FMI_NAMES.values()))
+
+
+_LIB: Any = None
+
+
+def build(out: Path = DEFAULT_LIB, cc: str | None = None) -> Path:
+    return fastloop.build(out, cc, source=SRC)
+
+
+def library(path: Path | None = None) -> Any:
+    """The loaded kernel (built first if missing or stale)."""
+    global _LIB
+    if _LIB is not None and path is None:
+        return _LIB
+    lib_path = Path(path or os.environ.get("HARNESS_NEWTON_LIB", DEFAULT_LIB))
+    if fastloop.stale(lib_path, SOURCES):
+        try:
+            build(lib_path)
+        except (OSError, KernelError) as exc:
+            raise KernelError(f"the Newton kernel {lib_path} is missing and cannot be built: {exc} "
+                              f"(run ./build.sh, or use --loop python)") from None
+    lib = ctypes.CDLL(str(lib_path))
+    P = ctypes.POINTER
+    lib.nw_run.argtypes = [P(nw_config), P(nw_state), ctypes.c_void_p, LL, LL, P(LL)]
+    lib.nw_run.restype = ctypes.c_int
+    lib.nw_release.argtypes = [P(nw_config), P(nw_state)]
+    lib.nw_release.restype = ctypes.c_int
+    lib.nw_floor.argtypes = [P(nw_config), P(nw_state), D, D, LL, LL]
+    lib.nw_floor.restype = ctypes.c_int
+    if path is None:
+        _LIB = lib
+    return lib
+
+
+class Kernel:
+    """One run's configuration and state (the kernel itself keeps none)."""
+
+    def __init__(self, plant: Any, ctrl: Any, vrs: dict[str, list[int]], T: float, h_max: float,
+                 tol: float, fd_rel: float, max_iter: int, max_halvings: int, ref_table: Any,
+                 ref_eval: Any) -> None:
+        """plant, ctrl: fmpy FMU2Slaves; vrs: vr_pout, vr_pu, vr_cin, vr_cout, vr_cder, der_order;
+        ref_table: a C-contiguous float64 array (cap, 5); ref_eval(n) -> 0 (a REF_EVAL)."""
+        self.lib = library()
+        c = nw_config()
+        c.plant, c.ctrl = fmu_functions(plant), fmu_functions(ctrl)
+        for k, v in vrs.items():
+            getattr(c, k)[:] = v
+        c.T, c.h_max, c.tol, c.fd_rel = T, h_max, tol, fd_rel
+        c.max_iter, c.max_halvings = max_iter, max_halvings
+        if not (ref_table.flags["C_CONTIGUOUS"] and ref_table.dtype == "float64" and ref_table.ndim == 2
+                and ref_table.shape[0] >= 1 and ref_table.shape[1] == 5):
+            raise ValueError("ref_table: a C-contiguous float64 array of shape (cap >= 1, 5)")
+        self._ref_table = ref_table
+        c.ref, c.ref_cap = ref_table.ctypes.data, ref_table.shape[0]
+        self._ref_eval = ref_eval
+        c.ref_eval = ctypes.cast(ref_eval, ctypes.c_void_p).value
+        self.cfg = c
+        self.st = nw_state()
+        self._n = LL()
+
+    def run(self, buf_addr: int, cap: int, max_steps: int) -> tuple[int, int]:
+        """Continue the run: (status, rows written)."""
+        status = self.lib.nw_run(ctypes.byref(self.cfg), ctypes.byref(self.st), buf_addr, cap, max_steps,
+                                 ctypes.byref(self._n))
+        return status, self._n.value
+
+    def release(self) -> int:
+        return self.lib.nw_release(ctypes.byref(self.cfg), ctypes.byref(self.st))
+
+    def floor(self, t0: float, H: float, n_macro: int, n_eval: int) -> int:
+        """The FMU-work floor (see nw_floor in newton.h); uses its own state buffers."""
+        st = nw_state()
+        try:
+            return self.lib.nw_floor(ctypes.byref(self.cfg), ctypes.byref(st), t0, H, n_macro, n_eval)
+        finally:
+            self.lib.nw_release(ctypes.byref(self.cfg), ctypes.byref(st))
+
+
+def main(argv: list[str]) -> int:
+    if argv[:1] == ["build"]:
+        out = Path(argv[1]) if len(argv) > 1 else DEFAULT_LIB
+        try:
+            print(f"newton kernel: {build(out)}")
+        except KernelError as exc:
+            sys.stderr.write(f"{exc}\n")
+            return 1
+        return 0
+    sys.stderr.write("usage: python -m harness.newton_kernel build [OUT.so]\n")
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
