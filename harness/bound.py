@@ -100,10 +100,15 @@ def _turn(n: int) -> np.ndarray:
     return np.linspace(-np.pi, np.pi, n)
 
 
+@lru_cache(maxsize=64)
+def _mapped(f: ca.Function, n: int) -> ca.Function:
+    return f if n == 1 else f.map(n)
+
+
 def _batch(f: ca.Function, p: list[float], *cols: np.ndarray) -> np.ndarray:
     """f(*cols, p) at n points in one mapped call (each col an (n, k) array): (n, rows, columns)."""
     n = cols[0].shape[0]
-    out = np.array(f.map(n)(*[np.asarray(c, dtype=float).T for c in cols], np.tile(np.asarray(p)[:, None], (1, n))))
+    out = np.array(_mapped(f, n)(*[np.asarray(c, dtype=float).T for c in cols], np.tile(np.asarray(p)[:, None], (1, n))))
     return out.reshape(f.size1_out(0), n, f.size2_out(0)).transpose(1, 0, 2)
 
 
@@ -126,25 +131,33 @@ def min_eig_mass(p: list[float]) -> float:
                  lambda pts: -np.linalg.eigvalsh(_batch(M, p, pts))[:, 0], [_turn(GRID), _turn(GRID)])
 
 
-def bound_constants(plant: dict[str, float], rho_d1: float) -> BoundConstants:
-    """eps_q and the rho's for the true plant `plant` (FMU parameter names) and a trajectory
-    whose speed never exceeds rho_d1."""
-    p = model.param_vector(plant)
+@lru_cache(maxsize=16)
+def _model_sups(p: tuple[float, ...]) -> tuple[float, float, float, float, float]:
+    """(rho_Pm, rho_m, rho_b, rho_f, rho_g1) of the model at parameter vector p: all but rho_d1,
+    which comes from the trajectory (the cache serves every case of one plant)."""
     fn = _symbolic()
-    rho_Pm = min_eig_mass(p)
-    rho_m = _sup(lambda z: float(np.linalg.eigvalsh(np.array(fn["M"](z, p)))[-1]),
-                 lambda pts: np.linalg.eigvalsh(_batch(fn["M"], p, pts))[:, -1],
+    pl = list(p)
+    rho_Pm = min_eig_mass(pl)
+    rho_m = _sup(lambda z: float(np.linalg.eigvalsh(np.array(fn["M"](z, pl)))[-1]),
+                 lambda pts: np.linalg.eigvalsh(_batch(fn["M"], pl, pts))[:, -1],
                  [_turn(GRID), _turn(GRID)]) / rho_Pm
     angles = np.linspace(0.0, np.pi, ANGLE_GRID)
     coarse = [_turn(GRID // 4), _turn(GRID // 4), angles]
     # sup over unit y of |B(q, x) y|, |f(q, a, b)| over unit b: spectral norms of the matrices
-    rho_b = _sup(lambda z: float(_bilinear_norms(fn["Bxy"], p, z[None, :])[0]),
-                 lambda pts: _bilinear_norms(fn["Bxy"], p, pts), coarse) / rho_Pm
-    rho_f = _sup(lambda z: float(_bilinear_norms(fn["f"], p, z[None, :])[0]),
-                 lambda pts: _bilinear_norms(fn["f"], p, pts), coarse) / rho_Pm
-    rho_g1 = _sup(lambda z: float(np.linalg.norm(np.array(fn["dg"](z, p)), 2)),
-                  lambda pts: np.linalg.norm(_batch(fn["dg"], p, pts), ord=2, axis=(1, 2)),
+    rho_b = _sup(lambda z: float(_bilinear_norms(fn["Bxy"], pl, z[None, :])[0]),
+                 lambda pts: _bilinear_norms(fn["Bxy"], pl, pts), coarse) / rho_Pm
+    rho_f = _sup(lambda z: float(_bilinear_norms(fn["f"], pl, z[None, :])[0]),
+                 lambda pts: _bilinear_norms(fn["f"], pl, pts), coarse) / rho_Pm
+    rho_g1 = _sup(lambda z: float(np.linalg.norm(np.array(fn["dg"](z, pl)), 2)),
+                  lambda pts: np.linalg.norm(_batch(fn["dg"], pl, pts), ord=2, axis=(1, 2)),
                   [_turn(GRID), _turn(GRID)]) / rho_Pm
+    return rho_Pm, rho_m, rho_b, rho_f, rho_g1
+
+
+def bound_constants(plant: dict[str, float], rho_d1: float) -> BoundConstants:
+    """eps_q and the rho's for the true plant `plant` (FMU parameter names) and a trajectory
+    whose speed never exceeds rho_d1."""
+    rho_Pm, rho_m, rho_b, rho_f, rho_g1 = _model_sups(tuple(float(v) for v in model.param_vector(plant)))
     rho_q4 = float(np.sqrt(rho_m + rho_g1 + rho_f * rho_d1))      # (26)
     eps_q = 3 * rho_m + rho_f + 4 * rho_b * rho_d1 + 5 + rho_q4**2  # (34), first line
     return BoundConstants(rho_Pm=rho_Pm, rho_m=rho_m, rho_b=rho_b, rho_f=rho_f, rho_g1=rho_g1,

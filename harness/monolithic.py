@@ -6,11 +6,19 @@ continuous-time controller of harness/oya_reference.py (a separate Python transc
 z = [q, q_dot, I_P, s_e, Z]. No sampling and no zero-order hold: what differs from the
 co-simulation is the coupling.
 
-Solver: CVODES (BDF, Newton with the exact Jacobian from CasADi's algorithmic differentiation,
-rtol 1e-8) when the reference trajectory has a symbolic form (the default exponential one);
-scipy's Radau otherwise (a CSV trajectory), with the same tolerances but slower. Both are stiff,
-implicit, error-controlled solvers: the current loop's pole at about -(gamma_I + R)/L (up to
--2.6e6 /s at beta = 10) costs them nothing once its transient is over.
+Integration variables: z = [q, q_dot, I_P, s_hat, Z], the observer's s_hat in place of its s_e.
+The map is the transcription's own (15), s_hat = s_e + (terms in q_tilde), and d/dt s_hat is its
+chain rule (CasADi's jtimes) through s_e' of the transcription and q_dot, q_d_dot: the same ODE,
+but well conditioned. In s_e, s_hat is a difference of numbers about (gamma_e + 1)/beta (up to
+3e3) times larger, and CVODES's local error tests were fed round-off (0.2 s to 14 s a case,
+erratic with the tolerance); in s_hat the same cases take 0.04-0.4 s. (The controller FMU
+integrates a third set, w = s_hat - q_tilde, with no q_dot: it has none.)
+
+Solver: CVODES (BDF, Newton with the exact Jacobian from CasADi's algorithmic differentiation)
+when the reference trajectory has a symbolic form (the default exponential one); scipy's Radau
+otherwise (a CSV trajectory), with the same tolerances but slower. Both are stiff, implicit,
+error-controlled solvers: the current loop's pole at about -(gamma_I + R)/L (up to -2.6e6 /s at
+beta = 10) costs them nothing once its transient is over.
 """
 from __future__ import annotations
 
@@ -25,12 +33,13 @@ from rled import model
 
 Reference = Callable[[float], tuple[np.ndarray, np.ndarray]]  # t -> (q_d, q_d_dot)
 
-# Tighter is not better here: in the observer's original coordinates s_hat is a difference of
-# numbers about (gamma_e + 1)/beta times larger, and below about 1e-9 CVODES's local error tests
-# are fed round-off (tens of thousands of step rejections per 0.05 s). At 1e-8 the solution agrees
-# with one at 1e-7 to 1e-8 deg in q_tilde at beta = 10 (measured), far inside the 1 % criterion.
-RTOL = 1e-8
-ATOL = 1e-10
+# Self-convergence (against rtol 1e-12), max ||q_tilde|| error relative to its max: 2e-5 for
+# q_tilde(0) = 0 at beta = 10, 3e-6 at beta = 4, 1e-8 for q_tilde(0) = 5 deg (measured): far
+# inside the check's 1 %. Tighter costs more than the accuracy is worth: with q_tilde(0) = 5 deg
+# at beta = 10, rtol 1e-10 takes 10x, 1e-11 100x longer (the kilovolt transient of the first
+# milliseconds against round-off).
+RTOL = 1e-9
+ATOL = 1e-11
 
 
 def _setup(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray, ref: Reference):
@@ -43,44 +52,48 @@ def _setup(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray
     ctrl = OyaReference({**controller, "u_bar[1]": u_hold[0], "u_bar[2]": u_hold[1]})
     qd0, _ = ref(0.0)
     c0 = np.asarray(ctrl.initial_state(q0, np.asarray(qd0), I0), dtype=float)
-    z0 = np.concatenate([q0, np.zeros(model.N_Q), I0, c0])
+    s_hat0 = np.asarray(ctrl.s_hat(c0, q0, np.asarray(qd0)), dtype=float)
+    z0 = np.concatenate([q0, np.zeros(model.N_Q), I0, s_hat0, c0[model.N_Q:]])
     return ctrl, p, z0
 
 
-def _split(z):  # noqa: ANN001, ANN202
-    nx = model.N_X
-    return z[:nx], z[nx:], z[:2], z[4:6]
+def closed_loop(ctrl: OyaReference, p: list[float], tau: list[float]) -> ca.Function:
+    """z' = f(z, q_d, q_d_dot) of the closed loop in z = [q, q_dot, I_P, s_hat, Z]."""
+    n = model.N_Q
+    z, q_d, q_d_dot = ca.SX.sym("z", model.N_X + 2 * n), ca.SX.sym("q_d", n), ca.SX.sym("q_d_dot", n)
+    x, q, q_dot, I_P = z[:model.N_X], z[:n], z[n:2 * n], z[2 * n:3 * n]
+    zeta, Z = z[model.N_X:model.N_X + n], z[model.N_X + n:]
+    # s_e from s_hat: (15) is s_hat = s_e + (terms in q_tilde), so s_e = s_hat - (15) at s_e = 0
+    s_e = zeta - ctrl.s_hat(ca.vertcat(ca.DM.zeros(n), Z), q, q_d)
+    c = ca.vertcat(s_e, Z)
+    u_P, _ = ctrl.output(c, q, I_P, q_d, q_d_dot)
+    c_dot = ctrl.derivative(c, q, q_d)
+    # d/dt s_hat: the chain rule of (15) through s_e', q_dot and q_d_dot
+    se_, q_, qd_ = ca.SX.sym("se", n), ca.SX.sym("q", n), ca.SX.sym("qd", n)
+    S = ctrl.s_hat(ca.vertcat(se_, Z), q_, qd_)
+    dS = ca.jtimes(S, ca.vertcat(se_, q_, qd_), ca.vertcat(c_dot[:n], q_dot, q_d_dot))
+    zeta_dot = ca.substitute(dS, ca.vertcat(se_, q_, qd_), ca.vertcat(s_e, q, q_d))
+    ode = ca.vertcat(model.numeric_functions()["rled_rhs"](x, u_P, ca.DM(tau), p), zeta_dot, c_dot[n:])
+    return ca.Function("closed_loop", [z, q_d, q_d_dot], [ode])
 
 
-def _cvodes(ctrl: OyaReference, p: list[float], z0: np.ndarray, ref, t_eval: np.ndarray,  # noqa: ANN001
-            tau: list[float]) -> np.ndarray:
-    rhs = model.numeric_functions()["rled_rhs"]
+def _cvodes(f: ca.Function, z0: np.ndarray, ref, t_eval: np.ndarray) -> np.ndarray:  # noqa: ANN001
     z = ca.SX.sym("z", z0.size)
     t = ca.SX.sym("t")
-    x, c, q, I_P = _split(z)
     q_d, q_d_dot = ref.symbolic(t)
-    u_P, _ = ctrl.output(c, q, I_P, q_d, q_d_dot)
-    ode = ca.vertcat(rhs(x, u_P, ca.DM(tau), p), ctrl.derivative(c, q, q_d))
-    F = ca.integrator("closed_loop", "cvodes", {"x": z, "t": t, "ode": ode}, float(t_eval[0]),
+    F = ca.integrator("closed_loop", "cvodes", {"x": z, "t": t, "ode": f(z, q_d, q_d_dot)}, float(t_eval[0]),
                       [float(s) for s in t_eval[1:]],
                       {"reltol": RTOL, "abstol": ATOL, "max_num_steps": 10_000_000})
     out = np.array(F(x0=z0)["xf"])
     return np.column_stack([z0, out]).T
 
 
-def _radau(ctrl: OyaReference, p: list[float], z0: np.ndarray, ref: Reference, t_eval: np.ndarray,
-           tau: list[float]) -> np.ndarray:
-    rhs = model.numeric_functions()["rled_rhs"]
-    tau_dist = np.asarray(tau, dtype=float)
-
-    def f(t: float, z: np.ndarray) -> np.ndarray:
-        x, c, q, I_P = _split(z)
+def _radau(f: ca.Function, z0: np.ndarray, ref: Reference, t_eval: np.ndarray) -> np.ndarray:
+    def rhs(t: float, z: np.ndarray) -> np.ndarray:
         q_d, q_d_dot = ref(t)
-        u_P, _ = ctrl.output(c, q, I_P, q_d, q_d_dot)
-        xdot = np.array(rhs(x, u_P, tau_dist, p)).ravel()
-        return np.concatenate([xdot, np.asarray(ctrl.derivative(c, q, q_d), dtype=float)])
+        return np.array(f(z, q_d, q_d_dot)).ravel()
 
-    sol = solve_ivp(f, (float(t_eval[0]), float(t_eval[-1])), z0, method="Radau", t_eval=t_eval,
+    sol = solve_ivp(rhs, (float(t_eval[0]), float(t_eval[-1])), z0, method="Radau", t_eval=t_eval,
                     rtol=RTOL, atol=ATOL)
     if not sol.success:
         raise RuntimeError(f"monolithic solve failed: {sol.message}")
@@ -94,8 +107,8 @@ def simulate(plant: dict[str, float], controller: dict[str, float], q0: np.ndarr
     q0 = np.asarray(q0, dtype=float)
     t_eval = np.asarray(t_eval, dtype=float)
     ctrl, p, z0 = _setup(plant, controller, q0, ref)
-    solve = _cvodes if hasattr(ref, "symbolic") else _radau
-    Z = solve(ctrl, p, z0, ref, t_eval, [float(v) for v in tau_dist])
+    f = closed_loop(ctrl, p, [float(v) for v in tau_dist])
+    Z = _cvodes(f, z0, ref, t_eval) if hasattr(ref, "symbolic") else _radau(f, z0, ref, t_eval)
     q_d = np.asarray(ref.evaluate(t_eval)[0]) if hasattr(ref, "evaluate") else np.array([ref(s)[0] for s in t_eval])
     return {"t": t_eval, "q": Z[:, :2], "q_tilde": Z[:, :2] - q_d, "q_dot": Z[:, 2:4], "I_P": Z[:, 4:6]}
 
