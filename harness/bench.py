@@ -7,7 +7,10 @@ Setup: the paper's case "caption" at beta = 2, h = 0.5 h_lim rounded DOWN to who
 the initialisation is not timed. Masters:
 
   c_loop      the limit: the C kernel calling fmi2GetReal/SetReal/DoStep of the fmpy-loaded FMUs
-              directly, in the master's order, no recording (harness/kernel/fastloop.c fl_bare)
+              directly, in the master's order, no recording (harness/kernel/fastloop.c fl_bare_ref);
+              the controller gets the same reference q_d(t_k), q_d_dot(t_k) as from our master,
+              evaluated before the timing (so the FMUs do the same work: with the reference left
+              at 0, fl_bare, the FMUs' own work is cheaper, by about 20 ns per step)
   fast        our master's fast path: master._loop with loop="c" (the kernel per block of 8192
               steps, the reference per block with numpy, extrema, decimated recording, checks)
   python      our master's pure Python reference loop (loop="python"), same recording
@@ -84,8 +87,11 @@ def run_c_loop(plan: master.CasePlan) -> float:
                              cp.controller.vrs(master.CTRL_OUT), cp.plant.vrs(master.PLANT_IN)),
                             master.W, (master.OFF_PLANT_OUT, master.OFF_CTRL_IN, master.OFF_CTRL_OUT, 0),
                             plan.h, False)
+        # the reference at t_0 .. t_{n-1}, as the master evaluates it (not timed)
+        qd, qdd = master._reference(plan.make_trajectory(), np.arange(plan.n_steps, dtype=np.int64) * plan.h)
+        ref = (qd.ctypes.data, qdd.ctypes.data, plan.n_steps, master._I["q_d[1]"])
         res: list = []
-        w = _timed(lambda: res.append(k.bare(0, plan.n_steps)))
+        w = _timed(lambda: res.append(k.bare(0, plan.n_steps, ref)))
         if res[0] is not None:
             raise RuntimeError(f"c_loop: call {res[0].call} failed at step {res[0].j}")
         return w
@@ -316,6 +322,8 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
             "python": lambda: run_master_loop(plan_py), "fmpy_naive": lambda: run_fmpy_naive(plan_py),
             "libcosim": lambda: run_libcosim(plan_c)}
         notes: dict[str, str] = {
+            "c_loop": "plain C loop (fl_bare_ref): the FMU calls only, the reference q_d, q_d_dot given as "
+                      "precomputed data (the same values as our master's), no recording",
             "libcosim": "libcosimpy fixed-step execution: Jacobi-like (every slave steps from the previous "
                         "communication point's values; u_P reaches the plant one step late); reference held "
                         "at q_d(0); cost only, trajectory not compared",

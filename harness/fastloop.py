@@ -5,8 +5,12 @@ fmi2GetReal / fmi2SetReal / fmi2DoStep, the function pointers of the libraries f
 with the components fmpy instantiated, in exactly the order of the Python reference loop, and
 writes the same block buffer. fmpy still extracts, loads, instantiates and initialises.
 
+fl_block_stats also copies the reference into the rows and takes, while stepping, what the master
+otherwise computes with numpy per block (the abs-max of every column, ||q_tilde|| of every row and
+its argmax), with the same IEEE operations (no contraction), so bitwise the same.
+
 The shared library is built by ``./build.sh`` (``python -m harness.fastloop build``) into
-``build/kernel/libfastloop.so`` with ``gcc -O2 -Wall -Wextra -Werror``; when it is missing or
+``build/kernel/libfastloop.so`` with ``gcc -O2 -Wall -Wextra -Werror -ffp-contract=off``; when it is missing or
 older than its sources it is (re)built on first use (atomically, so parallel workers may race).
 """
 from __future__ import annotations
@@ -23,7 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 SRC_DIR = Path(__file__).resolve().parent / "kernel"
 SOURCES = [SRC_DIR / "fastloop.c", SRC_DIR / "fastloop.h"]
 DEFAULT_LIB = ROOT / "build" / "kernel" / "libfastloop.so"
-CFLAGS = ["-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC"]
+# -ffp-contract=off: no fused multiply-add, so the kernel's arithmetic (fl_block_stats: ||q_tilde||)
+# is numpy's operation by operation, bitwise
+CFLAGS = ["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-shared", "-fPIC"]
+LDLIBS = ["-lm"]   # sqrt (its errno path)
 
 
 class KernelError(RuntimeError):
@@ -37,7 +44,7 @@ def build(out: Path = DEFAULT_LIB, cc: str | None = None, source: Path = SRC_DIR
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".libfastloop.", suffix=".so", dir=out.parent)
     os.close(fd)
-    cmd = [cc or os.environ.get("CC", "gcc"), *CFLAGS, str(source), "-o", tmp]
+    cmd = [cc or os.environ.get("CC", "gcc"), *CFLAGS, str(source), "-o", tmp, *LDLIBS]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
@@ -77,6 +84,13 @@ class fl_result(ctypes.Structure):
                 ("status", ctypes.c_int)]
 
 
+class fl_stats(ctypes.Structure):
+    _fields_ = [("qd", ctypes.c_void_p), ("qdd", ctypes.c_void_p), ("ld", ctypes.c_size_t),
+                ("off_ref", ctypes.c_size_t), ("col_q", ctypes.c_size_t * 2), ("col_qd", ctypes.c_size_t * 2),
+                ("amax", ctypes.c_void_p), ("nrm", ctypes.c_void_p), ("max_nrm", ctypes.c_double),
+                ("j_max", ctypes.c_longlong), ("rows", ctypes.c_longlong)]
+
+
 _LIB: Any = None
 
 
@@ -97,9 +111,16 @@ def library(path: Path | None = None) -> Any:
     lib.fl_block.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong,
                              ctypes.c_void_p, ctypes.c_void_p, P(fl_result)]
     lib.fl_block.restype = ctypes.c_int
+    lib.fl_block_stats.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong,
+                                   ctypes.c_void_p, ctypes.c_void_p, P(fl_stats), P(fl_result)]
+    lib.fl_block_stats.restype = ctypes.c_int
     lib.fl_bare.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p,
                             ctypes.c_void_p, P(fl_result)]
     lib.fl_bare.restype = ctypes.c_int
+    lib.fl_bare_ref.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p,
+                                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_size_t,
+                                ctypes.c_void_p, P(fl_result)]
+    lib.fl_bare_ref.restype = ctypes.c_int
     lib.fl_time_dostep.argtypes = [P(fl_fmu), ctypes.c_double, ctypes.c_double, ctypes.c_longlong]
     lib.fl_time_dostep.restype = ctypes.c_int
     if path is None:
@@ -143,12 +164,46 @@ class Kernel:
             return self.res
         return None
 
-    def bare(self, k0: int, steps: int) -> fl_result | None:
-        row = (ctypes.c_double * self.cfg.width)()
-        if self.lib.fl_bare(self._cfg_p, k0, steps, ctypes.addressof(row), ctypes.addressof(self.u_prev),
-                            self._res_p):
+    def with_stats(self, off_ref: int, col_q: tuple[int, int], col_qd: tuple[int, int], rows: int) -> None:
+        """Prepare block_stats: the reference goes to columns off_ref .. off_ref+3 of each row,
+        ||q_tilde|| is taken from the columns col_q minus col_qd; blocks of at most rows rows.
+        The results land in self.amax (width doubles), self.nrm (rows doubles) and self.stats."""
+        self.amax = (ctypes.c_double * self.cfg.width)()
+        self.nrm = (ctypes.c_double * rows)()
+        s = fl_stats()
+        s.off_ref = off_ref
+        s.col_q[0], s.col_q[1] = col_q
+        s.col_qd[0], s.col_qd[1] = col_qd
+        s.amax, s.nrm = ctypes.addressof(self.amax), ctypes.addressof(self.nrm)
+        self.stats = s
+        self._stats_p = ctypes.byref(s)
+        self._rows = rows
+
+    def block_stats(self, k0: int, m: int, steps: int, buf_addr: int, qd_addr: int, qdd_addr: int,
+                    ld: int) -> fl_result | None:
+        """block() with the reference (2 rows of ld doubles each at qd_addr, qdd_addr) copied into
+        the rows and the block's statistics taken while stepping (fastloop.h fl_stats; after
+        with_stats). None on success, else the failure."""
+        if m > self._rows:
+            raise ValueError(f"block of {m} rows, with_stats() was given {self._rows}")
+        s = self.stats
+        s.qd, s.qdd, s.ld = qd_addr, qdd_addr, ld
+        if self.lib.fl_block_stats(self._cfg_p, k0, m, steps, buf_addr, ctypes.addressof(self.u_prev),
+                                   self._stats_p, self._res_p):
             return self.res
         return None
+
+    def bare(self, k0: int, steps: int, ref: tuple[int, int, int, int] | None = None) -> fl_result | None:
+        """The same calls, no recording (one row of scratch). ref = (qd_addr, qdd_addr, ld, off_ref):
+        the controller's reference as data (fl_bare_ref), else it gets q_d = 0 (fl_bare)."""
+        row = (ctypes.c_double * self.cfg.width)()
+        if ref is None:
+            failed = self.lib.fl_bare(self._cfg_p, k0, steps, ctypes.addressof(row), ctypes.addressof(self.u_prev),
+                                      self._res_p)
+        else:
+            failed = self.lib.fl_bare_ref(self._cfg_p, k0, steps, ctypes.addressof(row), *ref,
+                                          ctypes.addressof(self.u_prev), self._res_p)
+        return self.res if failed else None
 
 
 def main(argv: list[str]) -> int:

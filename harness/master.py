@@ -689,6 +689,11 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
                                    W, (OFF_PLANT_OUT, OFF_CTRL_IN, OFF_CTRL_OUT, 0), h, jacobi)
         except fastloop.KernelError as exc:
             raise InputError(f"{plan.name}: {exc}") from None
+        # the kernel copies the reference into the rows and takes the per-block abs-maxima and
+        # ||q_tilde|| while stepping (the Python loop's numpy passes below, bitwise the same)
+        kern.with_stats(_I["q_d[1]"], (_I["q[1]"], _I["q[2]"]), (_I["q_d[1]"], _I["q_d[2]"]), N)
+        k_amax = np.ctypeslib.as_array(kern.amax)
+        k_nrm = np.ctypeslib.as_array(kern.nrm)
     elif plan.loop != "python":
         raise InputError(f"{plan.name}: loop = {plan.loop!r}: expected 'c' or 'python'")
 
@@ -699,6 +704,11 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
     peak_I = np.zeros(2)
     kept: list[np.ndarray] = []
     qt_T = math.nan
+    want = np.zeros(N, dtype=bool)   # the recorded rows of a block
+    csv_cols = np.array(CSV_FROM_BUF, dtype=np.intp)
+    # the divergence check's common case (_check_block): every checked column's max |value| within
+    # its bound (False for NaN)
+    chk_cols, chk_bound = _check_bounds(lim)
 
     k0 = 0
     while k0 <= n:
@@ -706,33 +716,38 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
         m = k1 - k0
         ks = np.arange(k0, k1, dtype=np.int64)
         ts = ks * h                      # t_k = k h, exactly as k * h
-        qd, qdd = traj.evaluate(ts)
-        arr[:m, 6:8] = qd
-        arr[:m, 8:10] = qdd
         steps = m if k1 <= n else m - 1  # full steps in this block
+        blk = arr[:m]
         if kern is not None:
-            r = kern.block(k0, m, steps, base)
+            qd, qdd = _reference(traj, ts)
+            r = kern.block_stats(k0, m, steps, base, qd.ctypes.data, qdd.ctypes.data, m)
             failed = None if r is None else _Failed(int(r.j), int(r.call), *_CALLS[int(r.call)](P, C), int(r.status))
+            amax, nrm, jm = k_amax, k_nrm[:m], int(kern.stats.j_max)
         else:
+            qd, qdd = traj.evaluate(ts)
+            arr[:m, 6:8] = qd
+            arr[:m, 8:10] = qdd
             failed = py_block(steps, m, ts.tolist())
         valid = m if failed is None else failed.j
-        blk = arr[:m]
         if block_hook is not None:  # tests: the raw block buffer, before any check
             block_hook(k0, blk.copy(), None if failed is None else (failed.j, failed.call, failed.status))
-        # one pass for the divergence check and the peaks: NaN propagates into the maxima
-        amax = np.abs(blk[:valid, :W]).max(axis=0) if valid else np.zeros(W)
+        if kern is None:
+            # one pass for the divergence check and the peaks: NaN propagates into the maxima
+            amax = np.abs(blk[:valid, :W]).max(axis=0) if valid else np.zeros(W)
         # divergence: first offending row over the complete rows (and the valid part of the failed row)
-        _check_block(plan, blk, ks, h, valid, failed, lim, amax)
+        if failed is not None or not (amax[chk_cols] <= chk_bound).all():
+            _check_block(plan, blk, ks, h, valid, failed, lim, amax)
         if failed is not None:
             t_f = float(ts[failed.j])
             raise RunError(f"{plan.name}: the {'plant' if failed.who is P else 'controller'} FMU's {failed.what} "
                            f"returned {'Fatal' if failed.status == 4 else 'Error'} at t = {t_f:.9g} s "
                            f"(step {k0 + failed.j}): {_last_error(failed.who)}")
         # extrema over every step of the block
-        e1 = blk[:, i_q[0]] - blk[:, i_qd[0]]
-        e2 = blk[:, i_q[1]] - blk[:, i_qd[1]]
-        nrm = np.sqrt(e1 * e1 + e2 * e2)
-        jm = int(np.argmax(nrm))
+        if kern is None:
+            e1 = blk[:, i_q[0]] - blk[:, i_qd[0]]
+            e2 = blk[:, i_q[1]] - blk[:, i_qd[1]]
+            nrm = np.sqrt(e1 * e1 + e2 * e2)
+            jm = int(np.argmax(nrm))
         if nrm[jm] > max_qt:
             max_qt, t_max_qt = float(nrm[jm]), float(ts[jm])
         peak_u = np.maximum(peak_u, amax[i_u[0]:i_u[1] + 1])
@@ -740,15 +755,18 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
         if k1 == n + 1:
             qt_T = float(nrm[-1])
         # the decimated recording: every stride-th step, the log-spaced ones and the last one
-        lk = log_k[(log_k >= k0) & (log_k < k1)]
-        parts = [np.arange(-(-k0 // stride) * stride, k1, stride, dtype=np.int64), lk]
+        # (rows in order, each once: a mask over the block's rows)
+        pick = want[:m]
+        pick[:] = False
+        pick[-k0 % stride::stride] = True
+        pick[log_k[(log_k >= k0) & (log_k < k1)] - k0] = True
         if k1 == n + 1:
-            parts.append(np.array([n], dtype=np.int64))
-        sel = np.unique(np.concatenate(parts)) - k0
+            pick[m - 1] = True
+        sel = np.flatnonzero(pick)
         if sel.size:
             rec = np.empty((sel.size, len(COLUMNS)))
             rec[:, 0] = ts[sel]
-            rec[:, 1:-1] = blk[sel][:, CSV_FROM_BUF]
+            rec[:, 1:-1] = blk[sel[:, None], csv_cols]
             rec[:, -1] = nrm[sel]
             kept.append(rec)
         if progress is not None:
@@ -761,11 +779,36 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
     return rows, ex
 
 
+def _reference(traj: trajmod.Trajectory, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """q_d and q_d_dot at the times ts as C-contiguous (2, len(ts)) arrays: bitwise
+    traj.evaluate(ts) transposed (tests/test_fastpath.py). For the exponential trajectory its own
+    formula (trajectory.py _formula) is evaluated with t as a row and q_d(0), q_f as columns: the
+    same elementwise operations as evaluate(), without broadcasting a (len(t), 1) column against
+    a (2,) row, which numpy runs with an inner loop of 2 (about 5x slower)."""
+    if type(traj) is trajmod.ExponentialTrajectory:
+        qd, qdd = traj._formula(ts.reshape(1, -1), np.exp, traj.q_d0.reshape(2, 1), traj.q_f.reshape(2, 1))
+    else:
+        qd, qdd = traj.evaluate(ts)
+        qd, qdd = qd.T, qdd.T
+    return np.ascontiguousarray(qd, dtype=float), np.ascontiguousarray(qdd, dtype=float)
+
+
 _PLANT_COLS = list(range(0, 6))
 _CTRL_COLS = list(range(10, 14))
 _LIMITS = [("I_P", "max_abs_I_P", (_I["I_P[1]"], _I["I_P[2]"])),
            ("u_P", "max_abs_u_P", (_I["u_P[1]"], _I["u_P[2]"])),
            ("q", "max_abs_q", (_I["q[1]"], _I["q[2]"]))]
+
+
+def _check_bounds(lim: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(the checked buffer columns, each one's bound on |value|: its runaway limit or the largest
+    double) for _check_block's common case."""
+    cols = _PLANT_COLS + _CTRL_COLS
+    bound = np.full(len(cols), np.finfo(float).max)
+    for name, key, idx in _LIMITS:
+        for i in idx:
+            bound[cols.index(i)] = min(lim[key], bound[cols.index(i)])
+    return np.array(cols, dtype=np.intp), bound
 
 
 def _check_block(plan: CasePlan, blk: np.ndarray, ks: np.ndarray, h: float, valid: int,
@@ -774,11 +817,8 @@ def _check_block(plan: CasePlan, blk: np.ndarray, ks: np.ndarray, h: float, vali
     block's max |value| per column over the valid rows, NaN where a NaN occurs)."""
     cols = _PLANT_COLS + _CTRL_COLS
     if failed is None:  # the common case first: every value finite and within its limit
-        bound = np.full(len(cols), np.finfo(float).max)
-        for name, key, idx in _LIMITS:
-            for i in idx:
-                bound[cols.index(i)] = min(lim[key], bound[cols.index(i)])
-        if (amax[cols] <= bound).all():  # False for NaN
+        idx, bound = _check_bounds(lim)
+        if (amax[idx] <= bound).all():  # False for NaN
             return
     full = blk[:valid, cols]
     bad = ~np.isfinite(full)

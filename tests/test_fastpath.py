@@ -4,6 +4,7 @@ same errors (time, call, message); and the Jacobi coupling mode and its step lim
 No timings are asserted here (see python -m harness bench)."""
 from __future__ import annotations
 
+import ctypes
 import math
 from pathlib import Path
 
@@ -111,7 +112,212 @@ def test_error_in_a_later_block(tmp_path, monkeypatch, block):
 def test_kernel_builds_with_the_warnings_as_errors(tmp_path):
     lib = fastloop.build(tmp_path / "libfastloop.so")
     assert lib.is_file()
-    assert {"-O2", "-Wall", "-Wextra", "-Werror"} <= set(fastloop.CFLAGS)
+    assert {"-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off"} <= set(fastloop.CFLAGS)
+
+
+# ------------------------------------------------- what the kernel computes beside the FMI calls
+
+def _nan_reference_at(monkeypatch, t_bad: float) -> None:
+    """The exponential trajectory gives q_d[1] = NaN at t_bad (in evaluate() and in
+    master._reference alike, both of which go through its _formula)."""
+    from harness import trajectory
+    orig = trajectory.ExponentialTrajectory._formula
+
+    def formula(self, t, exp, q0, q_f):
+        qd, qdd = orig(self, t, exp, q0, q_f)
+        qd = qd.copy()
+        if t.shape[1] == 1 and qd.shape[1] == 2:   # evaluate(): t a column, q_d (len, 2)
+            qd[t[:, 0] == t_bad, 0] = np.nan
+        else:                                     # master._reference: t a row, q_d (2, len)
+            qd[0, t[0] == t_bad] = np.nan
+        return qd, qdd
+    monkeypatch.setattr(trajectory.ExponentialTrajectory, "_formula", formula)
+
+
+@pytest.mark.parametrize("h,sizes", [(4.9024e-6, [1, 2, 7, 8192]), (3.876e-7, [5, 4097]), (1e-3, [3, 1000])])
+def test_reference_rows_are_evaluate_bitwise(tmp_path, h, sizes):
+    """master._reference (the C path's reference, (2, m) rows) is traj.evaluate transposed, bitwise:
+    the exponential trajectory at block times near 0 and far out, and a CSV spline (evaluate)."""
+    from harness import trajectory
+    csv = tmp_path / "traj.csv"
+    csv.write_text("t,q_d[1],q_d[2]\n0,1.0,-0.5\n0.3,1.2,-0.4\n0.7,0.9,-0.45\n1.1,1.0,-0.5\n")
+    trajs = [_plan(tmp_path, "c").make_trajectory(),
+             trajectory.from_spec({"type": "exponential", "q_d0_deg": [12.5, -7.0], "q_f_deg": [-30.0, 44.4], "a": 3.7}),
+             trajectory.from_spec({"type": "csv", "path": str(csv)})]
+    for tr in trajs:
+        for m in sizes:
+            for k0 in (0, 8192, 12_345_678):
+                ts = np.arange(k0, k0 + m, dtype=np.int64) * h
+                qd, qdd = tr.evaluate(ts)
+                rd, rdd = master._reference(tr, ts)
+                assert rd.shape == rdd.shape == (2, m) and rd.flags.c_contiguous and rdd.flags.c_contiguous
+                assert rd.tobytes() == np.ascontiguousarray(qd.T).tobytes()
+                assert rdd.tobytes() == np.ascontiguousarray(qdd.T).tobytes()
+
+
+def _kernel_run(plan: master.CasePlan, ref_hook=None):
+    """The kernel's fl_block_stats over a whole run by hand, every block's buffer and statistics."""
+    cp = master.initialise(plan, "_k")
+    out = []
+    try:
+        P, C = cp.plant, cp.controller
+        N = min(master.BLOCK, plan.n_steps + 1)
+        k = fastloop.Kernel(P.slave, C.slave, (P.vrs(master.PLANT_OUT), C.vrs(master.CTRL_IN),
+                                               C.vrs(master.CTRL_OUT), P.vrs(master.PLANT_IN)),
+                            master.W, (master.OFF_PLANT_OUT, master.OFF_CTRL_IN, master.OFF_CTRL_OUT, 0), plan.h,
+                            plan.coupling == "jacobi")
+        I = master._I
+        k.with_stats(I["q_d[1]"], (I["q[1]"], I["q[2]"]), (I["q_d[1]"], I["q_d[2]"]), N)
+        buf = np.full((N, master.W), -7.0)
+        traj = plan.make_trajectory()
+        k0, n = 0, plan.n_steps
+        while k0 <= n:
+            k1 = min(k0 + N, n + 1)
+            m = k1 - k0
+            qd, qdd = master._reference(traj, np.arange(k0, k1, dtype=np.int64) * plan.h)
+            if ref_hook is not None:
+                qd, qdd = ref_hook(k0, qd.copy(), qdd.copy())
+            r = k.block_stats(k0, m, m if k1 <= n else m - 1, buf.ctypes.data, qd.ctypes.data, qdd.ctypes.data, m)
+            st = k.stats
+            out.append((k0, buf[:m].copy(), qd, qdd, np.array(k.amax[:]), np.array(k.nrm[:m]), float(st.max_nrm),
+                        int(st.j_max), int(st.rows), None if r is None else (int(r.j), int(r.call))))
+            if r is not None:
+                break
+            k0 = k1
+    finally:
+        cp.free()
+    return out
+
+
+def _check_stats(blocks) -> None:
+    """Each block's kernel statistics against numpy on the same buffer (what the Python loop does)."""
+    I = master._I
+    for k0, blk, qd, qdd, amax, nrm, max_nrm, j_max, rows, failed in blocks:
+        m = blk.shape[0]
+        assert rows == (m if failed is None else failed[0])
+        # the reference columns: every row, also the rows after a failure
+        assert blk[:, I["q_d[1]"]:I["q_d[1]"] + 2].tobytes() == np.ascontiguousarray(qd.T).tobytes()
+        assert blk[:, I["q_d_dot[1]"]:I["q_d_dot[1]"] + 2].tobytes() == np.ascontiguousarray(qdd.T).tobytes()
+        ref_amax = np.abs(blk[:rows]).max(axis=0) if rows else np.zeros(master.W)
+        assert np.array_equal(np.isnan(amax), np.isnan(ref_amax))
+        ok = ~np.isnan(ref_amax)
+        assert amax[ok].tobytes() == ref_amax[ok].tobytes()
+        e1 = blk[:rows, I["q[1]"]] - blk[:rows, I["q_d[1]"]]
+        e2 = blk[:rows, I["q[2]"]] - blk[:rows, I["q_d[2]"]]
+        ref_nrm = np.sqrt(e1 * e1 + e2 * e2)
+        assert nrm[:rows].tobytes() == ref_nrm.tobytes()
+        if rows:
+            assert j_max == int(np.argmax(ref_nrm))
+            assert np.array(max_nrm).tobytes() == ref_nrm[j_max].tobytes()
+        else:
+            assert j_max == -1
+
+
+@pytest.mark.parametrize("coupling", ["gauss-seidel", "jacobi"])
+def test_kernel_statistics_are_numpys(tmp_path, coupling):
+    """fl_block_stats' abs-maxima, ||q_tilde|| per row and its argmax are numpy's, bitwise, over
+    several blocks and the final point."""
+    blocks = _kernel_run(_plan(tmp_path, "c", coupling, T=0.045))
+    assert len(blocks) >= 2 and blocks[-1][-1] is None
+    _check_stats(blocks)
+
+
+class _FakeSlave:
+    """Stands in for an fmpy FMU2Slave: fmi2GetReal/SetReal/DoStep as ctypes callbacks that write
+    scripted rows (plant: columns 0..5, controller: 10..13 of row k) and count the steps."""
+
+    GETSET = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t,
+                              ctypes.POINTER(ctypes.c_double))
+    DOSTEP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int)
+
+    def __init__(self, script: np.ndarray, cols: list[int], fail_step: int | None = None) -> None:
+        self.k = 0
+
+        def get(c, vr, nvr, value):
+            for i, col in enumerate(cols[:nvr]):
+                value[i] = script[self.k, col]
+            return 0
+
+        def step(c, t, h, flag):
+            if self.k == fail_step:
+                return 3
+            self.k += 1
+            return 0
+        self._f = [self.GETSET(get), self.GETSET(lambda c, vr, nvr, value: 0), self.DOSTEP(step)]
+        self._functions = dict(zip(("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"), self._f))
+        self.component = 1
+
+
+@pytest.mark.parametrize("fail_step", [None, 5, 0])
+def test_kernel_statistics_with_nan_inf_and_ties(fail_step):
+    """The kernel's statistics on scripted FMU outputs: NaN (the maxima become NaN; the argmax is
+    the first NaN row, as np.argmax), inf, -0.0, ties of ||q_tilde|| (the first row), and a
+    failing step (statistics over the rows before it; the reference still in every row)."""
+    W, I = master.W, master._I
+    m = 12
+    script = np.arange(m * W, dtype=float).reshape(m, W) * 0.01 - 0.5
+    script[:, I["q[1]"]] = 0.5    # q - q_d ties ...
+    script[:, I["q[2]"]] = -0.25
+    script[2, 0] = -0.0
+    script[3, I["I_P[1]"]] = -np.inf
+    script[7, I["u_P[2]"]] = np.nan
+    script[8, I["q[1]"]] = np.nan    # ||q_tilde|| NaN from row 8
+    script[9, I["q[2]"]] = np.inf
+    qd = np.array([np.full(m, 0.25), np.full(m, 0.5)])
+    qd[0, 4:6] = -1.0                 # ... and a tie of the maximum at rows 4, 5
+    qdd = np.arange(2 * m, dtype=float).reshape(2, m)
+    for stop in (m, 6):               # with and without the NaN rows
+        plant = _FakeSlave(script, list(range(6)), fail_step)
+        ctrl = _FakeSlave(script, list(range(10, 14)))
+        k = fastloop.Kernel(plant, ctrl, ([0] * 6, [0] * 8, [0] * 4, [0] * 2), W,
+                            (master.OFF_PLANT_OUT, master.OFF_CTRL_IN, master.OFF_CTRL_OUT, 0), 1e-3, False)
+        k.with_stats(I["q_d[1]"], (I["q[1]"], I["q[2]"]), (I["q_d[1]"], I["q_d[2]"]), m)
+        buf = np.full((m, W), 3.0)
+        r = k.block_stats(0, stop, stop - 1, buf.ctypes.data, qd.ctypes.data, qdd.ctypes.data, m)
+        failed = None if r is None else (int(r.j), int(r.call))
+        assert failed == (None if fail_step is None or fail_step >= stop - 1 else (fail_step, 5))
+        st = k.stats
+        _check_stats([(0, buf[:stop], qd[:, :stop], qdd[:, :stop], np.array(k.amax[:]), np.array(k.nrm[:stop]),
+                       float(st.max_nrm), int(st.j_max), int(st.rows), failed)])
+        if failed is None:
+            assert int(st.j_max) == (8 if stop == m else 4)
+            assert np.isnan(k.amax[I["u_P[2]"]]) == (stop == m) and k.amax[I["I_P[1]"]] == np.inf
+
+
+@pytest.mark.parametrize("t_step", [37, 8192 + 500])
+def test_nan_divergence_reported_the_same_way(tmp_path, monkeypatch, t_step):
+    """A NaN reference at one step (first block, later block): the C path (kernel maxima) and the
+    Python loop (numpy maxima) stop with the same error at the same step and time."""
+    probe = _plan(tmp_path, "c", T=0.045)
+    _nan_reference_at(monkeypatch, t_step * probe.h)
+    py = _blocks(_plan(tmp_path, "python", T=0.045))
+    c = _blocks(_plan(tmp_path, "c", T=0.045))
+    _same(py, c)
+    exc_type, msg = c[1]
+    assert issubclass(exc_type, master.RunError), msg
+    assert f"(step {t_step})" in msg, msg
+
+
+def test_bare_loop_with_the_reference_makes_the_masters_calls(tmp_path):
+    """The bench's plain C loop (fl_bare_ref) given the master's reference drives the FMUs exactly
+    as the master does: the plant's outputs after n steps are the master's last row, bitwise."""
+    plan = _plan(tmp_path, "c", T=0.002)
+    sim = master.simulate(plan, record_every_step=True)
+    cp = master.initialise(plan, "_bare")
+    try:
+        P, C = cp.plant, cp.controller
+        k = fastloop.Kernel(P.slave, C.slave, (P.vrs(master.PLANT_OUT), C.vrs(master.CTRL_IN),
+                                               C.vrs(master.CTRL_OUT), P.vrs(master.PLANT_IN)),
+                            master.W, (master.OFF_PLANT_OUT, master.OFF_CTRL_IN, master.OFF_CTRL_OUT, 0), plan.h, False)
+        n = plan.n_steps
+        qd, qdd = master._reference(plan.make_trajectory(), np.arange(n, dtype=np.int64) * plan.h)
+        assert k.bare(0, n, (qd.ctypes.data, qdd.ctypes.data, n, master._I["q_d[1]"])) is None
+        y = P.get(list(master.PLANT_OUT))
+    finally:
+        cp.free()
+    from harness.results import COLUMNS
+    last = sim.rows[-1]
+    assert [last[COLUMNS.index(c)] for c in master.PLANT_OUT] == list(y)
 
 
 def test_bad_loop_and_coupling_names(tmp_path):

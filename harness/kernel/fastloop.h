@@ -47,9 +47,46 @@ typedef struct {
 int fl_block(const fl_config *cfg, long long k0, long long m, long long steps, double *buf,
              double *u_prev, fl_result *res);
 
-/* The C-loop limit for the benchmark: the same calls, no recording (one row of scratch). */
+/* What fl_block_stats does beside the FMI calls of each row (all row and column indices are
+ * buffer columns): before the row's calls it copies the reference into row[off_ref .. off_ref+3]
+ * (q_d[1], q_d[2], q_d_dot[1], q_d_dot[2] of the row: qd[i * ld + j], qdd[i * ld + j] for joint
+ * i = 0, 1 and block row j); after the row's calls, with the row complete, the per-block results
+ * the master otherwise takes with numpy, computed as numpy does (IEEE double, no contraction:
+ * built with -ffp-contract=off, so bitwise the same):
+ *   amax[c]  = max over the complete rows of |row[c]|, c < width; NaN once a NaN occurs (numpy's
+ *              np.abs(blk[:rows]).max(axis=0)); 0 with no complete row
+ *   nrm[j]   = sqrt(e1*e1 + e2*e2), e_i = row[col_q[i]] - row[col_qd[i]] (||q_tilde||)
+ *   j_max    = the first row of the largest nrm, or of the first NaN (np.argmax); -1 with none
+ *   max_nrm  = nrm[j_max]
+ *   rows     = the complete rows: m on success, the failed row j on failure
+ * On a failure at row j the rows j+1 .. m-1 still get their reference (as the Python loop,
+ * which stores the whole block's reference first). */
+typedef struct {
+    const double *qd, *qdd;       /* in: the reference, 2 rows of ld doubles each */
+    size_t ld;
+    size_t off_ref;
+    size_t col_q[2], col_qd[2];
+    double *amax;                 /* out: width doubles */
+    double *nrm;                  /* out: m doubles */
+    double max_nrm;               /* out */
+    long long j_max;              /* out */
+    long long rows;               /* out */
+} fl_stats;
+
+/* fl_block with the reference copied in and the statistics above taken while stepping. */
+int fl_block_stats(const fl_config *cfg, long long k0, long long m, long long steps, double *buf,
+                   double *u_prev, fl_stats *st, fl_result *res);
+
+/* The same calls, no recording (one row of scratch, whose reference columns stay 0: the
+ * controller gets q_d = q_d_dot = 0; the benchmark's limit is fl_bare_ref). */
 int fl_bare(const fl_config *cfg, long long k0, long long steps, double *row, double *u_prev,
             fl_result *res);
+
+/* fl_bare with the controller's reference as data: before step j the row's columns off_ref ..
+ * off_ref+3 get qd[j], qd[ld + j], qdd[j], qdd[ld + j] (the same inputs as fl_block_stats gives
+ * the controller, so the FMUs do the same work; fl_bare leaves them 0: q_d = 0). */
+int fl_bare_ref(const fl_config *cfg, long long k0, long long steps, double *row, const double *qd,
+                const double *qdd, size_t ld, size_t off_ref, double *u_prev, fl_result *res);
 
 /* n calls of fmu.step(t0 + i h, h) alone; returns the first status > 1 or 0 */
 int fl_time_dostep(const fl_fmu *fmu, double t0, double h, long long n);
