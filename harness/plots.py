@@ -32,10 +32,14 @@ class Plot:
     caption: str
 
 
-def _figure(w: float, h: float):  # noqa: ANN202
+def _figure(w: float, h: float, top: float = 0.45, hspace: float = 0.12, wspace: float = 0.25):  # noqa: ANN202
+    """A w x h inch figure with fixed margins (top: inches for the title). Fixed, not
+    matplotlib's constrained layout: that measured every tick label and took half of the time."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    fig = Figure(figsize=(w, h), dpi=110, layout="constrained")
+    fig = Figure(figsize=(w, h), dpi=110)
+    fig.subplots_adjust(left=0.85 / w, right=1.0 - 0.15 / w, bottom=0.55 / h, top=1.0 - top / h,
+                        hspace=hspace, wspace=wspace)
     FigureCanvasAgg(fig)
     return fig
 
@@ -93,7 +97,7 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
         t = c0.data["t"]
         qd = np.column_stack([c0.data["q_d[1]"], c0.data["q_d[2]"]])
         qdd = np.column_stack([c0.data["q_d_dot[1]"], c0.data["q_d_dot[2]"]])
-    fig = _figure(7, 5)
+    fig = _figure(7, 5, top=0.55)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     for i in range(2):
         ax1.plot(t, qd[:, i] * DEG, label=f"q_d{i + 1}")
@@ -140,7 +144,7 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
         have = [c for c in cases if c.name in curves]
         if not have:
             continue
-        fig = _figure(4 * len(have) + 1, 3.8)
+        fig = _figure(4 * len(have) + 1, 3.8, top=0.6)
         axs = np.atleast_1d(fig.subplots(1, len(have)))
         for a, c in zip(axs, have):
             d = c.data
@@ -165,7 +169,7 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
 
     # u_P and I_P: log time axis (the current transient lives in the first microseconds)
     for g, cases in groups.items():
-        fig = _figure(9, 6)
+        fig = _figure(9, 6, top=0.6, wspace=0.3)
         axs = fig.subplots(2, 2, sharex=True)
         for c in cases:
             d = c.data
