@@ -166,25 +166,29 @@ def _mono_case(case) -> dict[str, Any]:  # noqa: ANN001
             "agrees": err <= MONO_TOL * scale}
 
 
-def check_monolithic(results, workers: int = 1) -> Check:  # noqa: ANN001
-    if workers > 1:
+def check_monolithic(results, workers: int = 1, rows: list | None = None) -> Check:  # noqa: ANN001
+    """rows: the per-case comparisons (_mono_case) if already computed elsewhere."""
+    if rows is None and workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as ex:
             rows = list(ex.map(_mono_case, results.cases))
-    else:
+    elif rows is None:
         rows = [_mono_case(c) for c in results.cases]
     ok = all(r["agrees"] for r in rows)
     return Check("monolithic agreement", ok,
                  f"max |q_tilde_cosim - q_tilde_mono| <= {MONO_TOL:g} max |q_tilde_mono| in every case", rows)
 
 
-def run_checks(results, workers: int = 1) -> list[Check]:  # noqa: ANN001
+def run_checks(results, workers: int = 1, executor=None) -> list[Check]:  # noqa: ANN001
+    """Every check; executor: a process pool that solves the monolithic references while this
+    process does the rest (else they use `workers` processes of their own)."""
     if not results.cases:
         return [Check("cases", False, "the results hold no case: nothing to check")]
+    mono = [executor.submit(_mono_case, c) for c in results.cases] if executor is not None else None
     table = bound_table(results)
     return [
         check_preconditions(results),
         check_bound(results, table),
         check_remark2(results),
         check_corollary1(results),
-        check_monolithic(results, workers),
+        check_monolithic(results, workers, None if mono is None else [f.result() for f in mono]),
     ]

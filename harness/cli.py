@@ -184,8 +184,9 @@ def load_checks() -> Any:
     return checks
 
 
-def run_checks(results: Any, workers: int = 1) -> tuple[Any, list | None, str | None]:
-    """(module, checks, note): checks None and a note when they are unavailable or crash."""
+def run_checks(results: Any, workers: int = 1, executor: Any = None) -> tuple[Any, list | None, str | None]:
+    """(module, checks, note): checks None and a note when they are unavailable or crash.
+    executor: a process pool the checks may use (for the monolithic solves)."""
     try:
         mod = load_checks()
     except ChecksUnavailable as exc:
@@ -195,8 +196,13 @@ def run_checks(results: Any, workers: int = 1) -> tuple[Any, list | None, str | 
         params = inspect.signature(fn).parameters
     except (TypeError, ValueError):
         params = {}
+    kwargs: dict[str, Any] = {}
+    if "workers" in params:
+        kwargs["workers"] = workers
+    if "executor" in params and executor is not None:
+        kwargs["executor"] = executor
     try:
-        checks = fn(results, workers=workers) if "workers" in params else fn(results)
+        checks = fn(results, **kwargs)
     except (ResultsError, MasterError):
         raise
     except Exception as exc:  # noqa: BLE001
@@ -233,23 +239,63 @@ def verdict(checks: list | None, note: str | None) -> int:
     return EXIT_FAIL
 
 
+def _plots(results: Any, out: Path, checks: list | None, parts: tuple[str, ...]) -> tuple[list, str | None]:
+    """(plots, error line): plots must not hide the verdict."""
+    from harness.plots import make_plots
+    try:
+        return make_plots(results, out, checks, parts), None
+    except Exception as exc:  # noqa: BLE001
+        if _DEBUG:
+            traceback.print_exc()
+        return [], f"harness: plots failed: {type(exc).__name__}: {exc}\n"
+
+
+# figures that need no check result: drawn in a worker while the checks run
+EARLY_PARTS = ("trajectory", "q_tilde", "inputs")
+
+
 def finish(out: Path, workers: int, write: bool = True) -> int:
-    """Checks (and, with write, plots and report) of a results folder; the exit status."""
+    """Checks (and, with write, plots and report) of a results folder; the exit status.
+
+    With workers > 1 the checks' monolithic solves and the figures that need no check result
+    run in a pool of forked workers while this process computes the bound (40): the data are
+    read once, before the fork."""
     from harness.results import read_results
     results = read_results(out)
-    mod, checks, note = run_checks(results, workers)
-    print_checks(checks, note)
-    if write:
-        from harness.plots import make_plots
-        from harness.report import write_report
+    errors: list[str] = []
+    plots: list = []
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        for c in results.cases:
+            c.data  # noqa: B018 (loaded here, inherited by the workers)
+        # imported before the fork (this process needs CasADi for the bound anyway), so that the
+        # workers inherit them; matplotlib is imported by the workers that draw
         try:
-            plots = make_plots(results, out, checks)
-        except Exception as exc:  # noqa: BLE001 (plots must not hide the verdict)
-            if _DEBUG:
-                traceback.print_exc()
-            sys.stderr.write(f"harness: plots failed: {type(exc).__name__}: {exc}\n")
-            plots = []
-        rep = write_report(results, checks, note, plots)
+            load_checks()
+            importlib.import_module("harness.monolithic")
+        except Exception:  # noqa: BLE001 (run_checks reports an unavailable checks module)
+            pass
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as ex:
+            early = [ex.submit(_plots, results, out, None, EARLY_PARTS)] if write else []
+            mod, checks, note = run_checks(results, workers, executor=ex)
+            print_checks(checks, note)
+            if write:
+                for got in [_plots(results, out, checks, ("bound",))] + [f.result() for f in early]:
+                    plots += got[0]
+                    errors += [got[1]] if got[1] else []
+    else:
+        mod, checks, note = run_checks(results, workers)
+        print_checks(checks, note)
+        if write:
+            plots, err = _plots(results, out, checks, ("trajectory", "q_tilde", "bound", "inputs"))
+            errors += [err] if err else []
+    if write:
+        from harness.plots import in_report_order
+        from harness.report import write_report
+        for e in errors:
+            sys.stderr.write(e)
+        rep = write_report(results, checks, note, in_report_order(plots))
         print(f"report: {rep}")
     return verdict(checks, note)
 

@@ -8,7 +8,9 @@
 - ``inputs_<case>.png``: u_P and I_P against t on a log time axis, symmetric-log values (the
   initial transient, microseconds long, is orders of magnitude above the tracking phase).
 
-Each file is written atomically. ``make_plots`` returns the list of Plot entries for the report.
+Each file is written atomically. ``make_plots`` returns the list of Plot entries for the report;
+``parts`` selects some of the four kinds (PARTS), so that a caller can draw the ones that need no
+check results while the checks run (harness/cli.py).
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ import numpy as np
 from harness.results import Case, Results, atomic_write_bytes
 
 DEG = 180.0 / math.pi
+PARTS = ("trajectory", "q_tilde", "bound", "inputs")  # in the report's order
 
 
 @dataclass
@@ -30,6 +33,11 @@ class Plot:
     file: str
     title: str
     caption: str
+    part: str = ""
+
+
+def in_report_order(plots: list[Plot]) -> list[Plot]:
+    return sorted(plots, key=lambda p: PARTS.index(p.part) if p.part in PARTS else len(PARTS))
 
 
 def _figure(w: float, h: float, top: float = 0.45, hspace: float = 0.12, wspace: float = 0.25):  # noqa: ANN202
@@ -79,12 +87,17 @@ def bound_curves(results: Results, checks: list | None) -> dict[str, tuple[np.nd
 
 
 def make_plots(results: Results, out_dir: str | Path | None = None,
-               checks: list | None = None) -> list[Plot]:
+               checks: list | None = None, parts: tuple[str, ...] = PARTS) -> list[Plot]:
     out = Path(out_dir) if out_dir is not None else results.path
     plots: list[Plot] = []
-    groups = results.groups()
     if not results.cases:
         return plots
+    for part in parts:
+        plots.extend(_DRAW[part](results, out, checks))
+    return in_report_order(plots)
+
+
+def _trajectory(results: Results, out: Path, checks: list | None) -> list[Plot]:
     T = max(c.T for c in results.cases)
 
     # Fig. 3: the desired trajectory
@@ -116,10 +129,13 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
         sub = f"from {desc.get('file', 'a CSV file')}"
     ax1.set_title("Desired trajectory (analogue of Fig. 3)\n" + sub, fontsize=9)
     _save(fig, out / "fig3_trajectory.png")
-    plots.append(Plot("fig3_trajectory.png", "Desired trajectory (Fig. 3)", sub))
+    return [Plot("fig3_trajectory.png", "Desired trajectory (Fig. 3)", sub, "trajectory")]
 
-    # Figs. 4 and 5: q_tilde per beta
-    for g, cases in groups.items():
+
+def _q_tilde(results: Results, out: Path, checks: list | None) -> list[Plot]:
+    """Figs. 4 and 5: q_tilde per beta."""
+    plots = []
+    for g, cases in results.groups().items():
         fig = _figure(7, 5.5)
         axs = fig.subplots(2, 1, sharex=True)
         for c in cases:
@@ -136,11 +152,16 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
         f = f"q_tilde_{g}.png"
         _save(fig, out / f)
         plots.append(Plot(f, f"Tracking error, case {g} ({lab})", f"q_tilde_1 (top) and q_tilde_2 for each beta, "
-                                                                    f"q_tilde(0) = {_qt0(cases[0])}"))
+                                                                    f"q_tilde(0) = {_qt0(cases[0])}", "q_tilde"))
+    return plots
 
-    # ||q_tilde||^2 against the bound (40)
+
+def _bound(results: Results, out: Path, checks: list | None) -> list[Plot]:
+    """||q_tilde||^2 against the bound (40)."""
+    from matplotlib.ticker import NullLocator
+    plots = []
     curves = bound_curves(results, checks)
-    for g, cases in groups.items():
+    for g, cases in results.groups().items():
         have = [c for c in cases if c.name in curves]
         if not have:
             continue
@@ -154,7 +175,8 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
             a.semilogy(tb, b, "--", label="bound (40)", lw=1.0)
             a.set_title(f"beta = {c.beta:g}", fontsize=10)
             a.set_xlabel("t [s]")
-            a.grid(True, which="both", alpha=0.3)
+            a.yaxis.set_minor_locator(NullLocator())  # see _inputs
+            a.grid(True, alpha=0.3)
             lo = max(float(np.min(n2[n2 > 0])) if np.any(n2 > 0) else 1e-12, 1e-14)
             fin = b[np.isfinite(b)]
             hi = max(float(n2.max()), float(fin.max()) if fin.size else 0.0, lo)
@@ -165,10 +187,15 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
         f = f"bound_{g}.png"
         _save(fig, out / f)
         plots.append(Plot(f, f"Bound (40), case {g}", "||q_tilde(t)||^2 (solid) under the right-hand side of "
-                                                       "(40) with each beta's smallest delta (dashed)"))
+                                                       "(40) with each beta's smallest delta (dashed)", "bound"))
+    return plots
 
-    # u_P and I_P: log time axis (the current transient lives in the first microseconds)
-    for g, cases in groups.items():
+
+def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
+    """u_P and I_P: log time axis (the current transient lives in the first microseconds)."""
+    from matplotlib.ticker import NullLocator
+    plots = []
+    for g, cases in results.groups().items():
         fig = _figure(9, 6, top=0.6, wspace=0.3)
         axs = fig.subplots(2, 2, sharex=True)
         for c in cases:
@@ -185,6 +212,9 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
             axs[1, i].set_yscale("symlog", linthresh=1.0)
         for a in axs.flat:
             a.set_xscale("log")
+            # no minor ticks: on log/symlog axes matplotlib makes hundreds (most of the figure's time)
+            a.xaxis.set_minor_locator(NullLocator())
+            a.yaxis.set_minor_locator(NullLocator())
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)
         fig.suptitle(f"Armature voltages and currents, case {g}: q_tilde(0) = {_qt0(cases[0])}\n"
@@ -192,5 +222,9 @@ def make_plots(results: Results, out_dir: str | Path | None = None,
         f = f"inputs_{g}.png"
         _save(fig, out / f)
         plots.append(Plot(f, f"u_P and I_P, case {g}", "log time axis from the first step, symmetric-log "
-                                                          "values; the peaks over every step are in the cases table"))
+                                                          "values; the peaks over every step are in the cases table",
+                          "inputs"))
     return plots
+
+
+_DRAW = {"trajectory": _trajectory, "q_tilde": _q_tilde, "bound": _bound, "inputs": _inputs}
