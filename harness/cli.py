@@ -281,7 +281,9 @@ def finish(out: Path, workers: int, write: bool = True) -> int:
             mod, checks, note = run_checks(results, workers, executor=ex)
             print_checks(checks, note)
             if write:
-                for got in [_plots(results, out, checks, ("bound",))] + [f.result() for f in early]:
+                # in a worker too: one that drew the early figures has matplotlib loaded
+                late = ex.submit(_plots, results, out, checks, ("bound",))
+                for got in [f.result() for f in early] + [late.result()]:
                     plots += got[0]
                     errors += [got[1]] if got[1] else []
     else:

@@ -549,7 +549,8 @@ def simulate(plan: CasePlan, progress: Callable[[int], None] | None = None,
     """Run one case; the recorded rows and the summary entry (without writing anything)."""
     if plan.coupling == "newton":
         from harness import newton
-        return newton.simulate(plan, h_first=min(plan.h_lim, plan.h), h_max=plan.h)
+        return newton.simulate(plan, h_first=min(plan.h_lim, plan.h), h_max=plan.h,
+                               record_every_step=record_every_step)
     t_wall = time.perf_counter()
     cp = initialise(plan, f"_{plan.index}")
     if abs(cp.limit(plan.coupling) - plan.h_lim) > 1e-12 * plan.h_lim:

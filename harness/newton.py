@@ -430,8 +430,28 @@ def _extrema(arr: np.ndarray, interior: tuple[float, float]) -> dict:
             "peak_abs_I_P": [float(np.max(np.abs(arr[:, col[f"I_P[{i}]"]]))) for i in (1, 2)]}
 
 
-def simulate(plan: master.CasePlan, h_first: float, h_max: float) -> master.Simulated:
-    """One case with the Newton master; the same summary fields as master.simulate, plus counts."""
+def recorded(t: np.ndarray, T: float, max_rows: int, max_dt: float, log_per_decade: int) -> np.ndarray:
+    """Indices of the macro-step ends the CSV keeps (the explicit master's rule, for variable
+    steps): the first and the last, and each one at least min(max_dt, T/max_rows) after the last
+    kept one, or at least the factor 10^(1/log_per_decade) later in time (so the short first
+    steps, log-spaced in time, are all there). Extrema are taken over every step regardless."""
+    dt = min(max_dt, T / max_rows)
+    grow = 10.0 ** (1.0 / log_per_decade)
+    keep = [0]
+    last = float(t[0])
+    for k in range(1, len(t) - 1):
+        tk = float(t[k])
+        if tk - last >= dt or tk >= grow * last:
+            keep.append(k)
+            last = tk
+    if len(t) > 1:
+        keep.append(len(t) - 1)
+    return np.asarray(keep, dtype=np.int64)
+
+
+def simulate(plan: master.CasePlan, h_first: float, h_max: float, record_every_step: bool = False) -> master.Simulated:
+    """One case with the Newton master; the same summary fields as master.simulate, plus counts.
+    The rows: the recorded macro-step ends (recorded()), or every one with record_every_step."""
     t_wall = time.perf_counter()
     cp = master.initialise(plan, f"_{plan.index}")
     try:
@@ -442,9 +462,12 @@ def simulate(plan: master.CasePlan, h_first: float, h_max: float) -> master.Simu
     wall = time.perf_counter() - t_wall
     ex["max_q_tilde_norm_deg"] = math.degrees(ex["max_q_tilde_norm"])
     ex["q_tilde_norm_T_deg"] = math.degrees(ex["q_tilde_norm_T"])
+    h_longest = float(np.max(np.diff(rows[:, 0])))
+    if not record_every_step:
+        rows = rows[recorded(rows[:, 0], plan.T, plan.max_rows, plan.max_dt, plan.log_per_decade)]
     summary = {
         "name": plan.name, "group": plan.group, "beta": plan.beta, "q_tilde0_deg": plan.q_tilde0_deg,
-        "h": float(np.max(np.diff(rows[:, 0]))), "h_max": h_max, "h_lim": cp.h_lim, "coupling": "newton",
+        "h": h_longest, "h_max": h_max, "h_lim": cp.h_lim, "coupling": "newton",
         "loop": plan.loop, "h_note": plan.step_note,
         "h_first": h_first, "n_steps": counts.macro_steps, "us_per_step": wall / max(1, counts.macro_steps) * 1e6,
         "T": plan.T, "t_end": float(rows[-1, 0]), "wall_s": wall, "stride": 1, "rows": int(rows.shape[0]),
