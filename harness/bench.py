@@ -26,6 +26,12 @@ the initialisation is not timed. Masters:
               one fmi2SetReal of the reference and one fmi2DoStep, through fmpy's ctypes
               function pointers as our master calls them
 
+End to end (issues 5 and 7): ``python -m harness paper`` as a subprocess (all 9 cases, T = 5 s,
+checks, figures, report), with the explicit Gauss-Seidel master (target: at most 30 s wall) and
+with the Newton master (target: at most 3 s wall), P runs each (default 3; --paper-runs 0 skips
+them); also each run's plant fmi2DoStep count (from summary.json), the checks' verdict and the
+largest monolithic deviation (from checks.json).
+
 FMU compute: N calls of each FMU's fmi2DoStep alone at h = 1e-6 s, timed in C (fl_time_dostep),
 inputs held; and the floor of the plant's DoStep: its one RK4 sub-step (h <= h_max) is one call of
 the generated rled_rk4 (4 right-hand-side evaluations), timed alone in C from the plant FMU's own
@@ -300,13 +306,65 @@ def rk4_floor_ns(plan: master.CasePlan, n: int, work: Path) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------- main
 
+END_TO_END = {"paper_explicit": ("gauss-seidel", 30.0), "paper_newton": ("newton", 3.0)}  # coupling, target [s]
+
+
+def run_paper(coupling: str, out: Path) -> dict[str, Any]:
+    """One ``python -m harness paper`` in a subprocess: its wall time and what it reported."""
+    cmd = [sys.executable, "-m", "harness", "paper", "-o", str(out), "--no-progress", "--coupling", coupling]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if r.returncode not in (0, 1):  # 1: a check failed (reported below); anything else: no result
+        last = (r.stderr.strip().splitlines() or ["(no message)"])[-1]
+        raise RuntimeError(f"{' '.join(cmd[1:])} exited {r.returncode}: {last}")
+    summ = json.loads((out / "summary.json").read_text())
+    chk = json.loads((out / "checks.json").read_text())
+    mono = next((c for c in chk["checks"] if c["name"] == "monolithic agreement"), None)
+    return {"wall_s": wall, "exit": r.returncode, "all_pass": chk["all_pass"],
+            "plant_steps": sum(int(c.get("counts", {}).get("plant_steps", c["n_steps"])) for c in summ["cases"]),
+            "max_mono_relative": max(row["relative"] for row in mono["table"]) if mono else None}
+
+
+def run_end_to_end(runs: int, work: Path, only: list[str] | None, log: Callable[[str], None]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    names = [n for n in END_TO_END if not only or n in only]
+    if runs <= 0 or not names:
+        return out
+    log("")
+    log(f"  end to end: python -m harness paper (every case, checks, figures, report), {runs} run(s) each")
+    for name in names:
+        coupling, target = END_TO_END[name]
+        try:
+            got = [run_paper(coupling, work / f"{name}_{i}") for i in range(runs)]
+        except Exception as exc:  # noqa: BLE001
+            out[name] = {"error": str(exc)}
+            log(f"  {name:<15} failed: {exc}")
+            continue
+        walls = [g["wall_s"] for g in got]
+        r = {**_stats(walls), "target_s": target, "met": statistics.median(walls) <= target,
+             "all_pass": all(g["all_pass"] for g in got), "plant_steps": got[0]["plant_steps"],
+             "max_mono_relative": got[0]["max_mono_relative"]}
+        out[name] = r
+        log(f"  {name:<15} wall {r['median']:6.2f} s (min {r['min']:.2f}, max {r['max']:.2f}), target <= {target:g} s: "
+            f"{'met' if r['met'] else 'NOT met'}; checks {'pass' if r['all_pass'] else 'FAIL'}; "
+            f"{r['plant_steps']:,} plant doSteps; largest monolithic deviation "
+            f"{100 * (r['max_mono_relative'] or math.nan):.3g} % of max ||q_tilde||")
+    if "error" not in out.get("paper_explicit", {"error": 1}) and "error" not in out.get("paper_newton", {"error": 1}):
+        ratio = out["paper_explicit"]["plant_steps"] / out["paper_newton"]["plant_steps"]
+        out["plant_steps_explicit_over_newton"] = ratio
+        log(f"  the Newton master makes {ratio:.0f}x fewer plant doSteps than the explicit one")
+    return out
+
+
 def _stats(xs: list[float]) -> dict[str, Any]:
     return {"median": statistics.median(xs), "min": min(xs), "max": max(xs),
             "spread": (max(xs) - min(xs)), "runs": xs}
 
 
 def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list[str] | None = None,
-              dostep_calls: int = 1_000_000, log: Callable[[str], None] = print) -> dict[str, Any]:
+              dostep_calls: int = 1_000_000, log: Callable[[str], None] = print,
+              paper_runs: int = 3) -> dict[str, Any]:
     work = Path(tempfile.mkdtemp(prefix="harness-bench-"))
     try:
         plan_c = bench_plan(beta, steps, "c", work)
@@ -380,11 +438,12 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
                 f"{compute_out['plant_dostep_over_floor']:.2f}")
         else:
             log(f"  plant floor: not measured ({floor.get('error')})")
+        end_to_end = run_end_to_end(paper_runs, work, only, log)
         return {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                             "cpus": os.cpu_count(), "python": platform.python_version()},
                 "setup": {"case": plan_c.name, "beta": beta, "h": plan_c.h, "h_lim": plan_c.h_lim, "steps": steps,
                           "repetitions": reps, "coupling_ours": "gauss-seidel"},
-                "us_per_step": results, "notes": notes, "fmu_compute": compute_out}
+                "us_per_step": results, "notes": notes, "fmu_compute": compute_out, "end_to_end": end_to_end}
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -395,11 +454,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition")
     p.add_argument("--reps", type=int, default=5, help="repetitions per master (at least 5 for the issue)")
     p.add_argument("--beta", type=float, default=2.0)
-    p.add_argument("--only", help=f"comma-separated subset of {', '.join(MASTERS)}")
+    p.add_argument("--only", help=f"comma-separated subset of {', '.join(MASTERS + tuple(END_TO_END))}")
+    p.add_argument("--paper-runs", type=int, default=3, help="runs of each end-to-end paper (0: none)")
     p.add_argument("--dostep-calls", type=int, default=1_000_000)
     a = p.parse_args(argv)
     res = run_bench(a.steps, a.reps, a.beta, [x for x in a.only.split(",") if x] if a.only else None,
-                    a.dostep_calls)
+                    a.dostep_calls, paper_runs=a.paper_runs)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")

@@ -297,6 +297,8 @@ def finish(out: Path, workers: int, write: bool = True) -> int:
         from harness.report import write_report
         for e in errors:
             sys.stderr.write(e)
+        from harness.results import write_checks
+        write_checks(out, checks, note)
         rep = write_report(results, checks, note, in_report_order(plots))
         print(f"report: {rep}")
     return verdict(checks, note)

@@ -134,10 +134,25 @@ def write_summary(out: str | Path, scenario: dict[str, Any], cases: list[dict[st
     return path
 
 
+CHECKS = "checks.json"
+
+
+def write_checks(out: str | Path, checks: list | None, note: str | None) -> Path:
+    """Write ``checks.json``: every check's name, verdict, detail and table (for CI and the bench;
+    the curves stay in the figures)."""
+    doc = {"note": note, "all_pass": bool(checks) and all(c.passed for c in checks),
+           "checks": [{"name": c.name, "passed": c.passed, "applicable": getattr(c, "applicable", True),
+                       "detail": c.detail, "table": c.table} for c in checks or []]}
+    path = Path(out) / CHECKS
+    atomic_write_text(path, json.dumps(_clean(doc), indent=1, allow_nan=False) + "\n")
+    return path
+
+
 def remove_stale(out: str | Path) -> None:
-    """Before a run: drop an old summary (so a failing run cannot look complete) and temp files."""
+    """Before a run: drop an old summary and checks (so a failing run cannot look complete) and
+    temp files."""
     out = Path(out)
-    for p in [out / SUMMARY, *out.glob(".*.tmp")]:
+    for p in [out / SUMMARY, out / CHECKS, *out.glob(".*.tmp")]:
         try:
             p.unlink()
         except FileNotFoundError:
