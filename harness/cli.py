@@ -8,6 +8,7 @@ import math
 import os
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -130,9 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--coupling", choices=("gauss-seidel", "jacobi", "newton"),
                         help="coupling scheme (default: the scenario's, gauss-seidel): explicit Gauss-Seidel "
                              "below h_lim; Jacobi (libcosim's) below about h_lim/2; newton: strong coupling "
-                             "with rollback, macro steps up to step.newton_max_factor h_lim")
+                             "with rollback, macro steps up to min(step.newton_max_factor h_lim, step.newton_max_h)")
         sp.add_argument("--loop", choices=("c", "python"),
-                        help="explicit schemes: the compiled stepping loop (default) or the pure Python "
+                        help="the compiled stepping loop (default) or the pure Python "
                              "reference loop (bitwise the same results)")
         sp.add_argument("--no-check", action="store_true", help="only simulate: no checks, plots or report")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks (default: --jobs)")
@@ -237,6 +238,25 @@ def verdict(checks: list | None, note: str | None) -> int:
     failed = [c.name for c in checks if not c.passed]
     sys.stderr.write(f"harness: {len(failed)} check(s) failed: {', '.join(failed)}\n")
     return EXIT_FAIL
+
+
+def warm_up(figures: bool) -> threading.Thread:
+    """Start importing what the checks and the figures need (CasADi, scipy, matplotlib: about
+    0.8 s) in a thread of this process while the workers simulate; cmd_run joins it before
+    finish() forks its own workers, which then inherit the modules. Failures are ignored here:
+    the checks report them."""
+    def work() -> None:
+        try:
+            mod = load_checks()
+            importlib.import_module("harness.monolithic")
+            if figures:
+                importlib.import_module("harness.plots").preload()
+        except Exception:  # noqa: BLE001
+            pass
+
+    th = threading.Thread(target=work, name="harness-warm-up", daemon=True)
+    th.start()
+    return th
 
 
 def _plots(results: Any, out: Path, checks: list | None, parts: tuple[str, ...]) -> tuple[list, str | None]:
@@ -382,10 +402,13 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     for msg in dict.fromkeys(w for p in plans for w in p.warnings):
         sys.stderr.write(f"harness: warning: {msg}\n")
     t0 = time.perf_counter()
+    warm = None if args.no_check or jobs < 2 else warm_up(True)
     try:
         summaries = run_sweep(plans, jobs, args.progress)
     finally:
         remove_temp(out)  # a terminated worker may leave a temporary file behind
+        if warm is not None:
+            warm.join()
     wall = time.perf_counter() - t0
     write_summary(out, scen.to_dict(), summaries, fmus=fmus, wall_s=wall, jobs=jobs, cores=cores,
                   coupling=COUPLING_TEXT[plans[0].coupling])

@@ -269,7 +269,8 @@ class CasePlan:
     step_note: str = ""
     warnings: list[str] = field(default_factory=list)
     coupling: str = "gauss-seidel"   # or "jacobi", "newton" (COUPLINGS)
-    newton_max_factor: float = 300.0  # newton: the longest macro step, in h_lim
+    newton_max_factor: float = 1000.0  # newton: the longest macro step, in h_lim ...
+    newton_max_h: float | None = 3e-3  # ... and in s (None: no cap)
     loop: str = "c"                  # "c": the C kernel (harness/fastloop.py); "python": the reference loop
 
     def make_trajectory(self) -> trajmod.Trajectory:
@@ -391,7 +392,8 @@ def make_plans(scenario, out_dir: Path, plant_path: str | Path, controller_path:
                 h_requested=d["step"]["h"], h_fraction=d["step"]["h_fraction"],
                 allow_unstable=d["step"]["allow_unstable"], max_rows=d["recording"]["max_rows"],
                 max_dt=d["recording"]["max_dt"], log_per_decade=d["recording"]["log_per_decade"], csv=str(Path(out_dir) / f"{name}.csv"),
-                coupling=coupling, loop=loop, newton_max_factor=d["step"].get("newton_max_factor", 300.0)))
+                coupling=coupling, loop=loop, newton_max_factor=d["step"].get("newton_max_factor", 1000.0),
+                newton_max_h=d["step"].get("newton_max_h", 3e-3)))
     for plan in plans:
         prepare(plan)
     return plans
@@ -512,10 +514,12 @@ def prepare(plan: CasePlan) -> CasePlan:
     if plan.coupling == "newton" and plan.h_requested is not None:
         raise InputError(f"{plan.name}: a fixed step h does not apply to the Newton coupling (its macro "
                          f"steps grow up to step.newton_max_factor h_lim)")
-    if plan.coupling == "newton":  # macro steps grow from h_lim to newton_max_factor h_lim
-        plan.h = min(plan.newton_max_factor * plan.h_lim, plan.T)
+    if plan.coupling == "newton":  # macro steps grow from h_lim to newton_max_factor h_lim (<= newton_max_h)
+        cap = math.inf if plan.newton_max_h is None else plan.newton_max_h
+        plan.h = min(plan.newton_max_factor * plan.h_lim, cap, plan.T)
         plan.n_steps = max(1, math.ceil(plan.T / plan.h))  # at least: the policy starts small
-        plan.step_note = f"Newton, macro steps from h_lim up to {plan.newton_max_factor:g} h_lim"
+        plan.step_note = (f"Newton, macro steps from h_lim up to {plan.h / plan.h_lim:.4g} h_lim "
+                          f"(min({plan.newton_max_factor:g} h_lim, {cap:g} s))")
     else:
         plan.h, plan.n_steps, plan.step_note = choose_step(plan.T, plan.h_lim, plan.h_requested, plan.h_fraction,
                                                            plan.allow_unstable, plan.name, plan.coupling)

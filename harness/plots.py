@@ -40,6 +40,13 @@ def in_report_order(plots: list[Plot]) -> list[Plot]:
     return sorted(plots, key=lambda p: PARTS.index(p.part) if p.part in PARTS else len(PARTS))
 
 
+def preload() -> None:
+    """Import the parts of matplotlib the figures use (ahead of time, see harness/cli.py)."""
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401
+    import matplotlib.ticker  # noqa: F401
+
+
 def _figure(w: float, h: float, top: float = 0.45, hspace: float = 0.12, wspace: float = 0.25):  # noqa: ANN202
     """A w x h inch figure with fixed margins (top: inches for the title). Fixed, not
     matplotlib's constrained layout: that measured every tick label and took half of the time."""
@@ -56,6 +63,31 @@ def _save(fig, path: Path) -> None:  # noqa: ANN001
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     atomic_write_bytes(path, buf.getvalue())
+
+
+_SUPERSCRIPT = str.maketrans("-0123456789", "\u207b\u2070\u00b9\u00b2\u00b3\u2074\u2075\u2076\u2077\u2078\u2079")
+
+
+def power_label(v: float, _pos: object = None) -> str:
+    """A log-axis tick label as plain text, 10 with a Unicode superscript exponent ("10\u207b\u2076",
+    "-10\u00b3", "0"): matplotlib's default ($10^{-6}$) goes through mathtext, whose parser and
+    layout were a third of the figures' time."""
+    if v == 0 or not math.isfinite(v):
+        return "0" if v == 0 else ""
+    k = math.log10(abs(v))
+    if abs(k - round(k)) > 1e-9:
+        return ""  # not a power of ten (minor positions): no label
+    return ("-" if v < 0 else "") + "10" + str(int(round(k))).translate(_SUPERSCRIPT)
+
+
+def _log_ticks(a, x: bool = False, y: bool = False) -> None:  # noqa: ANN001 (matplotlib Axes)
+    """Major ticks only, labelled by power_label: on log/symlog axes matplotlib otherwise makes
+    hundreds of minor ticks (most of a figure's time) and mathtext labels."""
+    from matplotlib.ticker import FuncFormatter, NullLocator
+    for on, axis in ((x, a.xaxis), (y, a.yaxis)):
+        if on:
+            axis.set_minor_locator(NullLocator())
+            axis.set_major_formatter(FuncFormatter(power_label))
 
 
 def _fig_label(q_tilde0_deg: list[float]) -> str:
@@ -158,7 +190,6 @@ def _q_tilde(results: Results, out: Path, checks: list | None) -> list[Plot]:
 
 def _bound(results: Results, out: Path, checks: list | None) -> list[Plot]:
     """||q_tilde||^2 against the bound (40)."""
-    from matplotlib.ticker import NullLocator
     plots = []
     curves = bound_curves(results, checks)
     for g, cases in results.groups().items():
@@ -175,7 +206,7 @@ def _bound(results: Results, out: Path, checks: list | None) -> list[Plot]:
             a.semilogy(tb, b, "--", label="bound (40)", lw=1.0)
             a.set_title(f"beta = {c.beta:g}", fontsize=10)
             a.set_xlabel("t [s]")
-            a.yaxis.set_minor_locator(NullLocator())  # see _inputs
+            _log_ticks(a, y=True)
             a.grid(True, alpha=0.3)
             lo = max(float(np.min(n2[n2 > 0])) if np.any(n2 > 0) else 1e-12, 1e-14)
             fin = b[np.isfinite(b)]
@@ -193,7 +224,6 @@ def _bound(results: Results, out: Path, checks: list | None) -> list[Plot]:
 
 def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
     """u_P and I_P: log time axis (the current transient lives in the first microseconds)."""
-    from matplotlib.ticker import NullLocator
     plots = []
     for g, cases in results.groups().items():
         fig = _figure(9, 6, top=0.6, wspace=0.3)
@@ -212,9 +242,7 @@ def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
             axs[1, i].set_yscale("symlog", linthresh=1.0)
         for a in axs.flat:
             a.set_xscale("log")
-            # no minor ticks: on log/symlog axes matplotlib makes hundreds (most of the figure's time)
-            a.xaxis.set_minor_locator(NullLocator())
-            a.yaxis.set_minor_locator(NullLocator())
+            _log_ticks(a, x=True, y=True)
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)
         fig.suptitle(f"Armature voltages and currents, case {g}: q_tilde(0) = {_qt0(cases[0])}\n"

@@ -26,10 +26,12 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
                  comes from "betas" and u_bar[i] from the plant's u_hold[i]: not settable here.
     tau_dist     [0, 0]  constant disturbance torque on the plant (N m, Remark 3).
     step         {"h": null, "h_fraction": 0.5, "allow_unstable": false, "coupling": "gauss-seidel",
-                  "newton_max_factor": 300}
+                  "newton_max_factor": 1000, "newton_max_h": 3e-3}
                  coupling: "gauss-seidel" (explicit, the default), "jacobi" (libcosim's scheme) or
                  "newton" (strong coupling, harness/newton.py: macro steps up to
-                 newton_max_factor h_lim);
+                 min(newton_max_factor h_lim, newton_max_h s); newton_max_h null: no cap.
+                 The cap is what keeps beta = 2 within 1 % of the monolithic solution: its error
+                 grows like the step squared, 0.19 % at 3 ms, 0.7 % at 6 ms, 1.8 % at 10 ms);
                  communication step: h in s, or null for h_fraction * h_lim (rounded down so that
                  T/h is an integer); an h above h_lim is refused unless allow_unstable.
     recording    {"max_rows": 10000, "max_dt": 1e-3, "log_per_decade": 100}
@@ -78,7 +80,7 @@ DEFAULTS: dict[str, Any] = {
     "controller": {},
     "tau_dist": [0.0, 0.0],
     "step": {"h": None, "h_fraction": 0.5, "allow_unstable": False, "coupling": "gauss-seidel",
-             "newton_max_factor": 300.0},
+             "newton_max_factor": 1000.0, "newton_max_h": 3e-3},
     "recording": {"max_rows": 10000, "max_dt": 1e-3, "log_per_decade": 100},
     "divergence": {"max_abs_I_P": 1e5, "max_abs_u_P": 1e10, "max_abs_q": 100.0, "scale_factor": 100.0},
 }
@@ -256,6 +258,9 @@ def normalise(raw: Any, src: str = "scenario", base_dir: Path | None = None) -> 
         if "newton_max_factor" in st:
             out["step"]["newton_max_factor"] = _number(st["newton_max_factor"], src, "step.newton_max_factor",
                                                        positive=True)
+        if "newton_max_h" in st:
+            out["step"]["newton_max_h"] = None if st["newton_max_h"] is None else \
+                _number(st["newton_max_h"], src, "step.newton_max_h", positive=True)
     if "recording" in raw:
         rc = _mapping(raw["recording"], src, "recording", set(DEFAULTS["recording"]))
         if "max_rows" in rc:
