@@ -42,7 +42,8 @@ from scipy.optimize import minimize
 from rled import model
 
 GRID = 73          # points per full turn of each joint angle (5 degrees)
-ANGLE_GRID = 72    # points per half turn of a unit direction
+ANGLE_GRID = 24    # points per half turn of a unit direction (7.5 deg): the norms are trig polynomials of
+                   # degree 2 in the angle, at most two maxima a half turn; 72 gave the same sups
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,8 @@ import shutil
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from functools import lru_cache
+from typing import Any, Callable, Iterable, Sequence
 
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
@@ -100,17 +101,31 @@ def check_fmu_file(path: Path) -> None:
         raise FmuFileError(f"{path}: corrupt FMU archive (bad entry {bad})")
 
 
+@lru_cache(maxsize=8)
+def _checked_description(path: str, size: int, mtime_ns: int) -> Any:
+    """check_fmu_file and the model description of one version of a file (a process loads the
+    same FMU for every case: the archive's CRC check and the XML parse once, not each time)."""
+    p = Path(path)
+    check_fmu_file(p)
+    try:
+        md = read_model_description(path, validate=False)
+    except Exception as exc:  # fmpy raises plain Exceptions for unreadable XML
+        raise FmuFileError(f"{p}: unreadable modelDescription.xml ({exc})") from exc
+    if md.fmiVersion != "2.0" or md.coSimulation is None:
+        raise FmuFileError(f"{p}: not an FMI 2.0 co-simulation FMU")
+    return md
+
+
 def load(path: str | Path, instance_name: str, logging_on: bool = False,
          echo: Callable[[LogRecord], None] | None = None) -> Fmu:
     """Extract, read, load and instantiate (the FMU is then in the 'instantiated' state)."""
     path = Path(path)
-    check_fmu_file(path)
     try:
-        md = read_model_description(str(path), validate=False)
-    except Exception as exc:  # fmpy raises plain Exceptions for unreadable XML
-        raise FmuFileError(f"{path}: unreadable modelDescription.xml ({exc})") from exc
-    if md.fmiVersion != "2.0" or md.coSimulation is None:
-        raise FmuFileError(f"{path}: not an FMI 2.0 co-simulation FMU")
+        st = path.stat()
+    except OSError:
+        check_fmu_file(path)  # raises the clear error
+        raise
+    md = _checked_description(str(path.resolve()), st.st_size, st.st_mtime_ns)
     unzip_dir = Path(extract(str(path)))
     try:
         slave = FMU2Slave(guid=md.guid, unzipDirectory=str(unzip_dir),
