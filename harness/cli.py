@@ -402,13 +402,14 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     for msg in dict.fromkeys(w for p in plans for w in p.warnings):
         sys.stderr.write(f"harness: warning: {msg}\n")
     t0 = time.perf_counter()
-    warm = None if args.no_check or jobs < 2 else warm_up(True)
+    warm: list[threading.Thread] = []
     try:
-        summaries = run_sweep(plans, jobs, args.progress)
+        summaries = run_sweep(plans, jobs, args.progress,
+                              on_started=None if args.no_check or jobs < 2 else lambda: warm.append(warm_up(True)))
     finally:
         remove_temp(out)  # a terminated worker may leave a temporary file behind
-        if warm is not None:
-            warm.join()
+        for th in warm:
+            th.join()
     wall = time.perf_counter() - t0
     write_summary(out, scen.to_dict(), summaries, fmus=fmus, wall_s=wall, jobs=jobs, cores=cores,
                   coupling=COUPLING_TEXT[plans[0].coupling])

@@ -1,8 +1,12 @@
 """Running the cases of a scenario: serially or in parallel on the available cores, with progress.
 
-Parallel runs use ``multiprocessing`` with the *spawn* start method: every worker is a fresh
-Python process that loads its own instances of both FMUs (nothing is shared, no FMU handle
-crosses a fork). Cases are handed out longest first (most steps) so the cores finish together.
+Parallel runs use ``multiprocessing`` with the *fork* start method, right after planning: the
+parent then holds no FMU (planning frees every instance it made, and fmpy's freeInstance unloads
+the library: no FMU code or state crosses the fork) and runs no thread of its own (the caller's
+on_started hook, e.g. the checks' warm-up, starts after the fork). Every worker loads and
+instantiates its own FMUs. (Fork, not spawn: a spawned worker first re-imports numpy, fmpy and
+the harness, about 0.2 s each, which was a tenth of a Newton paper run.) Cases are handed out
+longest first (most steps) so the cores finish together.
 Each worker writes its case's CSV itself (atomically) and returns the summary entry; the parent
 writes summary.json once every case has finished. A case computes exactly the same numbers in a
 worker as in the parent process (same code, same FMU binary): the results are bitwise equal.
@@ -146,13 +150,17 @@ def _worker_run(plan: CasePlan) -> dict[str, Any]:
 
 
 def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None,
-              on_case_done: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Run every plan; the summary entries in plan order. jobs > 1: in parallel worker processes."""
+              on_case_done: Callable[[dict[str, Any]], None] | None = None,
+              on_started: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+    """Run every plan; the summary entries in plan order. jobs > 1: in parallel worker processes.
+    on_started: called once the workers exist (after the fork; before the first case when serial)."""
     prog = Progress(sum(p.n_steps for p in plans), len(plans), progress)
     results: dict[int, dict[str, Any]] = {}
     jobs = max(1, min(jobs, len(plans)))
     try:
         if jobs == 1:
+            if on_started:
+                on_started()
             for p in plans:
                 try:
                     results[p.index] = run_case(p, prog.add)
@@ -163,7 +171,7 @@ def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None
                 if on_case_done:
                     on_case_done(results[p.index])
         else:
-            _run_parallel(plans, jobs, prog, results, on_case_done)
+            _run_parallel(plans, jobs, prog, results, on_case_done, on_started)
     finally:
         prog.close()
     return [results[p.index] for p in plans]
@@ -174,12 +182,15 @@ def plans_by(plans: list[CasePlan], index: int) -> CasePlan:
 
 
 def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dict[int, dict[str, Any]],
-                  on_case_done: Callable[[dict[str, Any]], None] | None) -> None:
-    ctx = mp.get_context("spawn")
+                  on_case_done: Callable[[dict[str, Any]], None] | None,
+                  on_started: Callable[[], None] | None = None) -> None:
+    ctx = mp.get_context("fork")
     q = ctx.Queue()
     pool = ctx.Pool(processes=jobs, initializer=_worker_init, initargs=(q,))
     pending: dict[int, Any] = {}
     try:
+        if on_started:
+            on_started()
         order = sorted(plans, key=lambda p: -p.n_steps)
         pending = {p.index: pool.apply_async(_worker_run, (p,)) for p in order}
         pool.close()
