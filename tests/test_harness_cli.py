@@ -140,6 +140,8 @@ def test_paper_run_end_to_end_exit_0(tmp_path, capsys, monkeypatch):
     assert rc == 0, err
     assert "co-simulation wall time" in stdout and (out / "report.md").is_file()
     assert read_results(out).cases[0].name == "caption_beta2"
+    doc = json.loads((out / "checks.json").read_text())
+    assert doc["all_pass"] is True and [c["name"] for c in doc["checks"]]
 
 
 # ----------------------------------------------------------------------------------- bad inputs

@@ -298,3 +298,41 @@ def test_the_newton_kernel_builds_with_the_warnings_as_errors(tmp_path: Path) ->
     lib = newton_kernel.build(tmp_path / "libnewton.so")
     assert lib.is_file()
     assert not newton_kernel.fastloop.stale(lib, newton_kernel.SOURCES)
+
+
+def test_recorded_rows_follow_the_explicit_masters_rule() -> None:
+    """First and last kept; later rows at least min(max_dt, T/max_rows) apart; the short first
+    steps (doubling from a tiny h) kept log-spaced; nothing kept closer than both rules allow."""
+    H0, T, max_rows, max_dt, per_decade = 1e-6, 1.0, 1000, 1e-2, 10
+    t = [0.0]
+    h = H0
+    while t[-1] < T:
+        t.append(min(T, t[-1] + h))
+        h = min(2 * h, 3e-4)
+    t = np.array(t)
+    k = newton.recorded(t, T, max_rows, max_dt, per_decade)
+    assert k[0] == 0 and k[-1] == t.size - 1 and np.all(np.diff(k) > 0)
+    dt, grow = min(max_dt, T / max_rows), 10 ** (1 / per_decade)
+    kept = t[k]
+    gaps_ok = (np.diff(kept[:-1]) >= dt) | (kept[1:-1] >= grow * kept[:-2])
+    assert np.all(gaps_ok)
+    assert np.all(t[1:8] == kept[1:8])          # the doubling steps: each a factor 2 later
+    assert T / (dt + 3e-4) <= k.size <= T / dt + 60  # about one row per dt (a step overshoots it)
+    # every dropped row lies closer to the last kept one than both rules allow
+    last = 0.0
+    for i in range(1, t.size - 1):
+        if i in set(k.tolist()):
+            last = t[i]
+        else:
+            assert t[i] - last < dt and t[i] < grow * last
+
+
+def test_the_csv_rows_are_a_subset_of_every_macro_step(tmp_path: Path) -> None:
+    plan = plans(tmp_path, 0.05, [2.0], ["zero"])[0]
+    plan.max_rows, plan.max_dt, plan.log_per_decade = 5, 0.01, 1  # rows 10 ms or a factor 10 apart
+    full = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim, record_every_step=True)
+    rec = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    k = newton.recorded(full.rows[:, 0], plan.T, plan.max_rows, plan.max_dt, plan.log_per_decade)
+    assert np.array_equal(rec.rows, full.rows[k]) and rec.rows.shape[0] < full.rows.shape[0]
+    assert rec.summary["extrema"] == full.summary["extrema"]  # over every step either way
+    assert rec.summary["h"] == full.summary["h"]
