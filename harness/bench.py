@@ -35,7 +35,9 @@ largest monolithic deviation (from checks.json).
 FMU compute: N calls of each FMU's fmi2DoStep alone at h = 1e-6 s, timed in C (fl_time_dostep),
 inputs held; and the floor of the plant's DoStep: its one RK4 sub-step (h <= h_max) is one call of
 the generated rled_rk4 (4 right-hand-side evaluations), timed alone in C from the plant FMU's own
-sources/rled_gen.c compiled as the FMU compiles it (-std=c11 -O2).
+sources/rled_gen.c compiled as the FMU compiles it (-std=c11 -O2); the controller's floor: its
+equations for one held-input step (the law's constants, the observer (15) at the new inputs and
+its exact advance), timed alone in C from its sources/oya_eqs.c.
 """
 from __future__ import annotations
 
@@ -304,6 +306,41 @@ def rk4_floor_ns(plan: master.CasePlan, n: int, work: Path) -> dict[str, Any]:
             "ns_per_rhs_evaluation": w / n * 1e9 / 4, "n_params": int(npar)}
 
 
+def ctrl_floor_ns(plan: master.CasePlan, n: int, work: Path, h: float = 1e-6) -> dict[str, Any]:
+    """ns per held-input step of the controller's equations (harness/kernel/ctrl_floor.c),
+    compiled from the controller FMU's sources/ like the FMU, at the case's gains."""
+    src = work / "controller_sources"
+    with zipfile.ZipFile(plan.controller_path) as z:
+        z.extractall(src)
+    s = src / "sources"
+    so = work / "ctrlfloor.so"
+    objs = [work / "oya_eqs.o", work / "ctrl_floor.o"]
+    for cmd in (["gcc", "-std=c11", "-O2", "-fPIC", f"-I{s}", "-c", str(s / "oya_eqs.c"), "-o", str(objs[0])],
+                ["gcc", "-std=c11", "-O2", "-fPIC", "-Wall", "-Wextra", "-Werror", f"-I{s}", "-c",
+                 str(fastloop.SRC_DIR / "ctrl_floor.c"), "-o", str(objs[1])],
+                ["gcc", "-shared", "-o", str(so), *map(str, objs), "-lm"]):
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode:
+            raise RuntimeError(f"{' '.join(cmd)}: {r.stderr.strip()[-400:]}")
+    lib = ctypes.CDLL(str(so))
+    cp = master.initialise(plan, "_ctrl")
+    try:
+        c = cp.controller_parameters
+        g = [c["gamma_s"], c["gamma_e"], c["gamma_I"]]
+        d = [c["beta"], c["rho_Pm_hat"], c["R_hat[1]"], c["R_hat[2]"], c["K_PN_hat[1]"], c["K_PN_hat[2]"],
+             c["K_e_hat[1]"], c["K_e_hat[2]"], cp.u_hold[0], cp.u_hold[1]]
+    finally:
+        cp.free()
+    D = ctypes.c_double
+    lib.fl_ctrl_time.restype = D
+    lib.fl_ctrl_time.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, D,
+                                 ctypes.c_void_p]
+    ga, da, qt, wi = (D * 3)(*g), (D * 10)(*d), (D * 2)(0.087, -0.087), (D * 4)()
+    w = lib.fl_ctrl_time(n, ctypes.addressof(ga), ctypes.addressof(da), ctypes.addressof(qt), h,
+                         ctypes.addressof(wi))
+    return {"ns_per_step": w / n * 1e9}
+
+
 # ---------------------------------------------------------------------------------------- main
 
 END_TO_END = {"paper_explicit": ("gauss-seidel", 30.0), "paper_newton": ("newton", 3.0)}  # coupling, target [s]
@@ -425,10 +462,17 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
             floor = rk4_floor_ns(plan_c, dostep_calls, work)
         except Exception as exc:  # noqa: BLE001
             floor = {"error": str(exc)}
+        try:
+            cfloor = ctrl_floor_ns(plan_c, dostep_calls, work)
+        except Exception as exc:  # noqa: BLE001
+            cfloor = {"error": str(exc)}
         compute_out = {"h": 1e-6, "calls": dostep_calls, "ns_per_plant_dostep": compute["plant"],
-                       "ns_per_controller_dostep": compute["controller"], "plant_floor": floor}
+                       "ns_per_controller_dostep": compute["controller"], "plant_floor": floor,
+                       "controller_floor": cfloor}
         if "ns_per_rk4_substep" in floor:
             compute_out["plant_dostep_over_floor"] = compute["plant"] / floor["ns_per_rk4_substep"]
+        if "ns_per_step" in cfloor:
+            compute_out["controller_dostep_over_floor"] = compute["controller"] / cfloor["ns_per_step"]
         log("")
         log(f"  FMU compute at h = 1e-6 s ({dostep_calls:,} calls each, timed in C): plant fmi2DoStep "
             f"{compute['plant']:.0f} ns, controller fmi2DoStep {compute['controller']:.0f} ns")
@@ -438,6 +482,12 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
                 f"{compute_out['plant_dostep_over_floor']:.2f}")
         else:
             log(f"  plant floor: not measured ({floor.get('error')})")
+        if "ns_per_step" in cfloor:
+            log(f"  controller floor: its equations for a held-input step (oya_law_init, oya_observer_at, "
+                f"oya_advance) {cfloor['ns_per_step']:.0f} ns; controller DoStep / floor = "
+                f"{compute_out['controller_dostep_over_floor']:.2f}")
+        else:
+            log(f"  controller floor: not measured ({cfloor.get('error')})")
         end_to_end = run_end_to_end(paper_runs, work, only, log)
         return {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                             "cpus": os.cpu_count(), "python": platform.python_version()},

@@ -245,16 +245,20 @@ static int do_step(fmu_instance *inst, double t, double h) {
     make_law(inst, &law);
     q_tilde(inst, qt);
     oya_observer_at(&law, &x[X_W], &x[X_QT], qt, w, s_hat);
-    for (int i = 0; i < 2; i++) {
-        double fact = 1.0;
+    for (int i = 0; i < 2; i++)
         for (int k = 1; k <= OYA_POLY_ORDER; k++) {
-            fact *= k;
-            /* Taylor coefficient of q_tilde = q - q_d */
-            a[i][k - 1] = (x[X_DQ + OYA_POLY_ORDER * i + k - 1] - x[X_DQD + OYA_POLY_ORDER * i + k - 1]) / fact;
+            /* derivative of q_tilde = q - q_d */
+            a[i][k - 1] = x[X_DQ + OYA_POLY_ORDER * i + k - 1] - x[X_DQD + OYA_POLY_ORDER * i + k - 1];
             poly |= a[i][k - 1] != 0.0;
         }
-    }
     if (poly) {
+        for (int i = 0; i < 2; i++) { /* Taylor coefficients (the divisions only when needed) */
+            double fact = 1.0;
+            for (int k = 1; k <= OYA_POLY_ORDER; k++) {
+                fact *= k;
+                a[i][k - 1] /= fact;
+            }
+        }
         oya_advance_poly(&law, h, w, qt, a, w_next, integ, qt_end);
     } else { /* inputs held: bit for bit the held-input solution */
         oya_advance(&law, h, w, qt, w_next, integ);
