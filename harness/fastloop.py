@@ -206,17 +206,22 @@ class Kernel:
         return self.res if failed else None
 
 
-def main(argv: list[str]) -> int:
+def build_cli(argv: list[str], module: str, label: str, build_fn: Any, default: Path) -> int:
+    """`python -m <module> build [OUT.so]` of a kernel: 0 built, 1 failed, 2 usage."""
     if argv[:1] == ["build"]:
-        out = Path(argv[1]) if len(argv) > 1 else DEFAULT_LIB
+        out = Path(argv[1]) if len(argv) > 1 else default
         try:
-            print(f"fastloop: {build(out)}")
+            print(f"{label}: {build_fn(out)}")
         except KernelError as exc:
             sys.stderr.write(f"{exc}\n")
             return 1
         return 0
-    sys.stderr.write("usage: python -m harness.fastloop build [OUT.so]\n")
+    sys.stderr.write(f"usage: python -m {module} build [OUT.so]\n")
     return 2
+
+
+def main(argv: list[str]) -> int:
+    return build_cli(argv, "harness.fastloop", "fastloop", build, DEFAULT_LIB)
 
 
 if __name__ == "__main__":

@@ -150,16 +150,7 @@ class Kernel:
 
 
 def main(argv: list[str]) -> int:
-    if argv[:1] == ["build"]:
-        out = Path(argv[1]) if len(argv) > 1 else DEFAULT_LIB
-        try:
-            print(f"newton kernel: {build(out)}")
-        except KernelError as exc:
-            sys.stderr.write(f"{exc}\n")
-            return 1
-        return 0
-    sys.stderr.write("usage: python -m harness.newton_kernel build [OUT.so]\n")
-    return 2
+    return fastloop.build_cli(argv, "harness.newton_kernel", "newton kernel", build, DEFAULT_LIB)
 
 
 if __name__ == "__main__":
