@@ -94,19 +94,25 @@ class fl_stats(ctypes.Structure):
 _LIB: Any = None
 
 
+def load_or_build(lib_path: Path, sources: list[Path], build_fn: Any, what: str) -> Any:
+    """The shared library lib_path (ctypes.CDLL), built by build_fn first when it is missing or
+    older than its sources; KernelError when that fails."""
+    if stale(lib_path, sources):
+        try:
+            build_fn(lib_path)
+        except (OSError, KernelError) as exc:
+            raise KernelError(f"{what} {lib_path} is missing and cannot be built: {exc} "
+                              f"(run ./build.sh, or use --loop python)") from None
+    return ctypes.CDLL(str(lib_path))
+
+
 def library(path: Path | None = None) -> Any:
     """The loaded kernel (built first if missing or stale)."""
     global _LIB
     if _LIB is not None and path is None:
         return _LIB
-    lib_path = Path(path or os.environ.get("HARNESS_FASTLOOP_LIB", DEFAULT_LIB))
-    if stale(lib_path):
-        try:
-            build(lib_path)
-        except (OSError, KernelError) as exc:
-            raise KernelError(f"the C kernel {lib_path} is missing and cannot be built: {exc} "
-                              f"(run ./build.sh, or use the Python loop)") from None
-    lib = ctypes.CDLL(str(lib_path))
+    lib = load_or_build(Path(path or os.environ.get("HARNESS_FASTLOOP_LIB", DEFAULT_LIB)), SOURCES, build,
+                        "the C kernel")
     P = ctypes.POINTER
     lib.fl_block.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong,
                              ctypes.c_void_p, ctypes.c_void_p, P(fl_result)]

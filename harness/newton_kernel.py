@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 from harness import fastloop
-from harness.fastloop import KernelError
 
 SRC = fastloop.SRC_DIR / "newton.c"
 SOURCES = [SRC, fastloop.SRC_DIR / "newton.h"]
@@ -85,14 +84,8 @@ def library(path: Path | None = None) -> Any:
     global _LIB
     if _LIB is not None and path is None:
         return _LIB
-    lib_path = Path(path or os.environ.get("HARNESS_NEWTON_LIB", DEFAULT_LIB))
-    if fastloop.stale(lib_path, SOURCES):
-        try:
-            build(lib_path)
-        except (OSError, KernelError) as exc:
-            raise KernelError(f"the Newton kernel {lib_path} is missing and cannot be built: {exc} "
-                              f"(run ./build.sh, or use --loop python)") from None
-    lib = ctypes.CDLL(str(lib_path))
+    lib = fastloop.load_or_build(Path(path or os.environ.get("HARNESS_NEWTON_LIB", DEFAULT_LIB)), SOURCES, build,
+                                 "the Newton kernel")
     P = ctypes.POINTER
     lib.nw_run.argtypes = [P(nw_config), P(nw_state), ctypes.c_void_p, LL, LL, P(LL)]
     lib.nw_run.restype = ctypes.c_int
