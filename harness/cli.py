@@ -34,22 +34,25 @@ EPILOG = """\
 commands:
   paper     the whole of Section IV (harness/scenarios/paper.json: 3 initial errors x
             beta in {2, 4, 10}, T = 5 s) into results/paper/, then the checks, the plots and
-            results/paper/report.md. About 40 s on 2 cores (beta = 10 needs ~1.3e7 steps
-            of 0.39 us per case with the explicit coupling).
+            results/paper/report.md (and checks.json). About 14 s on 2 cores with the
+            explicit coupling (beta = 10 needs ~1.3e7 steps of 0.39 us per case), about 3 s
+            with --coupling newton.
   main      the same as paper (what ./build.sh run calls).
   run       any scenario file (JSON or TOML; see harness/scenario.py for every key) into
             results/<scenario name>/ or -o OUT, then the checks, plots and report.
   check     the checks of an existing results folder; prints the table (writes nothing).
   report    the checks, plots and report.md of an existing results folder again.
-  bench     the masters compared on the same FMUs (us/step, ratios), into results/bench.json.
+  bench     the masters compared on the same FMUs (us/step, ratios), the FMUs' compute against
+            its floor, and the whole paper end to end, into results/bench.json.
   ssp       one case as an SSP 1.0 archive with both FMUs and every parameter value.
 
 coupling schemes (--coupling): gauss-seidel (default, explicit, h <= h_lim), jacobi (libcosim's,
-h <= about h_lim/2), newton (strong coupling with rollback, macro steps up to 300 h_lim).
+h <= about h_lim/2), newton (strong coupling with rollback, macro steps up to
+min(1000 h_lim, 3 ms)).
 
 examples:
-  python -m harness paper                        # everything, about 40 s
-  python -m harness paper --coupling newton      # the same with the Newton master
+  python -m harness paper                        # everything, about 14 s
+  python -m harness paper --coupling newton      # the same with the Newton master, about 3 s
   python -m harness paper --T 0.2 -o /tmp/quick  # a quick look: first 0.2 s only
   python -m harness run my.json --betas 2,4 --cases zero
   python -m harness check results/paper
