@@ -305,8 +305,15 @@ def finish(out: Path, workers: int, write: bool = True) -> int:
             print_checks(checks, note)
             if write:
                 # in a worker too: one that drew the early figures has matplotlib loaded
-                late = ex.submit(_plots, results, out, checks, ("bound",))
-                for got in [f.result() for f in early] + [late.result()]:
+                try:
+                    late = [ex.submit(_plots, results, out, checks, ("bound",))]
+                except Exception as exc:  # noqa: BLE001 (a broken pool: no figures, the verdict stands)
+                    late, errors = [], [f"harness: plots failed: {type(exc).__name__}: {exc}\n"]
+                for f in early + late:
+                    try:
+                        got = f.result()
+                    except Exception as exc:  # noqa: BLE001 (e.g. a worker killed)
+                        got = ([], f"harness: plots failed: {type(exc).__name__}: {exc}\n")
                     plots += got[0]
                     errors += [got[1]] if got[1] else []
     else:

@@ -269,3 +269,23 @@ def test_unknown_case_and_bad_override(tmp_path, capsys):
 def test_summary_is_strict_json(results_dir):
     doc = json.loads((results_dir / "summary.json").read_text(), parse_constant=lambda c: 1 / 0)
     assert doc["complete"] is True and len(doc["cases"]) == 2
+
+
+def test_a_worker_dying_in_the_checks_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
+    """The figures and monolithic solves run in forked workers: one killed mid-task (here the
+    one drawing the u_P/I_P figures) must not hang the run or hide the verdict."""
+    import os
+
+    from harness import plots
+    orig = plots.make_plots
+
+    def dying(results, out, checks=None, parts=plots.PARTS):  # noqa: ANN001, ANN202
+        if "inputs" in parts:
+            os._exit(3)
+        return orig(results, out, checks, parts)
+
+    monkeypatch.setattr(plots, "make_plots", dying)
+    out = tmp_path / "k"
+    rc, _, err = run(capsys, "paper", *SHORT, "--checks-workers", "2", "-o", str(out))
+    assert rc == 1
+    assert "plots failed: BrokenProcessPool" in err and (out / "report.md").is_file()
