@@ -44,13 +44,16 @@ it with an RunError naming the time, the call and the FMU's message.
 
 The hot loop calls the FMUs' fmi2GetReal/fmi2SetReal/fmi2DoStep (fmpy's ctypes functions of the
 FMU2Slave) with precomputed value-reference arrays and pointers into one block buffer, so every
-value at every step lands in a numpy array without Python copying; the extrema over every step
-and the decimated recording are then taken with numpy per block. Two implementations of the
-block, selected by CasePlan.loop: "c" (default) the C kernel harness/kernel/fastloop.c through
-harness/fastloop.py, which gets the same function pointers, components, value references, h and
-k0 and makes exactly the same FMI calls in the same order into the same buffer (so the results
-are bitwise the same; tests/test_fastpath.py); "python" the reference loop in this file
-(py_block). A failing call is reported identically by both (row, call index 0..5, status).
+value at every step lands in a numpy array without Python copying; the decimated recording is
+then taken with numpy per block. Two implementations of the block, selected by CasePlan.loop:
+"c" (default) the C kernel harness/kernel/fastloop.c through harness/fastloop.py, which gets the
+same function pointers, components, value references, h and k0, makes exactly the same FMI
+calls in the same order into the same buffer, and while stepping also copies the reference in
+and takes each column's max |value| (for the divergence check and the peaks) and every row's
+||q_tilde|| with its argmax, with numpy's operations (no contraction); "python" the reference
+loop in this file (py_block), which takes those with numpy per block. Both give bitwise the
+same results (tests/test_fastpath.py), and a failing call is reported identically by both (row,
+call index 0..5, status).
 
 Jacobi coupling (CasePlan.coupling = "jacobi"; default "gauss-seidel"), libcosim's scheme: at
 t_k the plant gets the u_P the controller gives from its state at t_k and its inputs of t_{k-1}
