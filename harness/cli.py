@@ -120,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--betas", type=_betas, metavar="B1,B2,...", help="override the betas, e.g. 2,4,10")
         sp.add_argument("--cases", metavar="NAME,...", help="run only these initial-error cases, e.g. zero,caption")
         sp.add_argument("--h", type=_positive("--h"), metavar="SECONDS",
-                        help="communication step (refused above h_lim unless --allow-unstable-step)")
+                        help="communication step (refused above h_lim unless --allow-unstable-step); with "
+                             "--coupling newton a fixed macro step of any size")
         sp.add_argument("--h-fraction", type=_positive("--h-fraction"), metavar="F",
                         help="communication step as a fraction of h_lim (default 0.5)")
         sp.add_argument("--allow-unstable-step", action="store_true",

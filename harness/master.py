@@ -274,6 +274,7 @@ class CasePlan:
     coupling: str = "gauss-seidel"   # or "jacobi", "newton" (COUPLINGS)
     newton_max_factor: float = 1000.0  # newton: the longest macro step, in h_lim ...
     newton_max_h: float | None = 3e-3  # ... and in s (None: no cap)
+    newton_fixed: bool = False        # newton with step.h: every macro step h, the first one too
     loop: str = "c"                  # "c": the C kernel (harness/fastloop.py); "python": the reference loop
 
     def make_trajectory(self) -> trajmod.Trajectory:
@@ -515,9 +516,13 @@ def prepare(plan: CasePlan) -> CasePlan:
     finally:
         cp.free()
     if plan.coupling == "newton" and plan.h_requested is not None:
-        raise InputError(f"{plan.name}: a fixed step h does not apply to the Newton coupling (its macro "
-                         f"steps grow up to step.newton_max_factor h_lim)")
-    if plan.coupling == "newton":  # macro steps grow from h_lim to newton_max_factor h_lim (<= newton_max_h)
+        # a fixed macro step: the first step too (halved on non-convergence, then doubled back)
+        plan.h = min(plan.h_requested, plan.T)
+        plan.newton_fixed = True
+        plan.n_steps = max(1, math.ceil(plan.T / plan.h))
+        plan.step_note = (f"Newton, fixed macro step h = {plan.h:.6g} s = {plan.h / plan.h_lim:.4g} h_lim "
+                          f"(halved where Newton does not converge)")
+    elif plan.coupling == "newton":  # macro steps grow from h_lim to newton_max_factor h_lim (<= newton_max_h)
         cap = math.inf if plan.newton_max_h is None else plan.newton_max_h
         plan.h = min(plan.newton_max_factor * plan.h_lim, cap, plan.T)
         plan.n_steps = max(1, math.ceil(plan.T / plan.h))  # at least: the policy starts small
@@ -556,7 +561,7 @@ def simulate(plan: CasePlan, progress: Callable[[int], None] | None = None,
     """Run one case; the recorded rows and the summary entry (without writing anything)."""
     if plan.coupling == "newton":
         from harness import newton
-        return newton.simulate(plan, h_first=min(plan.h_lim, plan.h), h_max=plan.h,
+        return newton.simulate(plan, h_first=plan.h if plan.newton_fixed else min(plan.h_lim, plan.h), h_max=plan.h,
                                record_every_step=record_every_step)
     t_wall = time.perf_counter()
     cp = initialise(plan, f"_{plan.index}")

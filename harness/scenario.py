@@ -33,7 +33,9 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
                  The cap is what keeps beta = 2 within 1 % of the monolithic solution: its error
                  grows like the step squared, 0.19 % at 3 ms, 0.7 % at 6 ms, 1.8 % at 10 ms);
                  communication step: h in s, or null for h_fraction * h_lim (rounded down so that
-                 T/h is an integer); an h above h_lim is refused unless allow_unstable.
+                 T/h is an integer); an h above h_lim is refused unless allow_unstable. With
+                 "newton", h (any size) is a fixed macro step from the first step on (halved
+                 where Newton does not converge, then doubled back), instead of the growth.
     recording    {"max_rows": 10000, "max_dt": 1e-3, "log_per_decade": 100}
                  the CSV keeps every stride-th step, stride = max(1, floor(min(max_dt,
                  T / max_rows) / h)), plus about log_per_decade steps per decade of the step

@@ -336,3 +336,19 @@ def test_the_csv_rows_are_a_subset_of_every_macro_step(tmp_path: Path) -> None:
     assert np.array_equal(rec.rows, full.rows[k]) and rec.rows.shape[0] < full.rows.shape[0]
     assert rec.summary["extrema"] == full.summary["extrema"]  # over every step either way
     assert rec.summary["h"] == full.summary["h"]
+
+
+def test_a_fixed_macro_step_from_the_first_step_on(tmp_path: Path) -> None:
+    """step.h with the Newton coupling: every macro step is h (the last one may be shorter),
+    with no growth from h_lim; the run still agrees with the growing policy's."""
+    sc = load_scenario(None).with_overrides(T=0.05, betas=[2.0], cases=["zero"], coupling="newton")
+    sc.data["step"]["h"] = 2.5e-3
+    plan = master.make_plans(sc, tmp_path, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER)[0]
+    assert plan.newton_fixed and plan.h == 2.5e-3 and "fixed macro step" in plan.step_note
+    sim = master.simulate(plan, record_every_step=True)
+    dt = np.diff(sim.rows[:, 0])
+    assert sim.summary["counts"]["halvings"] == 0 and np.allclose(dt, 2.5e-3, rtol=1e-9, atol=0)
+    grow = newton.simulate(plan, h_first=plan.h_lim, h_max=2.5e-3, record_every_step=True)
+    assert np.diff(grow.rows[:, 0])[0] < 1e-4  # the other policy starts at h_lim
+    qt = lambda s: np.hypot(*(s.rows[-1, 5:7] - s.rows[-1, 1:3]))  # noqa: E731
+    assert abs(qt(sim) - qt(grow)) <= 0.01 * np.max(sim.rows[:, 15])
