@@ -174,13 +174,14 @@ def test_plant_names_units_and_structure(plant_path: Path) -> None:
     for name, unit in {**PLANT_INPUTS, **PLANT_OUTPUTS}.items():
         assert by_name[name].find("Real").get("unit") == unit, name
     for name, sv in by_name.items():
-        want = "input" if name in PLANT_INPUTS else "output" if name in PLANT_OUTPUTS else "parameter"
+        want = "input" if name in PLANT_INPUTS else "output" if name in PLANT_OUTPUTS else \
+            "calculatedParameter" if name == "h_substep" else "parameter"
         assert sv.get("causality") == want, name
         assert sv.find("Real").get("unit"), f"{name} has no unit"
         assert sv.get("description"), f"{name} has no description"
     for name in ("q[1]", "q[2]", "q0[1]", "q0[2]"):
         assert by_name[name].find("Real").get("displayUnit") == "deg", name
-    params = set(by_name) - set(PLANT_INPUTS) - set(PLANT_OUTPUTS)
+    params = set(by_name) - set(PLANT_INPUTS) - set(PLANT_OUTPUTS) - {"h_substep"}
     assert params == set(PAPER_TRUE) | {"q0[1]", "q0[2]", "h_max"}
     index = {i + 1: sv.get("name") for i, sv in enumerate(svs)}
     outputs = root.find("ModelStructure").find("Outputs").findall("Unknown")
@@ -188,7 +189,7 @@ def test_plant_names_units_and_structure(plant_path: Path) -> None:
     for u in outputs:  # no direct feedthrough
         assert u.get("dependencies") == "", index[int(u.get("index"))]
     initial = {index[int(u.get("index"))] for u in root.find("ModelStructure").find("InitialUnknowns")}
-    assert set(PLANT_OUTPUTS) <= initial
+    assert set(PLANT_OUTPUTS) | {"h_substep"} <= initial  # a calculated parameter is an initial unknown
 
 
 def test_plant_start_values_are_the_papers_true_values(plant_path: Path) -> None:

@@ -333,9 +333,14 @@ def test_reference_is_sensitive_to_a_small_model_change(reference: np.ndarray) -
         assert_matches_reference(sol.y.T, reference, "heavier plant")
 
 
-# h_max * R / L = 3.85 (h_max at its maximum) and 3.0 (a small but legal inductance)
-@pytest.mark.parametrize("params,h", [({"h_max": 1e-2}, 1e-2), ({"L[1]": 1.6e-5}, 2e-5)],
-                         ids=["largest_h_max", "small_L"])
+# h_max * R / L = 3.85 (h_max at its maximum), 3.0 (a small but legal inductance), and motors whose
+# electromechanical mode (sqrt(K_e K_PN / (L rho_Pm)), about 4e3 /s) is ten times faster than R/L:
+# with the armature's L/R alone bounding the sub-step, RK4 returned OK off by 1.4e-6 of the state's scale
+# after the first step (measured)
+@pytest.mark.parametrize("params,h", [({"h_max": 1e-2}, 1e-2), ({"L[1]": 1.6e-5}, 2e-5),
+                                      ({"h_max": 1e-2, "J[1]": 0.0, "J[2]": 0.0, "K_e[1]": 500.0,
+                                        "K_PN[1]": 500.0, "K_e[2]": 500.0, "K_PN[2]": 500.0}, 1e-3)],
+                         ids=["largest_h_max", "small_L", "fast_motors"])
 def test_legal_parameters_never_give_unstable_integration(make_fmu: Callable[..., FmuLike],
                                                           params: dict[str, float], h: float) -> None:
     """Every value the model description allows must give either an accurate result or an
@@ -365,6 +370,23 @@ def test_legal_parameters_never_give_unstable_integration(make_fmu: Callable[...
         scale = np.maximum(np.abs(x), 1.0)
         assert (np.abs(got - x) <= 1e-6 * scale).all(), (
             f"{params}: fmi2DoStep returned OK at t = {t} with a state off by {np.abs(got - x) / scale}")
+
+
+@pytest.mark.parametrize("params", [{}, {"h_max": 1e-2}, {"h_max": 1e-2, "J[1]": 0.0, "J[2]": 0.0, "K_e[1]": 500.0,
+                                                          "K_PN[1]": 500.0, "K_e[2]": 500.0, "K_PN[2]": 500.0}],
+                         ids=["paper", "paper_largest_h_max", "fast_motors"])
+def test_the_substep_bound_by_hand(make_fmu: Callable[..., FmuLike], params: dict[str, float]) -> None:
+    """h_substep = min(h_max, 0.05 / max_i(R/L, sqrt(K_e K_PN / (L rho_Pm)))), rho_Pm of the
+    textbook arm's inertia matrix on a dense q2 grid."""
+    p = dict(PAPER_TRUE, **{k: v for k, v in params.items() if k in PAPER_TRUE})
+    arm = TextbookArm(p)
+    rho = min(np.linalg.eigvalsh(arm.mass(np.array([0.0, q2])))[0] for q2 in np.linspace(0, 2 * np.pi, 3601))
+    rate = max(max(p[f"R[{i}]"] / p[f"L[{i}]"], np.sqrt(p[f"K_e[{i}]"] * p[f"K_PN[{i}]"] / (p[f"L[{i}]"] * rho)))
+               for i in (1, 2))
+    want = min(params.get("h_max", 1e-4), 0.05 / rate)
+    f = make_fmu("plant")
+    initialize(f, params)
+    assert f.get(["h_substep"])[0] == pytest.approx(want, rel=1e-4)
 
 
 # ================================================================ (4) FMU state

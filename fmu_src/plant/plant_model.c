@@ -17,9 +17,14 @@
 
 /* One fmi2DoStep may take at most this many RK4 sub-steps (about seconds of CPU). */
 #define MAX_SUBSTEPS 10000000.0
-/* RK4 is stable for |lambda h| < 2.78; the fastest held-input mode is the armature's R/L, so a
- * sub-step never exceeds this fraction of L/R whatever h_max says (accuracy, not only stability). */
+/* RK4 is stable for |lambda h| < 2.78. With the inputs held, each motor's armature and its joint
+ * form lambda^2 + (R/L) lambda + K_e K_PN / (L m) = 0 (m >= rho_Pm, the least eigenvalue of M_P
+ * over q), so |lambda| <= max(R/L, sqrt(K_e K_PN / (L rho_Pm))): a sub-step never exceeds this
+ * fraction of 1/|lambda| whatever h_max says (accuracy, not only stability). For the paper's arm
+ * R/L binds (385 /s against 121 /s). */
 #define RK4_STEP_PER_TAU 0.05
+/* q2 points of the sweep for M_P (it depends on q2 only) */
+#define MASS_SWEEP 720
 /* How often the sub-step loop looks for a non-finite state, so a blow-up stops early. */
 #define FINITE_CHECK_EVERY 1000
 /* A state beyond these is a divergence, not a motion of this arm. */
@@ -57,21 +62,51 @@ static plant_work *load_params(fmu_instance *inst) {
     return pw;
 }
 
-/* M_P must be positive definite for every q; it depends on q2 only, so a fine sweep of q2
- * over one turn checks it. */
-static int check_parameters(fmu_instance *inst) {
-    plant_work *pw = load_params(inst);
-    for (int k = 0; k < 720; k++) {
-        double q[2] = {0.0, 2.0 * M_PI * k / 720.0}, M[4];
+/* The least eigenvalue of M_P over a sweep of q2 (M_P depends on q2 only); *bad_q2 the first q2
+ * where M_P is not positive definite (the return value is then <= 0). */
+static double mass_min_eig(plant_work *pw, double *bad_q2) {
+    double lo = INFINITY;
+    for (int k = 0; k < MASS_SWEEP; k++) {
+        double q[2] = {0.0, 2.0 * M_PI * k / MASS_SWEEP}, M[4];
         const double *in[2] = {q, pw->pp.p};
         double *out[1] = {M};
         cas_call(&pw->cw, rled_mass, in, 2, out, 1);
         if (!(M[0] > 0.0) || !(M[0] * M[3] - M[1] * M[2] > 0.0)) {
-            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
-                    "the parameters give an inertia matrix M_P that is not positive definite at q2 = %g rad"
-                    " (check m1, m2, I1, I2, J)", q[1]);
-            return -1;
+            *bad_q2 = q[1];
+            return 0.0;
         }
+        const double mean = 0.5 * (M[0] + M[3]), half = 0.5 * (M[0] - M[3]);
+        lo = fmin(lo, mean - sqrt(half * half + M[1] * M[2]));
+    }
+    return lo;
+}
+
+/* M_P must be positive definite for every q: the sweep checks it. */
+static int check_parameters(fmu_instance *inst) {
+    double bad_q2 = 0.0;
+    if (!(mass_min_eig(load_params(inst), &bad_q2) > 0.0)) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                "the parameters give an inertia matrix M_P that is not positive definite at q2 = %g rad"
+                " (check m1, m2, I1, I2, J)", bad_q2);
+        return -1;
+    }
+    return 0;
+}
+
+/* h_substep: min(h_max, RK4_STEP_PER_TAU / the fastest held-input rate), see RK4_STEP_PER_TAU */
+static int substep_bound(fmu_instance *inst, plant_work *pw) {
+    const double *r = inst->r;
+    double bad_q2 = 0.0, rate = 0.0;
+    const double rho_Pm = mass_min_eig(pw, &bad_q2);
+    for (int i = 0; i < 2; i++) {
+        const double L = r[VR_L_1 + i], R = r[VR_R_1 + i], KK = r[VR_K_e_1 + i] * r[VR_K_PN_1 + i];
+        rate = fmax(rate, fmax(R / L, sqrt(KK / (L * rho_Pm))));
+    }
+    inst->r[VR_h_substep] = fmin(r[VR_h_max], RK4_STEP_PER_TAU / rate);
+    if (!(inst->r[VR_h_substep] > 0.0)) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error, "the RK4 sub-step bound is %g s (M_P's least eigenvalue %g)",
+                inst->r[VR_h_substep], rho_Pm);
+        return -1;
     }
     return 0;
 }
@@ -92,7 +127,7 @@ static int init_state(fmu_instance *inst) {
     inst->x[X_I + 1] = I0[1];
     inst->r[VR_u_hold_1] = uh[0];
     inst->r[VR_u_hold_2] = uh[1];
-    return 0;
+    return substep_bound(inst, pw);
 }
 
 static int calc_outputs(fmu_instance *inst) {
@@ -107,8 +142,7 @@ static int calc_outputs(fmu_instance *inst) {
 
 static int do_step(fmu_instance *inst, double t, double h) {
     plant_work *pw = load_params(inst);
-    const double tau_el = fmin(inst->r[VR_L_1] / inst->r[VR_R_1], inst->r[VR_L_2] / inst->r[VR_R_2]);
-    const double h_max = fmin(inst->r[VR_h_max], RK4_STEP_PER_TAU * tau_el);
+    const double h_max = inst->r[VR_h_substep];
     const double n_real = ceil(h / h_max);
     const double u[2] = {inst->r[VR_u_P_1], inst->r[VR_u_P_2]};
     const double tau[2] = {inst->r[VR_tau_dist_1], inst->r[VR_tau_dist_2]};
@@ -116,7 +150,7 @@ static int do_step(fmu_instance *inst, double t, double h) {
     long n;
     if (n_real > MAX_SUBSTEPS) {
         fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
-                "fmi2DoStep: a step of %g s needs %.0f RK4 sub-steps of at most h_max = %g s; the limit is"
+                "fmi2DoStep: a step of %g s needs %.0f RK4 sub-steps of at most h_substep = %g s; the limit is"
                 " %.0f per call: use shorter communication steps or a larger h_max", h, n_real, h_max,
                 MAX_SUBSTEPS);
         return FMU_STEP_REFUSED;
