@@ -82,6 +82,8 @@ static long long ref_fill(const nw_config *c, double t, double H)
     const double t_stop = c->T * (1.0 - 1e-14);
     double t1 = t + H, Hn = pmin(2.0 * H, c->h_max);
     long long n = 1;
+    if (c->ref_cap < 1)
+        return -1;
     tab[0] = t1;
     while (n < c->ref_cap && t1 < t_stop) {
         const double Hs = pmin(Hn, c->T - t1);
@@ -264,6 +266,10 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
     const double t_stop = c->T * (1.0 - 1e-14);
     long long n = 0;
     *n_rows = 0;
+    if (cap < 1 || max_steps < 1) {  /* no progress possible: a caller's error, not an endless NW_MORE */
+        *n_rows = 0;
+        return s->error = NW_REF_FAILED;
+    }
     while (s->t < t_stop) {
         const double t = s->t;
         const double Hs = pmin(s->H, c->T - t);
