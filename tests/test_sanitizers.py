@@ -16,6 +16,11 @@ that failed, or any sanitizer report on stderr ("ERROR: AddressSanitizer", "runt
 environment (LeakSanitizer needs ptrace-like stop-the-world support; if it cannot run, the canary
 fails instead of the leak test passing silently).
 
+The harness's own C kernels (harness/kernel/fastloop.c, newton.c) are libraries Python loads
+with ctypes: they are built with the same sanitizer flags and the tests that drive them run in a
+Python process with the sanitizer runtimes preloaded (leak detection off there: CPython keeps
+memory to the end), after a canary library proves that such a process reports.
+
 Options (environment variables):
 
     FUZZ_CASES=N    fuzz cases per FMU (default 400, a few seconds per FMU). The long run:
@@ -171,3 +176,49 @@ def test_no_leaks(sanitized: dict[str, Path]) -> None:
     )
     summary = assert_clean(res, f"leak cycles ({LEAK_CYCLES})")
     assert f"{LEAK_CYCLES} cycles" in summary, summary
+
+
+# ------------------------------------------------------------------ the harness's own C kernels
+
+KERNELS = {"HARNESS_FASTLOOP_LIB": "fastloop.c", "HARNESS_NEWTON_LIB": "newton.c"}
+CANARY = """#include <stdlib.h>
+int canary(void) { int *p = malloc(4 * sizeof *p); volatile int x = p[4]; free(p); return x; }
+"""
+
+
+def _python_under_sanitizers(tmp_path: Path) -> dict[str, str]:
+    """The environment for a Python process with the sanitizer runtimes preloaded (the kernels
+    are libraries that Python loads through ctypes) and both kernels built sanitized. Leak
+    detection is off: CPython itself keeps memory to the end."""
+    from harness import fastloop
+    env = {**os.environ, "ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1", "UBSAN_OPTIONS": SAN_ENV["UBSAN_OPTIONS"]}
+    for var, src in KERNELS.items():
+        out = tmp_path / f"{Path(src).stem}_san.so"
+        subprocess.run(["gcc", *fastloop.CFLAGS, *SAN_FLAGS, str(ROOT / "harness" / "kernel" / src), "-o", str(out),
+                        "-lm"], check=True)
+        env[var] = str(out)
+    libs = [subprocess.run(["gcc", f"-print-file-name={n}"], capture_output=True, text=True).stdout.strip()
+            for n in ("libasan.so", "libubsan.so")]
+    env["LD_PRELOAD"] = " ".join(libs)
+    return env
+
+
+def test_the_harness_kernels_under_asan_and_ubsan(tmp_path: Path) -> None:
+    """The C stepping kernel and the Newton kernel, sanitized, run the tests that drive them
+    (tests/test_fastpath.py, tests/test_newton.py; not the monolithic comparison: CasADi's
+    plugin loader uses RTLD_DEEPBIND, which the sanitizer runtime refuses). A canary library
+    with a heap overflow, loaded the same way, first proves that a report would show."""
+    env = _python_under_sanitizers(tmp_path)
+    canary = tmp_path / "canary.c"
+    canary.write_text(CANARY)
+    subprocess.run(["gcc", "-O0", *SAN_FLAGS, "-shared", "-fPIC", str(canary), "-o", str(tmp_path / "canary.so")],
+                   check=True)
+    r = subprocess.run([sys.executable, "-c", f"import ctypes; ctypes.CDLL({str(tmp_path / 'canary.so')!r}).canary()"],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "ERROR: AddressSanitizer" in r.stderr, "the sanitizer canary did not report"
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_fastpath.py",
+                        "tests/test_newton.py", "-k", "not monolithic"], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=900)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0 and not any(s in out for s in SAN_REPORTS), out[-3000:]
+    assert " passed" in r.stdout
