@@ -35,9 +35,9 @@ largest monolithic deviation (from checks.json).
 FMU compute: N calls of each FMU's fmi2DoStep alone at h = 1e-6 s, timed in C (fl_time_dostep),
 inputs held; and the floor of the plant's DoStep: its one RK4 sub-step (h <= h_max) is one call of
 the generated rled_rk4 (4 right-hand-side evaluations), timed alone in C from the plant FMU's own
-sources/rled_gen.c compiled as the FMU compiles it (-std=c11 -O2); the controller's floor: its
-equations for one held-input step (the law's constants, the observer (15) at the new inputs and
-its exact advance), timed alone in C from its sources/oya_eqs.c.
+sources/rled_gen.c compiled as the FMU compiles it (-std=c11 -O2); the controller's floor: the
+arithmetic of one held-input step (the observer (15) at the new inputs and its exact advance),
+timed alone in C from its sources/oya_eqs.c.
 """
 from __future__ import annotations
 
@@ -483,8 +483,8 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
         else:
             log(f"  plant floor: not measured ({floor.get('error')})")
         if "ns_per_step" in cfloor:
-            log(f"  controller floor: its equations for a held-input step (oya_law_init, oya_observer_at, "
-                f"oya_advance) {cfloor['ns_per_step']:.0f} ns; controller DoStep / floor = "
+            log(f"  controller floor: the arithmetic of a held-input step (oya_observer_at, oya_advance) "
+                f"{cfloor['ns_per_step']:.0f} ns; controller DoStep / floor = "
                 f"{compute_out['controller_dostep_over_floor']:.2f}")
         else:
             log(f"  controller floor: not measured ({cfloor.get('error')})")

@@ -107,14 +107,23 @@ static double rho_l_used(const fmu_instance *inst) {
     return r[VR_rho_l] > 0.0 ? r[VR_rho_l] : fmax(r[VR_L_hat_1], r[VR_L_hat_2]);
 }
 
+_Static_assert(VR_Gamma_I_2 == VR_Gamma_I_1 + 1 && VR_K_e_hat_2 == VR_K_e_hat_1 + 1 && VR_u_bar_2 == VR_u_bar_1 + 1,
+               "Gamma_I[i], K_e_hat[i], u_bar[i] have contiguous value references");
+
+/* The law from the calculated parameters that compute_design stored with oya_law_init (so
+ * every step does not redo its divisions; the values are the same bits). */
 static void make_law(const fmu_instance *inst, oya_law *law) {
     const double *r = inst->r;
-    const double R_hat[2] = {r[VR_R_hat_1], r[VR_R_hat_2]};
-    const double K_hat[2] = {r[VR_K_PN_hat_1], r[VR_K_PN_hat_2]};
-    const double Ke_hat[2] = {r[VR_K_e_hat_1], r[VR_K_e_hat_2]};
-    const double u_bar[2] = {r[VR_u_bar_1], r[VR_u_bar_2]};
-    oya_gains k = {r[VR_gamma_s], r[VR_gamma_e], r[VR_gamma_I]};
-    oya_law_init(law, r[VR_beta], k, r[VR_rho_Pm_hat], R_hat, K_hat, Ke_hat, u_bar);
+    law->beta = r[VR_beta];
+    law->k.gamma_s = r[VR_gamma_s];
+    law->k.gamma_e = r[VR_gamma_e];
+    law->k.gamma_I = r[VR_gamma_I];
+    law->rho_Pm_hat = r[VR_rho_Pm_hat];
+    for (int i = 0; i < OYA_N; i++) {
+        law->Gamma_I[i] = r[VR_Gamma_I_1 + i];
+        law->Ke_hat[i] = r[VR_K_e_hat_1 + i];
+        law->u_bar[i] = r[VR_u_bar_1 + i];
+    }
 }
 
 /* Derived quantities, stored as calculated parameters (and so saved with the FMU state). */

@@ -1,8 +1,9 @@
 #define _POSIX_C_SOURCE 199309L
 /* The compute floor of the controller FMU's fmi2DoStep with held inputs (harness/bench.py):
- * N times the equations that step cannot avoid, compiled from the controller FMU's own
- * sources/oya_eqs.c: the law's constants (oya_law_init), the observer at the new inputs
- * (oya_observer_at, (15)) and its exact advance over h (oya_advance). */
+ * N times the arithmetic of a step, compiled from the controller FMU's own sources/oya_eqs.c:
+ * the observer at the new inputs (oya_observer_at, (15)) and its exact advance over h
+ * (oya_advance). The law's constants (oya_law_init) are made once, as the FMU makes them at
+ * initialisation. */
 #include <string.h>
 #include <time.h>
 
@@ -16,11 +17,11 @@ double fl_ctrl_time(long long n, const double *g, const double *d, const double 
     struct timespec a, b;
     double w[OYA_N] = {wi[0], wi[1]}, integ[OYA_N] = {wi[2], wi[3]}, qt_prev[OYA_N] = {qt[0], qt[1]};
     const oya_gains k = {g[0], g[1], g[2]};
+    oya_law law;
+    oya_law_init(&law, d[0], k, d[1], &d[2], &d[4], &d[6], &d[8]);
     clock_gettime(CLOCK_MONOTONIC, &a);
     for (long long i = 0; i < n; i++) {
-        oya_law law;
         double w_now[OYA_N], s_hat[OYA_N], w_next[OYA_N];
-        oya_law_init(&law, d[0], k, d[1], &d[2], &d[4], &d[6], &d[8]);
         oya_observer_at(&law, w, qt_prev, qt, w_now, s_hat);
         oya_advance(&law, h, w_now, qt, w_next, integ);
         memcpy(w, w_next, sizeof w);
