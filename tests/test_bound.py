@@ -7,6 +7,7 @@ with h = m2 l1 lc2 + m_e l1 l2, so rho_f = (1 + sqrt 2) h / rho_Pm exactly.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 import pytest
@@ -33,10 +34,9 @@ def _coupling() -> float:
 
 
 def test_rho_Pm_and_rho_m_are_the_extreme_eigenvalues(consts: bound.BoundConstants) -> None:
-    arm = TextbookArm(PAPER_TRUE)
-    eig = np.array([np.linalg.eigvalsh(arm.mass(np.array([0.0, q2]))) for q2 in _grid(2001)])
-    assert consts.rho_Pm == pytest.approx(eig[:, 0].min(), rel=1e-10)
-    assert consts.rho_m == pytest.approx(eig[:, 1].max() / eig[:, 0].min(), rel=1e-10)
+    lo, hi = _textbook_mass_eigs()
+    assert consts.rho_Pm == pytest.approx(lo, rel=1e-10)
+    assert consts.rho_m == pytest.approx(hi / lo, rel=1e-10)
     assert consts.rho_m > 1.0  # P3 with rho_m (lower) = 1 after the normalisation (3)
 
 
@@ -44,7 +44,17 @@ def test_rho_f_in_closed_form(consts: bound.BoundConstants) -> None:
     assert consts.rho_f == pytest.approx((1 + math.sqrt(2)) * _coupling() / consts.rho_Pm, rel=1e-8)
 
 
-def test_rho_b_is_the_sup_of_the_coriolis_bilinear_form(consts: bound.BoundConstants) -> None:
+@lru_cache(maxsize=1)
+def _textbook_mass_eigs() -> tuple[float, float]:
+    """(min, max) eigenvalue of the textbook M_P over q2."""
+    arm = TextbookArm(PAPER_TRUE)
+    eig = np.array([np.linalg.eigvalsh(arm.mass(np.array([0.0, q2]))) for q2 in _grid(2001)])
+    return float(eig[:, 0].min()), float(eig[:, 1].max())
+
+
+@lru_cache(maxsize=1)
+def _textbook_coriolis_sup() -> float:
+    """max over a grid of q2 and unit x of |C(q, x)|_2 for the textbook arm (un-normalised)."""
     arm = TextbookArm(PAPER_TRUE)
     best = 0.0
     for q2 in _grid(181):
@@ -52,12 +62,11 @@ def test_rho_b_is_the_sup_of_the_coriolis_bilinear_form(consts: bound.BoundConst
             x = np.array([math.cos(a), math.sin(a)])
             C = arm.coriolis(np.array([0.0, q2]), x)  # B(q, x) y = C y: sup over unit y = |C|_2
             best = max(best, float(np.linalg.norm(C, 2)))
-    # a sup: never below a grid value, and the grid comes close to it
-    assert consts.rho_b * consts.rho_Pm >= best * (1 - 1e-12)
-    assert consts.rho_b * consts.rho_Pm == pytest.approx(best, rel=1e-3)
+    return best
 
 
-def test_rho_g1_is_the_sup_of_the_gravity_jacobian(consts: bound.BoundConstants) -> None:
+@lru_cache(maxsize=1)
+def _textbook_gravity_jacobian_sup() -> float:
     p = PAPER_TRUE
     a1 = (p["m1"] * p["lc1"] + (p["m2"] + p["m_e"]) * p["l1"]) * p["g"]
     a2 = (p["m2"] * p["lc2"] + p["m_e"] * p["l2"]) * p["g"]
@@ -67,15 +76,32 @@ def test_rho_g1_is_the_sup_of_the_gravity_jacobian(consts: bound.BoundConstants)
             s1, s12 = math.sin(q1), math.sin(q1 + q2)
             dg = np.array([[-a1 * s1 - a2 * s12, -a2 * s12], [-a2 * s12, -a2 * s12]])
             best = max(best, float(np.linalg.norm(dg, 2)))
+    return best
+
+
+def test_rho_b_is_the_sup_of_the_coriolis_bilinear_form(consts: bound.BoundConstants) -> None:
+    best = _textbook_coriolis_sup()
+    # a sup: never below a grid value, and the grid comes close to it
+    assert consts.rho_b * consts.rho_Pm >= best * (1 - 1e-12)
+    assert consts.rho_b * consts.rho_Pm == pytest.approx(best, rel=1e-3)
+
+
+def test_rho_g1_is_the_sup_of_the_gravity_jacobian(consts: bound.BoundConstants) -> None:
+    best = _textbook_gravity_jacobian_sup()
     assert consts.rho_g1 * consts.rho_Pm >= best * (1 - 1e-12)
     assert consts.rho_g1 * consts.rho_Pm == pytest.approx(best, rel=1e-4)
 
 
-def test_eps_q_is_the_first_line_of_34(consts: bound.BoundConstants) -> None:
-    c = consts
-    rho_q4_sq = c.rho_m + c.rho_g1 + c.rho_f * RHO_D1  # (26)
-    assert c.rho_q4**2 == pytest.approx(rho_q4_sq, rel=1e-14)
-    assert c.eps_q == pytest.approx(3 * c.rho_m + c.rho_f + 4 * c.rho_b * RHO_D1 + 5 + rho_q4_sq, rel=1e-14)
+def test_eps_q_from_the_textbook_rhos(consts: bound.BoundConstants) -> None:
+    """eps_q of (34), first line, with rho_q4^2 of (26), from rho's computed here from the textbook
+    arm (dense grids and the closed form of rho_f), not from harness/bound.py's."""
+    lo, hi = _textbook_mass_eigs()
+    rho_m, rho_f = hi / lo, (1 + math.sqrt(2)) * _coupling() / lo
+    rho_b, rho_g1 = _textbook_coriolis_sup() / lo, _textbook_gravity_jacobian_sup() / lo
+    rho_q4_sq = rho_m + rho_g1 + rho_f * RHO_D1
+    eps_q = 3 * rho_m + rho_f + 4 * rho_b * RHO_D1 + 5 + rho_q4_sq
+    assert consts.rho_q4**2 == pytest.approx(rho_q4_sq, rel=1e-4)
+    assert consts.eps_q == pytest.approx(eps_q, rel=1e-4)  # the grids' sups are within 1e-3 of the true
 
 
 def test_initial_lyapunov_by_hand(consts: bound.BoundConstants) -> None:
