@@ -107,7 +107,13 @@ def rho_Pm(params: Mapping[str, float], n_grid: int = 4096) -> float:
     minimisation (scipy.optimize.minimize_scalar) on the two grid cells around the best point,
     to |dq2| < 1e-11 rad. lambda_min is smooth near its minimum, so the value error is round-off.
     """
-    p = nominal_vector(params)
+    return _rho_Pm(tuple(nominal_vector(params)), n_grid)
+
+
+@lru_cache(maxsize=16)
+def _rho_Pm(p_hat: tuple[float, ...], n_grid: int) -> float:
+    """rho_Pm of the nominal vector p_hat (cached: every case of a scenario shares it)."""
+    p = list(p_hat)
     mass = _model()["rled_mass"]
     q2 = np.linspace(0.0, 2.0 * np.pi, n_grid, endpoint=False)
     Ms = np.array(mass.map(n_grid)(np.vstack([np.zeros(n_grid), q2]), np.tile(np.array(p)[:, None], (1, n_grid))))
