@@ -149,23 +149,20 @@ class _State:
         self.fmu = fmu
         self.ptr = ctypes.c_void_p()
 
-    def save(self) -> None:
+    def _call(self, name: str, arg) -> None:  # noqa: ANN001
         s = self.fmu.slave
         try:
-            ok = s.fmi2GetFMUstate(s.component, ctypes.byref(self.ptr)) == 0
+            ok = getattr(s, name)(s.component, arg) == 0
         except FMICallException:
             ok = False
         if not ok:
-            raise RunError(f"{self.fmu.path.name}: fmi2GetFMUstate failed")
+            raise RunError(f"{self.fmu.path.name}: {name} failed")
+
+    def save(self) -> None:
+        self._call("fmi2GetFMUstate", ctypes.byref(self.ptr))
 
     def restore(self) -> None:
-        s = self.fmu.slave
-        try:
-            ok = s.fmi2SetFMUstate(s.component, self.ptr) == 0
-        except FMICallException:
-            ok = False
-        if not ok:
-            raise RunError(f"{self.fmu.path.name}: fmi2SetFMUstate failed")
+        self._call("fmi2SetFMUstate", self.ptr)
 
     def free(self) -> None:
         s = self.fmu.slave
