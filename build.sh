@@ -29,9 +29,9 @@ fi
 # the venv's tools (cmake from PyPI for `fmpy compile`, fmutool, fmucontainer) come first
 export PATH="$PWD/$VENV/bin:$PATH"
 
-"$VENV/bin/python" fmu_src/tools/build_fmus.py
-"$VENV/bin/python" -m harness.fastloop build   # the C stepping kernel -> build/kernel/libfastloop.so
-"$VENV/bin/python" -m harness.newton_kernel build   # the Newton master's kernel -> build/kernel/libnewton.so
+"$VENV/bin/python" -m fmu_src.tools.build_fmus
+"$VENV/bin/python" -m harness.coupling.kernels.fastloop build   # the C stepping kernel -> build/kernel/libfastloop.so
+"$VENV/bin/python" -m harness.coupling.kernels.newton build   # the Newton master's kernel -> build/kernel/libnewton.so
 
 case "$cmd" in
   build) ;;

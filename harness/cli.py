@@ -14,11 +14,11 @@ import traceback
 from pathlib import Path
 from typing import Any, Sequence
 
-from harness.master import ROOT, DEFAULT_CONTROLLER, DEFAULT_PLANT, InputError, MasterError, RunError
-from harness.results import ResultsError, remove_stale
-from harness.scenario import PAPER_SCENARIO, ScenarioError
-from harness.sweep import Interrupted
-from harness.trajectory import TrajectoryError
+from harness.coupling.master import ROOT, DEFAULT_CONTROLLER, DEFAULT_PLANT, InputError, MasterError, RunError
+from harness.output.results import ResultsError, remove_stale
+from harness.execution.scenario import PAPER_SCENARIO, ScenarioError
+from harness.execution.sweep import Interrupted
+from harness.system.trajectory import TrajectoryError
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 DEFAULT_RESULTS = ROOT / "results"
@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("bench", help="benchmark the masters (harness/bench.py; -h for its options)",
                         add_help=False)
     sp.add_argument("bench_args", nargs=argparse.REMAINDER)
-    from harness import ssp  # the ssp subcommand (harness/ssp.py)
+    from harness.tools import ssp  # the ssp subcommand
     ssp.add_parser(sub, _Parser, argparse.SUPPRESS)
     return p
 
@@ -177,9 +177,9 @@ class ChecksUnavailable(Exception):
 def load_checks() -> Any:
     """The checks module (harness/checks.py), imported lazily."""
     try:
-        checks = importlib.import_module("harness.checks")
+        checks = importlib.import_module("harness.paper.checks")
     except ModuleNotFoundError as exc:
-        if exc.name in ("harness.checks",):
+        if exc.name in ("harness.paper.checks",):
             raise ChecksUnavailable("harness/checks.py is not there") from None
         raise ChecksUnavailable(f"harness/checks.py cannot be imported: {exc}") from None
     except Exception as exc:  # noqa: BLE001 (a broken checks module is not the user's input)
@@ -252,9 +252,9 @@ def warm_up(figures: bool) -> threading.Thread:
     def work() -> None:
         try:
             mod = load_checks()
-            importlib.import_module("harness.monolithic")
+            importlib.import_module("harness.paper.monolithic")
             if figures:
-                importlib.import_module("harness.plots").preload()
+                importlib.import_module("harness.output.plots").preload()
         except Exception:  # noqa: BLE001
             pass
 
@@ -265,7 +265,7 @@ def warm_up(figures: bool) -> threading.Thread:
 
 def _plots(results: Any, out: Path, checks: list | None, parts: tuple[str, ...]) -> tuple[list, str | None]:
     """(plots, error line): plots must not hide the verdict."""
-    from harness.plots import make_plots
+    from harness.output.plots import make_plots
     try:
         return make_plots(results, out, checks, parts), None
     except Exception as exc:  # noqa: BLE001
@@ -284,7 +284,7 @@ def finish(out: Path, workers: int, write: bool = True) -> int:
     With workers > 1 the checks' monolithic solves and the figures that need no check result
     run in a pool of forked workers while this process computes the bound (40): the data are
     read once, before the fork."""
-    from harness.results import read_results
+    from harness.output.results import read_results
     results = read_results(out)
     errors: list[str] = []
     plots: list = []
@@ -297,7 +297,7 @@ def finish(out: Path, workers: int, write: bool = True) -> int:
         # workers inherit them; matplotlib is imported by the workers that draw
         try:
             load_checks()
-            importlib.import_module("harness.monolithic")
+            importlib.import_module("harness.paper.monolithic")
         except Exception:  # noqa: BLE001 (run_checks reports an unavailable checks module)
             pass
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as ex:
@@ -324,11 +324,11 @@ def finish(out: Path, workers: int, write: bool = True) -> int:
             plots, err = _plots(results, out, checks, ("trajectory", "q_tilde", "bound", "inputs"))
             errors += [err] if err else []
     if write:
-        from harness.plots import in_report_order
-        from harness.report import write_report
+        from harness.output.plots import in_report_order
+        from harness.output.report import write_report
         for e in errors:
             sys.stderr.write(e)
-        from harness.results import write_checks
+        from harness.output.results import write_checks
         write_checks(out, checks, note)
         rep = write_report(results, checks, note, in_report_order(plots))
         print(f"report: {rep}")
@@ -376,10 +376,10 @@ COUPLING_TEXT = {
 
 
 def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: str | None) -> int:
-    from harness import master
-    from harness.results import atomic_write_bytes, write_summary
-    from harness.scenario import load_scenario
-    from harness.sweep import available_cores, run_sweep
+    from harness.coupling import master
+    from harness.output.results import atomic_write_bytes, write_summary
+    from harness.execution.scenario import load_scenario
+    from harness.execution.sweep import available_cores, run_sweep
 
     scen = load_scenario(scenario_path)
     scen = scen.with_overrides(T=args.T, betas=args.betas,
@@ -443,7 +443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     global _DEBUG
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:  # its own options (argparse's REMAINDER would not pass --help on)
-        from harness import bench
+        from harness.tools import bench
         try:
             return bench.main(argv[1:])
         except (MasterError, ValueError, OSError) as exc:
@@ -461,7 +461,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command in ("paper", "main"):
             return cmd_run(args, PAPER_SCENARIO, "paper")
         if args.command == "check":
-            from harness.results import read_results
+            from harness.output.results import read_results
             results = read_results(args.results)
             _, checks, note = run_checks(results, args.checks_workers or 1)
             print_checks(checks, note)
@@ -469,7 +469,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "report":
             return finish(Path(args.results), args.checks_workers or 1)
         if args.command == "ssp":
-            from harness import ssp
+            from harness.tools import ssp
             return ssp.cli_main(args)
         parser.error(f"unknown command {args.command!r}")
     except (InputError, ScenarioError, ResultsError, TrajectoryError) as exc:

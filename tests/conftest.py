@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # shared test modules (textbook.py)
 
-from harness.fmu import Fmu, load  # noqa: E402
+from harness.system.fmu import Fmu, load  # noqa: E402
 
 DIST = ROOT / "dist"
 PLANT_FMU = DIST / "rled_plant.fmu"

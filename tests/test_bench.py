@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 
-from harness import bench
+from harness.tools import bench
 
 
 def test_bench_smoke_reports_ratios_and_both_floors() -> None:

@@ -12,7 +12,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from harness import bound
+from harness.paper import bound
 from textbook import PAPER_TRUE, TextbookArm
 
 RHO_D1 = 0.3632

@@ -25,8 +25,8 @@ from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave
 from fmpy.validation import validate_fmu
 
-from harness.fmu import Fmu
-from harness.oya_reference import (GE_NAMES, GI_NAMES, GS_NAMES, HighPrecisionObserver, OyaReference,
+from harness.system.fmu import Fmu
+from harness.paper.oya_reference import (GE_NAMES, GI_NAMES, GS_NAMES, HighPrecisionObserver, OyaReference,
                                    gains_29, mass_matrix_hat, rho_Pm)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -429,7 +429,7 @@ def test_state_save_restore_gives_identical_continuation(make_fmu: MakeFmu) -> N
 CHILD = r"""
 import json, sys
 sys.path.insert(0, sys.argv[1])
-from harness.fmu import load
+from harness.system.fmu import load
 fmu_path, state_path, seq_path, out_path = sys.argv[2:6]
 f = load(fmu_path, "fresh")
 state = f.slave.deSerializeFMUstate(open(state_path, "rb").read())

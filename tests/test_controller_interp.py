@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from harness.oya_reference import OyaReference
+from harness.paper.oya_reference import OyaReference
 
 Q_D = [math.radians(60.0), math.radians(-45.0)]
 # q(t) - q_d = cubic per joint: coefficients of 1, t, t^2, t^3 (rad, rad/s, ...)

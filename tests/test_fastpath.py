@@ -1,4 +1,4 @@
-"""The C stepping kernel (harness/kernel/fastloop.c via harness/fastloop.py) against the pure
+"""The C stepping kernel (harness/coupling/kernels/fastloop.c via harness/fastloop.py) against the pure
 Python reference loop of harness/master.py: bitwise identical block buffers and results, the
 same errors (time, call, message); and the Jacobi coupling mode and its step limit.
 No timings are asserted here (see python -m harness bench)."""
@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness import fastloop, master, scenario
+from harness.coupling.kernels import fastloop
+from harness.coupling import master
+from harness.execution import scenario
 
 
 def _plan(tmp_path: Path, loop: str, coupling: str = "gauss-seidel", **kw) -> master.CasePlan:
@@ -120,7 +122,7 @@ def test_kernel_builds_with_the_warnings_as_errors(tmp_path):
 def _nan_reference_at(monkeypatch, t_bad: float) -> None:
     """The exponential trajectory gives q_d[1] = NaN at t_bad (in evaluate() and in
     master._reference alike, both of which go through its _formula)."""
-    from harness import trajectory
+    from harness.system import trajectory
     orig = trajectory.ExponentialTrajectory._formula
 
     def formula(self, t, exp, q0, q_f):
@@ -138,7 +140,7 @@ def _nan_reference_at(monkeypatch, t_bad: float) -> None:
 def test_reference_rows_are_evaluate_bitwise(tmp_path, h, sizes):
     """master._reference (the C path's reference, (2, m) rows) is traj.evaluate transposed, bitwise:
     the exponential trajectory at block times near 0 and far out, and a CSV spline (evaluate)."""
-    from harness import trajectory
+    from harness.system import trajectory
     csv = tmp_path / "traj.csv"
     csv.write_text("t,q_d[1],q_d[2]\n0,1.0,-0.5\n0.3,1.2,-0.4\n0.7,0.9,-0.45\n1.1,1.0,-0.5\n")
     trajs = [_plan(tmp_path, "c").make_trajectory(),
@@ -315,7 +317,7 @@ def test_bare_loop_with_the_reference_makes_the_masters_calls(tmp_path):
         y = P.get(list(master.PLANT_OUT))
     finally:
         cp.free()
-    from harness.results import COLUMNS
+    from harness.output.results import COLUMNS
     last = sim.rows[-1]
     assert [last[COLUMNS.index(c)] for c in master.PLANT_OUT] == list(y)
 
@@ -370,7 +372,7 @@ def test_jacobi_feeds_the_plant_the_previous_u(tmp_path):
     controller's u_P read before its inputs change (its state at t_k, its inputs of t_{k-1})."""
     plan = _plan(tmp_path, "c", "jacobi", T=1e-5)
     sim = master.simulate(plan, record_every_step=True)
-    from harness.results import COLUMNS
+    from harness.output.results import COLUMNS
     col = {c: i for i, c in enumerate(COLUMNS)}
     cp = master.initialise(plan, "_hand")
     try:

@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 
-from harness import master
+from harness.coupling import master
 
 SHORT = ["--betas", "2", "--cases", "caption", "--no-check", "--no-progress"]
 

@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness import cli, master
-from harness.results import read_results
+from harness import cli
+from harness.coupling import master
+from harness.output.results import read_results
 
 SHORT = ["--T", "0.003", "--betas", "2", "--cases", "caption", "--no-progress"]
 
@@ -44,7 +45,7 @@ class FakeCheck:
 
 
 def fake_checks(monkeypatch, passed: bool, with_bound: bool = False) -> types.ModuleType:
-    mod = types.ModuleType("harness.checks")
+    mod = types.ModuleType("harness.paper.checks")
 
     def run_checks(results, workers=1):  # noqa: ANN001
         rows = [{"case": c.name, "beta": c.beta, "eps_q": 12.5, "V0": 0.1, "delta_beta": 0.02} for c in results.cases]
@@ -53,7 +54,7 @@ def fake_checks(monkeypatch, passed: bool, with_bound: bool = False) -> types.Mo
                 FakeCheck("bound (40)", passed, "delta serves every beta", rows, curves)]
 
     mod.run_checks = run_checks
-    monkeypatch.setitem(sys.modules, "harness.checks", mod)
+    monkeypatch.setitem(sys.modules, "harness.paper.checks", mod)
     return mod
 
 
@@ -101,7 +102,7 @@ def test_check_fails_with_exit_1(results_dir, capsys, monkeypatch):
 
 
 def test_checks_unavailable_exit_1(results_dir, capsys, monkeypatch):
-    monkeypatch.setitem(sys.modules, "harness.checks", None)  # import fails
+    monkeypatch.setitem(sys.modules, "harness.paper.checks", None)  # import fails
     rc, _, err = run(capsys, "check", str(results_dir))
     assert rc == 1 and "checks unavailable" in one_line(err)
 
@@ -276,7 +277,7 @@ def test_a_worker_dying_in_the_checks_is_one_line_and_exit_1(tmp_path, capsys, m
     one drawing the u_P/I_P figures) must not hang the run or hide the verdict."""
     import os
 
-    from harness import plots
+    from harness.output import plots
     orig = plots.make_plots
 
     def dying(results, out, checks=None, parts=plots.PARTS):  # noqa: ANN001, ANN202

@@ -10,7 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness import master, results, scenario, sweep, trajectory
+from harness.coupling import master
+from harness.output import results
+from harness.execution import scenario
+from harness.execution import sweep
+from harness.system import trajectory
 from harness.cli import main as cli_main
 
 DEG = math.pi / 180

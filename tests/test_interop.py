@@ -15,7 +15,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from harness import cli, interop, master, ssp
+from harness import cli
+from harness.tools import interop
+from harness.coupling import master
+from harness.tools import ssp
 
 SSD = "{http://ssp-standard.org/SSP1/SystemStructureDescription}"
 SSV = "{http://ssp-standard.org/SSP1/SystemStructureParameterValues}"

@@ -7,10 +7,10 @@ import numpy as np
 
 from fmpy import read_model_description
 
-from harness import monolithic
-from harness.master import DEFAULT_CONTROLLER, DEFAULT_PLANT
-from harness.trajectory import DEFAULT_EXPONENTIAL, from_spec
-from rled import model
+from harness.paper import monolithic
+from harness.coupling.master import DEFAULT_CONTROLLER, DEFAULT_PLANT
+from harness.system.trajectory import DEFAULT_EXPONENTIAL, from_spec
+from fmu_src.model import rled as model
 
 
 def _starts(path) -> dict[str, float]:  # noqa: ANN001

@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 from fmpy.fmi2 import FMU2Slave
 
-from harness import master, monolithic, newton, newton_kernel
-from harness.scenario import load_scenario
+from harness.coupling import master
+from harness.paper import monolithic
+from harness.coupling import newton
+from harness.coupling.kernels import newton as newton_kernel
+from harness.execution.scenario import load_scenario
 
 MULT = 300.0  # macro step / h_lim
 

@@ -417,7 +417,7 @@ def test_get_set_fmu_state_repeats_bitwise(make_fmu: Callable[..., FmuLike]) -> 
 CHILD = r"""
 import json, sys
 sys.path.insert(0, sys.argv[1])
-from harness.fmu import load
+from harness.system.fmu import load
 args = json.loads(sys.stdin.read())
 f = load(args["fmu"], "fresh_process")
 state = f.slave.deSerializeFMUstate(bytes.fromhex(args["bytes"]))

@@ -1,4 +1,4 @@
-"""The symbolic plant model (rled/model.py) checked against things it did not produce.
+"""The symbolic plant model (fmu_src/model/rled.py) checked against things it did not produce.
 
 The reference here is the textbook closed form of a two-link planar arm in a vertical plane
 (e.g. Spong, Hutchinson, Vidyasagar, "Robot Modeling and Control", sec. 7.3), written out by hand:
@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from rled import model
+from fmu_src.model import rled as model
 from textbook import PAPER_NOMINAL, PAPER_TRUE, TextbookArm  # noqa: F401
 
 Params = Mapping[str, float]

@@ -1,7 +1,7 @@
 """Figure helpers: the plain-text log-axis labels."""
 from __future__ import annotations
 
-from harness.plots import in_report_order, Plot, power_label
+from harness.output.plots import in_report_order, Plot, power_label
 
 
 def test_power_labels_are_plain_text_powers_of_ten() -> None:

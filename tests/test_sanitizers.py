@@ -16,7 +16,7 @@ that failed, or any sanitizer report on stderr ("ERROR: AddressSanitizer", "runt
 environment (LeakSanitizer needs ptrace-like stop-the-world support; if it cannot run, the canary
 fails instead of the leak test passing silently).
 
-The harness's own C kernels (harness/kernel/fastloop.c, newton.c) are libraries Python loads
+The harness's own C kernels (harness/coupling/kernels/fastloop.c, newton.c) are libraries Python loads
 with ctypes: they are built with the same sanitizer flags and the tests that drive them run in a
 Python process with the sanitizer runtimes preloaded (leak detection off there: CPython keeps
 memory to the end), after a canary library proves that such a process reports.
@@ -42,7 +42,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DRIVER = ROOT / "tests" / "c" / "fmu_fuzz.c"
-BUILD = ROOT / "fmu_src" / "tools" / "build_fmus.py"
+BUILD_MODULE = "fmu_src.tools.build_fmus"
 SAN_FLAGS = ["-fsanitize=address,undefined", "-fno-sanitize-recover=undefined", "-fno-omit-frame-pointer", "-g"]
 SAN_ENV = {
     "ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1",
@@ -88,7 +88,7 @@ def sanitized(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Both FMUs built with --sanitize, the driver compiled, one meta file per FMU."""
     tmp = tmp_path_factory.mktemp("sanitized")
     res = subprocess.run(
-        [sys.executable, str(BUILD), "--sanitize", "--build", str(tmp / "build"), "--dist", str(tmp / "dist")],
+        [sys.executable, "-m", BUILD_MODULE, "--sanitize", "--build", str(tmp / "build"), "--dist", str(tmp / "dist")],
         capture_output=True, text=True, cwd=ROOT, timeout=600,
     )
     assert res.returncode == 0, f"sanitized build failed:\n{res.stdout}\n{res.stderr}"
@@ -190,11 +190,11 @@ def _python_under_sanitizers(tmp_path: Path) -> dict[str, str]:
     """The environment for a Python process with the sanitizer runtimes preloaded (the kernels
     are libraries that Python loads through ctypes) and both kernels built sanitized. Leak
     detection is off: CPython itself keeps memory to the end."""
-    from harness import fastloop
+    from harness.coupling.kernels import fastloop
     env = {**os.environ, "ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1", "UBSAN_OPTIONS": SAN_ENV["UBSAN_OPTIONS"]}
     for var, src in KERNELS.items():
         out = tmp_path / f"{Path(src).stem}_san.so"
-        subprocess.run(["gcc", *fastloop.CFLAGS, *SAN_FLAGS, str(ROOT / "harness" / "kernel" / src), "-o", str(out),
+        subprocess.run(["gcc", *fastloop.CFLAGS, *SAN_FLAGS, str(ROOT / "harness" / "coupling" / "kernels" / src), "-o", str(out),
                         "-lm"], check=True)
         env[var] = str(out)
     libs = [subprocess.run(["gcc", f"-print-file-name={n}"], capture_output=True, text=True).stdout.strip()

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from harness import master
+from harness.coupling import master
 
 VENV_BIN = Path(sys.executable).parent
 RUN = ["paper", "--T", "0.005", "--betas", "2", "--cases", "caption", "--no-check", "--no-progress"]

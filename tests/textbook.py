@@ -1,6 +1,6 @@
 """An independent textbook two-link RLED arm and the paper's parameter values, typed in.
 
-Written from the usual closed-form two-link formulas (not from rled/model.py), for tests to
+Written from the usual closed-form two-link formulas (not from fmu_src/model/rled.py), for tests to
 check the symbolic model and the plant FMU against.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ PAPER_NOMINAL: dict[str, float] = {
 
 
 class TextbookArm:
-    """Closed-form two-link RLED arm, independent of rled/model.py."""
+    """Closed-form two-link RLED arm, independent of fmu_src/model/rled.py."""
 
     def __init__(self, p: Params) -> None:
         self.p = dict(p)

@@ -1,4 +1,4 @@
-/* The parameter vector p of the CasADi-generated plant model (rled/model.py, order
+/* The parameter vector p of the CasADi-generated plant model (fmu_src/model/rled.py, order
  * RLED_PARAM_NAMES), read from an instance's variables by name: the plant FMU's own ("L[1]")
  * or, with a suffix, the controller's nominal values ("L_hat[1]"). */
 #ifndef PLANT_PARAMS_H

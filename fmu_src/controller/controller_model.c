@@ -1,5 +1,5 @@
 /* The controller FMU's model: Theorem 1's controller (oya_eqs.c) around the nominal plant model
- * (the CasADi-generated code of rled/model.py, evaluated with the *_hat parameters). The FMI
+ * (the CasADi-generated code of fmu_src/model/rled.py, evaluated with the *_hat parameters). The FMI
  * glue is in fmu_core.c. */
 #include <math.h>
 #include <stdio.h>

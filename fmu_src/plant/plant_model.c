@@ -1,4 +1,4 @@
-/* The RLED plant FMU's model: eqs. (1)-(2) through the CasADi-generated code of rled/model.py,
+/* The RLED plant FMU's model: eqs. (1)-(2) through the CasADi-generated code of fmu_src/model/rled.py,
  * integrated by fixed-step RK4 with inputs held over the communication step. The FMI glue is in
  * fmu_core.c; this file only knows the plant. */
 #include <math.h>

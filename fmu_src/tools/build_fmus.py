@@ -1,10 +1,10 @@
 """Build the project's FMUs: generate code and modelDescription.xml, compile, pack.
 
 For each FMU: modelDescription/<spec>.toml -> modelDescription.xml + <id>_vars.h (mdgen),
-rled/model.py -> rled_gen.c (CasADi), gcc -> binaries/linux64/<id>.so, and the sources/ folder
+fmu_src/model/rled.py -> rled_gen.c (CasADi), gcc -> binaries/linux64/<id>.so, and the sources/ folder
 (so that a tool can rebuild the binary), zipped into <dist>/<id>.fmu.
 
-    python fmu_src/tools/build_fmus.py [--dist dist] [--build build] [--sanitize]
+    python -m fmu_src.tools.build_fmus [--dist dist] [--build build] [--sanitize]
 """
 from __future__ import annotations
 
@@ -16,11 +16,9 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from fmu_src.tools import casadi_codegen, mdgen
+
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "fmu_src" / "tools"))
-sys.path.insert(0, str(ROOT))
-import casadi_codegen  # noqa: E402
-import mdgen  # noqa: E402
 
 WARN = ["-Wall", "-Wextra", "-Werror"]
 # CasADi's generated code leaves parameters unused (iw, w, mem); relax only that, only there.

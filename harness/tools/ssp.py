@@ -36,7 +36,8 @@ import zipfile
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
-from harness import interop, master
+from harness.tools import interop
+from harness.coupling import master
 
 NS_SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 NS_SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
@@ -147,7 +148,7 @@ def export(plan: master.CasePlan, out: str | Path, hold_reference: bool = False)
         z.write(plan.controller_path, "resources/oya_controller.fmu")
         z.writestr("resources/plant.ssv", _ssv("plant", sv.plant))
         z.writestr("resources/controller.ssv", _ssv("controller", sv.controller))
-    from harness.results import atomic_write_bytes
+    from harness.output.results import atomic_write_bytes
     if not out.parent.is_dir():
         raise SspError(f"{out}: cannot write the SSP archive (no folder {out.parent})")
     try:
@@ -161,7 +162,7 @@ def plan_for(scenario_path: str | Path, case: str | None, beta: float | None,
              plant: str | Path, controller: str | Path, out_dir: Path) -> master.CasePlan:
     """The case plan of (case, beta) of a scenario file (the first of each by default; any
     positive beta may be given)."""
-    from harness.scenario import load_scenario
+    from harness.execution.scenario import load_scenario
     scen = load_scenario(scenario_path)
     names = [c["name"] for c in scen.cases]
     if case is not None and case not in names:

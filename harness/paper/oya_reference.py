@@ -24,7 +24,7 @@ Three ways to advance it are offered:
 
 Parameter dictionaries use the controller FMU's variable names (`beta`, `gamma_s1`, `L_hat[1]`,
 ...); the nominal plant model M_P_hat(q), g_P_hat(q) is the project's CasADi model
-(`rled.model`), evaluated at the `*_hat` values.
+(`fmu_src.model.rled`), evaluated at the `*_hat` values.
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from rled.model import PARAM_NAMES, numeric_functions
+from fmu_src.model.rled import PARAM_NAMES, numeric_functions
 
 Num = TypeVar("Num", float, Decimal)
 
@@ -78,7 +78,7 @@ def hat_name(plant_name: str) -> str:
 
 
 def nominal_vector(params: Mapping[str, float]) -> list[float]:
-    """The nominal parameter vector p_hat, in rled.model.PARAM_NAMES order."""
+    """The nominal parameter vector p_hat, in fmu_src.model.rled.PARAM_NAMES order."""
     return [float(params[hat_name(n)]) for n in PARAM_NAMES]
 
 

@@ -26,7 +26,7 @@ control law itself never uses q_dot). Extrema are taken at the macro-step ends; 
 ||q_tilde|| also at 8 interior points k/9 of each step, on the cubics the controller saw.
 
 Two implementations of the loop, selected by CasePlan.loop, with bitwise the same rows, extrema
-and counts (tests/test_newton.py): "c" (default) the C kernel harness/kernel/newton.c through
+and counts (tests/test_newton.py): "c" (default) the C kernel harness/coupling/kernels/newton.c through
 harness/newton_kernel.py, which calls the FMUs' own FMI functions; "python" the reference loop
 in this file. Both use plain scalar double arithmetic written the same way (norms as
 sqrt(a*a + b*b), the 2x2 Newton step by Cramer's rule, the kernel compiled without contraction
@@ -46,9 +46,9 @@ from typing import Callable
 import numpy as np
 from fmpy.fmi1 import FMICallException
 
-from harness import master
-from harness.master import PLANT_OUT, RunError
-from harness.results import COLUMNS
+from harness.coupling import master
+from harness.coupling.master import PLANT_OUT, RunError
+from harness.output.results import COLUMNS
 
 NEWTON_TOL = 1e-5
 MAX_ITER = 8
@@ -353,7 +353,7 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
 
 def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[float], out: list[float],
            ref: Ref, row0: list[float], progress: Callable[[float], None] | None):  # noqa: ANN202
-    from harness import newton_kernel as nk
+    from harness.coupling.kernels import newton as nk
 
     failures: list[BaseException] = []
 

@@ -3,7 +3,7 @@
 Each check returns a `Check`; `run_checks` runs them all. Criteria (stated once, here):
 
 - preconditions (39): beta >= 2 and beta > sqrt(5 / gamma_0) for every case.
-- bound (40): per initial-error case, eps_q and V(0) from harness.bound, and for each beta the
+- bound (40): per initial-error case, eps_q and V(0) from harness.paper.bound, and for each beta the
   smallest delta_beta that makes (40) hold at every recorded time. Pass when delta_beta does
   not grow with beta: for every beta,
       delta_beta <= (1 + DELTA_GROWTH_TOL) delta_first + eps_q beta Q_RES^2,
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from harness import bound
+from harness.paper import bound
 
 DELTA_GROWTH_TOL = 0.05
 Q_RES = math.radians(1e-3)
@@ -155,7 +155,7 @@ def check_corollary1(results) -> Check:  # noqa: ANN001
 
 
 def _mono_case(case) -> dict[str, Any]:  # noqa: ANN001
-    from harness import monolithic
+    from harness.paper import monolithic
     t = np.asarray(case.data["t"])
     sol = monolithic.simulate_case(case, t)
     qt_c = _qt(case)

@@ -16,7 +16,7 @@ g = (g_P - g_P(q(0))) / rho_Pm, with rho_Pm = min over q of lambda_min(M_P(q)):
 Every sup over q is taken on a grid of (q1, q2) over a full turn each (and, for rho_b and
 rho_f, the unit directions as angles), then refined by Nelder-Mead from the best grid point;
 the functions are smooth and periodic, so the refined value is the sup to about 1e-10 relative.
-The matrices come from rled/model.py (the same expressions the plant FMU is generated from).
+The matrices come from fmu_src/model/rled.py (the same expressions the plant FMU is generated from).
 
 V(0), from (41)-(42) at t = 0 with q_dot(0) = 0, I(0) = 0, q_d_dot(0) = 0 and the observer's
 initial value: s(0) = q_tilde(0) (8); s_hat(0) = q_tilde(0) (15), so s_tilde(0) = 0;
@@ -39,7 +39,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import minimize
 
-from rled import model
+from fmu_src.model import rled as model
 
 GRID = 73          # points per full turn of each joint angle (5 degrees)
 ANGLE_GRID = 24    # points per half turn of a unit direction (7.5 deg): the norms are trig polynomials of

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from harness.results import Case, Results, atomic_write_bytes
+from harness.output.results import Case, Results, atomic_write_bytes
 
 DEG = 180.0 / math.pi
 PARTS = ("trajectory", "q_tilde", "bound", "inputs")  # in the report's order

@@ -10,8 +10,8 @@ import math
 from pathlib import Path
 from typing import Any
 
-from harness.plots import Plot
-from harness.results import Results, atomic_write_text
+from harness.output.plots import Plot
+from harness.output.results import Results, atomic_write_text
 
 DEG = 180.0 / math.pi
 

@@ -217,7 +217,7 @@ class Case:
     def reference(self):  # noqa: ANN201 (harness.trajectory.Trajectory)
         """The case's desired trajectory, callable ``ref(t) -> (q_d, q_d_dot)`` and vectorised
         ``ref.evaluate(t_array)``: exactly what the master sampled."""
-        from harness.trajectory import from_description
+        from harness.system.trajectory import from_description
         return from_description(self.trajectory, self.folder)
 
     def __getitem__(self, key: str) -> Any:  # summary-style access: case["h"]

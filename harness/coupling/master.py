@@ -46,7 +46,7 @@ The hot loop calls the FMUs' fmi2GetReal/fmi2SetReal/fmi2DoStep (fmpy's ctypes f
 FMU2Slave) with precomputed value-reference arrays and pointers into one block buffer, so every
 value at every step lands in a numpy array without Python copying; the decimated recording is
 then taken with numpy per block. Two implementations of the block, selected by CasePlan.loop:
-"c" (default) the C kernel harness/kernel/fastloop.c through harness/fastloop.py, which gets the
+"c" (default) the C kernel harness/coupling/kernels/fastloop.c through harness/fastloop.py, which gets the
 same function pointers, components, value references, h and k0, makes exactly the same FMI
 calls in the same order into the same buffer, and while stepping also copies the reference in
 and takes each column's max |value| (for the divergence check and the peaks) and every row's
@@ -81,14 +81,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from harness import trajectory as trajmod
-from harness.fmu import Fmu, FmuFileError, load
-from harness.results import COLUMNS, write_csv
-from harness.scenario import case_name
+from harness.system import trajectory as trajmod
+from harness.system.fmu import Fmu, FmuFileError, load
+from harness.output.results import COLUMNS, write_csv
+from harness.execution.scenario import case_name
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_PLANT = ROOT / "dist" / "rled_plant.fmu"
-DEFAULT_CONTROLLER = ROOT / "dist" / "oya_controller.fmu"
+from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT, ROOT  # noqa: F401 (re-exported)
 PLANT_ID = "rled_plant"
 CONTROLLER_ID = "oya_controller"
 
@@ -560,7 +558,7 @@ def simulate(plan: CasePlan, progress: Callable[[int], None] | None = None,
              record_every_step: bool = False) -> Simulated:
     """Run one case; the recorded rows and the summary entry (without writing anything)."""
     if plan.coupling == "newton":
-        from harness import newton
+        from harness.coupling import newton
         return newton.simulate(plan, h_first=plan.h if plan.newton_fixed else min(plan.h_lim, plan.h), h_max=plan.h,
                                record_every_step=record_every_step)
     t_wall = time.perf_counter()
@@ -695,7 +693,7 @@ def _loop(plan: CasePlan, cp: Coupled, progress: Callable[[int], None] | None,
 
     kern = None
     if plan.loop == "c":
-        from harness import fastloop
+        from harness.coupling.kernels import fastloop
         try:
             kern = fastloop.Kernel(P.slave, C.slave, (P.vrs(PLANT_OUT), C.vrs(CTRL_IN), C.vrs(CTRL_OUT),
                                                       P.vrs(PLANT_IN)),

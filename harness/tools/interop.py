@@ -41,8 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from harness import master
-from harness.scenario import Scenario, from_dict
+from harness.coupling import master
+from harness.execution.scenario import Scenario, from_dict
 
 ROW_COLUMNS = ("t", "q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]", "u_P[1]", "u_P[2]")
 Y = ("q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]")
@@ -208,7 +208,7 @@ def harness_rows(plan: master.CasePlan, coupling: str = "gauss-seidel") -> tuple
 
 
 def _from_csv_columns(rec: np.ndarray) -> np.ndarray:
-    from harness.results import COLUMNS
+    from harness.output.results import COLUMNS
     idx = [COLUMNS.index(c) for c in ROW_COLUMNS]
     return rec[:, idx]
 

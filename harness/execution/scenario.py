@@ -62,9 +62,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from harness.trajectory import DEFAULT_EXPONENTIAL, SPLINE_BCS
+from harness.system.trajectory import DEFAULT_EXPONENTIAL, SPLINE_BCS
 
-PAPER_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.json"
+PAPER_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper.json"
 
 DEFAULTS: dict[str, Any] = {
     "name": "paper",

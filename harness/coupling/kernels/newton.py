@@ -1,4 +1,4 @@
-"""ctypes binding of the Newton master's C kernel (harness/kernel/newton.c, newton.h).
+"""ctypes binding of the Newton master's C kernel (harness/coupling/kernels/newton.c, newton.h).
 
 The kernel runs all macro steps of a Newton run (harness/newton.py has the Python reference and
 the description): it calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep /
@@ -20,11 +20,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from harness import fastloop
+from harness.coupling.kernels import fastloop
 
 SRC = fastloop.SRC_DIR / "newton.c"
 SOURCES = [SRC, fastloop.SRC_DIR / "newton.h"]
-DEFAULT_LIB = fastloop.ROOT / "build" / "kernel" / "libnewton.so"
+DEFAULT_LIB = fastloop.KERNEL_BUILD / "libnewton.so"
 
 NW_DONE, NW_MORE, NW_NO_CONVERGENCE, NW_NON_FINITE, NW_STATE_FAILED, NW_REF_FAILED = range(6)
 COLS = 16  # harness.results.COLUMNS
@@ -143,7 +143,7 @@ class Kernel:
 
 
 def main(argv: list[str]) -> int:
-    return fastloop.build_cli(argv, "harness.newton_kernel", "newton kernel", build, DEFAULT_LIB)
+    return fastloop.build_cli(argv, "harness.coupling.kernels.newton", "newton kernel", build, DEFAULT_LIB)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""ctypes binding of the C stepping kernel (harness/kernel/fastloop.c).
+"""ctypes binding of the C stepping kernel (harness/coupling/kernels/fastloop.c).
 
 The kernel runs the master's inner loop (harness/master.py) in C: it calls the FMUs' own
 fmi2GetReal / fmi2SetReal / fmi2DoStep, the function pointers of the libraries fmpy loaded,
@@ -23,10 +23,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-SRC_DIR = Path(__file__).resolve().parent / "kernel"
+from harness.system.paths import KERNEL_BUILD, ROOT  # noqa: F401 (ROOT: for the tools)
+
+SRC_DIR = Path(__file__).resolve().parent
 SOURCES = [SRC_DIR / "fastloop.c", SRC_DIR / "fastloop.h"]
-DEFAULT_LIB = ROOT / "build" / "kernel" / "libfastloop.so"
+DEFAULT_LIB = KERNEL_BUILD / "libfastloop.so"
 # -ffp-contract=off: no fused multiply-add, so the kernel's arithmetic (fl_block_stats: ||q_tilde||)
 # is numpy's operation by operation, bitwise
 CFLAGS = ["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-shared", "-fPIC"]
@@ -227,7 +228,7 @@ def build_cli(argv: list[str], module: str, label: str, build_fn: Any, default: 
 
 
 def main(argv: list[str]) -> int:
-    return build_cli(argv, "harness.fastloop", "fastloop", build, DEFAULT_LIB)
+    return build_cli(argv, "harness.coupling.kernels.fastloop", "fastloop", build, DEFAULT_LIB)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ import sys
 import time
 from typing import Any, Callable, TextIO
 
-from harness.master import CasePlan, MasterError, RunError, run_case
+from harness.coupling.master import CasePlan, MasterError, RunError, run_case
 
 
 class Interrupted(Exception):

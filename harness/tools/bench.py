@@ -7,7 +7,7 @@ Setup: the paper's case "caption" at beta = 2, h = 0.5 h_lim rounded DOWN to who
 the initialisation is not timed. Masters:
 
   c_loop      the limit: the C kernel calling fmi2GetReal/SetReal/DoStep of the fmpy-loaded FMUs
-              directly, in the master's order, no recording (harness/kernel/fastloop.c fl_bare_ref);
+              directly, in the master's order, no recording (harness/coupling/kernels/fastloop.c fl_bare_ref);
               the controller gets the same reference q_d(t_k), q_d_dot(t_k) as from our master,
               evaluated before the timing (so the FMUs do the same work: with the reference left
               at 0, fl_bare, the FMUs' own work is cheaper, by about 20 ns per step)
@@ -59,7 +59,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from harness import fastloop, master, scenario
+from harness.coupling.kernels import fastloop
+from harness.coupling import master
+from harness.execution import scenario
 
 ROOT = master.ROOT
 DEFAULT_OUT = ROOT / "results" / "bench.json"
@@ -203,7 +205,7 @@ def make_container(plan: master.CasePlan, work: Path) -> Path:
 
 
 def run_container(plan: master.CasePlan, fmu_path: Path, u_hold: list[float]) -> float:
-    from harness.fmu import load
+    from harness.system.fmu import load
     f = load(fmu_path, "container")
     try:
         s = f.slave
@@ -307,7 +309,7 @@ def rk4_floor_ns(plan: master.CasePlan, n: int, work: Path) -> dict[str, Any]:
 
 
 def ctrl_floor_ns(plan: master.CasePlan, n: int, work: Path, h: float = 1e-6) -> dict[str, Any]:
-    """ns per held-input step of the controller's equations (harness/kernel/ctrl_floor.c),
+    """ns per held-input step of the controller's equations (harness/coupling/kernels/ctrl_floor.c),
     compiled from the controller FMU's sources/ like the FMU, at the case's gains."""
     src = work / "controller_sources"
     with zipfile.ZipFile(plan.controller_path) as z:

@@ -1,6 +1,6 @@
 """An independent monolithic solution of the closed loop, to check the co-simulation against.
 
-One ODE: the symbolic plant (rled/model.py through CasADi, not the FMU's C) and the
+One ODE: the symbolic plant (fmu_src/model/rled.py through CasADi, not the FMU's C) and the
 continuous-time controller of harness/oya_reference.py (a separate Python transcription of (15),
 (29), (30) in the observer's original coordinates, not the C), with state
 z = [q, q_dot, I_P, s_e, Z]. No sampling and no zero-order hold: what differs from the
@@ -28,8 +28,8 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from harness.oya_reference import OyaReference
-from rled import model
+from harness.paper.oya_reference import OyaReference
+from fmu_src.model import rled as model
 
 Reference = Callable[[float], tuple[np.ndarray, np.ndarray]]  # t -> (q_d, q_d_dot)
 
