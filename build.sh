@@ -30,8 +30,7 @@ fi
 export PATH="$PWD/$VENV/bin:$PATH"
 
 "$VENV/bin/python" -m fmu_src.tools.build_fmus
-"$VENV/bin/python" -m harness.coupling.kernels.fastloop build   # the C stepping kernel -> build/kernel/libfastloop.so
-"$VENV/bin/python" -m harness.coupling.kernels.newton build   # the Newton master's kernel -> build/kernel/libnewton.so
+"$VENV/bin/python" -m harness.coupling.kernels   # the coupling schemes' C kernels -> build/kernel/
 
 case "$cmd" in
   build) ;;

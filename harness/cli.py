@@ -14,7 +14,9 @@ import traceback
 from pathlib import Path
 from typing import Any, Sequence
 
-from harness.coupling.master import ROOT, DEFAULT_CONTROLLER, DEFAULT_PLANT, InputError, MasterError, RunError
+from harness import coupling
+from harness.system.errors import InputError, MasterError, RunError
+from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT, ROOT
 from harness.output.results import ResultsError, remove_stale
 from harness.execution.scenario import PAPER_SCENARIO, ScenarioError
 from harness.execution.sweep import Interrupted
@@ -132,11 +134,11 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--progress", dest="progress", action="store_true", default=None,
                        help="show progress on stderr even when it is not a terminal")
         g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-        sp.add_argument("--coupling", choices=("gauss-seidel", "jacobi", "newton"),
+        sp.add_argument("--coupling", choices=coupling.NAMES,
                         help="coupling scheme (default: the scenario's, gauss-seidel): explicit Gauss-Seidel "
                              "below h_lim; Jacobi (libcosim's) below about h_lim/2; newton: strong coupling "
                              "with rollback, macro steps up to min(step.newton_max_factor h_lim, step.newton_max_h)")
-        sp.add_argument("--loop", choices=("c", "python"),
+        sp.add_argument("--loop", choices=coupling.LOOPS,
                         help="the compiled stepping loop (default) or the pure Python "
                              "reference loop (bitwise the same results)")
         sp.add_argument("--no-check", action="store_true", help="only simulate: no checks, plots or report")
@@ -175,17 +177,17 @@ class ChecksUnavailable(Exception):
 
 
 def load_checks() -> Any:
-    """The checks module (harness/checks.py), imported lazily."""
+    """The checks module (harness/paper/checks.py), imported lazily."""
     try:
         checks = importlib.import_module("harness.paper.checks")
     except ModuleNotFoundError as exc:
         if exc.name in ("harness.paper.checks",):
-            raise ChecksUnavailable("harness/checks.py is not there") from None
-        raise ChecksUnavailable(f"harness/checks.py cannot be imported: {exc}") from None
+            raise ChecksUnavailable("harness/paper/checks.py is not there") from None
+        raise ChecksUnavailable(f"harness/paper/checks.py cannot be imported: {exc}") from None
     except Exception as exc:  # noqa: BLE001 (a broken checks module is not the user's input)
-        raise ChecksUnavailable(f"harness/checks.py cannot be imported: {type(exc).__name__}: {exc}") from None
+        raise ChecksUnavailable(f"harness/paper/checks.py cannot be imported: {type(exc).__name__}: {exc}") from None
     if not callable(getattr(checks, "run_checks", None)):
-        raise ChecksUnavailable("harness/checks.py has no run_checks(results)")
+        raise ChecksUnavailable("harness/paper/checks.py has no run_checks(results)")
     return checks
 
 
@@ -365,18 +367,9 @@ def remove_temp(out: Path) -> None:
             pass
 
 
-COUPLING_TEXT = {
-    "gauss-seidel": "gauss-seidel: plant outputs -> controller inputs -> controller u_P -> plant; "
-                    "zero-order hold, t_k = k h (a digital controller sampled at 1/h)",
-    "jacobi": "jacobi (libcosim's scheme): the plant gets the controller's u_P one step late; "
-              "zero-order hold, t_k = k h",
-    "newton": "newton: implicit coupling solved by Newton with rollback, controller inputs as cubic "
-              "Hermite curves over each macro step (approximates the continuous-time closed loop)",
-}
-
-
 def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: str | None) -> int:
-    from harness.coupling import master
+    from harness.system import pair
+    from harness.execution import planning
     from harness.output.results import atomic_write_bytes, write_summary
     from harness.execution.scenario import load_scenario
     from harness.execution.sweep import available_cores, run_sweep
@@ -388,7 +381,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
                                allow_unstable=True if args.allow_unstable_step else None,
                                coupling=args.coupling)
     out = Path(args.out) if args.out else DEFAULT_RESULTS / (default_name or scen.name)
-    fmus = master.check_fmus(args.plant, args.controller)
+    fmus = pair.check_fmus(args.plant, args.controller)
     prepare_out(out)
     traj_file = None
     if scen.data["trajectory"]["type"] == "csv":
@@ -398,7 +391,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
         except OSError as exc:
             raise InputError(f"{src}: cannot read the trajectory file ({exc.strerror or exc})") from None
         traj_file = "trajectory.csv"
-    plans = master.make_plans(scen, out, args.plant, args.controller, trajectory_file=traj_file,
+    plans = planning.make_plans(scen, out, args.plant, args.controller, trajectory_file=traj_file,
                               loop=args.loop)
     cores = available_cores()
     jobs = args.jobs or cores
@@ -423,7 +416,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
             th.join()
     wall = time.perf_counter() - t0
     write_summary(out, scen.to_dict(), summaries, fmus=fmus, wall_s=wall, jobs=jobs, cores=cores,
-                  coupling=COUPLING_TEXT[plans[0].coupling])
+                  coupling=coupling.scheme(plans[0].coupling).description)
     for s in summaries:
         ex = s["extrema"]
         print(f"  {s['name']:<20} max ||q_tilde|| = {ex['max_q_tilde_norm_deg']:8.4f} deg at t = "

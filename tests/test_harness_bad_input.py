@@ -17,13 +17,13 @@ import subprocess
 import sys
 import time
 
-from harness.coupling import master
+from harness.system import paths
 
 SHORT = ["--betas", "2", "--cases", "caption", "--no-check", "--no-progress"]
 
 
 def harness(*argv: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "harness", *argv], cwd=master.ROOT, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "harness", *argv], cwd=paths.ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True, **kw)
 
 
@@ -63,7 +63,7 @@ def test_killed_run_leaves_no_result_that_passes(tmp_path):
     for csv in out.glob("*.csv"):  # whatever CSV is there is whole (written to .*.tmp, then renamed)
         lines = csv.read_text().splitlines()
         assert lines and all(len(ln.split(",")) == len(lines[0].split(",")) for ln in lines), csv
-    chk = subprocess.run([sys.executable, "-m", "harness", "check", str(out)], cwd=master.ROOT,
+    chk = subprocess.run([sys.executable, "-m", "harness", "check", str(out)], cwd=paths.ROOT,
                          capture_output=True, text=True, timeout=60)
     assert chk.returncode == 2, chk.stdout + chk.stderr
     lines = chk.stderr.strip().splitlines()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from harness import cli
-from harness.coupling import master
+from harness.system import paths
 from harness.output.results import read_results
 
 SHORT = ["--T", "0.003", "--betas", "2", "--cases", "caption", "--no-progress"]
@@ -213,8 +213,8 @@ def test_toml_scenario(tmp_path, capsys):
 
 
 def test_swapped_fmus_exit_2(tmp_path, capsys):
-    rc, _, err = run(capsys, "paper", *SHORT, "--plant", str(master.DEFAULT_CONTROLLER),
-                     "--controller", str(master.DEFAULT_PLANT), "-o", str(tmp_path / "o"))
+    rc, _, err = run(capsys, "paper", *SHORT, "--plant", str(paths.DEFAULT_CONTROLLER),
+                     "--controller", str(paths.DEFAULT_PLANT), "-o", str(tmp_path / "o"))
     line = one_line(err)
     assert rc == 2 and "swapped" in line and "oya_controller" in line
 
@@ -232,7 +232,7 @@ def test_not_a_zip_exit_2(tmp_path, capsys):
 
 
 def test_truncated_fmu_exit_2(tmp_path, capsys):
-    data = master.DEFAULT_PLANT.read_bytes()
+    data = paths.DEFAULT_PLANT.read_bytes()
     bad = tmp_path / "trunc.fmu"
     bad.write_bytes(data[: len(data) // 2])
     rc, _, err = run(capsys, "paper", *SHORT, "--plant", str(bad), "-o", str(tmp_path / "o"))
@@ -241,7 +241,7 @@ def test_truncated_fmu_exit_2(tmp_path, capsys):
 
 
 def test_fmu_lacking_a_connected_variable_exit_2(tmp_path, capsys):
-    src = master.DEFAULT_PLANT
+    src = paths.DEFAULT_PLANT
     bad = tmp_path / "renamed.fmu"
     with zipfile.ZipFile(src) as zin, zipfile.ZipFile(bad, "w") as zout:
         for item in zin.infolist():

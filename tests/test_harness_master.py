@@ -10,7 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.coupling import master
+from harness.system.plan import CasePlan
+from harness.coupling import base
+from harness.execution import case as case_run
+from harness.system import errors
+from harness.coupling import explicit
+from harness.observe import observers
+from harness.system import pair
+from harness.system import paths
+from harness.execution import planning
 from harness.output import results
 from harness.execution import scenario
 from harness.execution import sweep
@@ -26,8 +34,8 @@ def _scen(**kw) -> scenario.Scenario:
     return scenario.from_dict(d)
 
 
-def _plans(tmp_path: Path, **kw) -> list[master.CasePlan]:
-    return master.make_plans(_scen(**kw), tmp_path, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER)
+def _plans(tmp_path: Path, **kw) -> list[CasePlan]:
+    return planning.make_plans(_scen(**kw), tmp_path, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER)
 
 
 def gains_29(beta: float, L_hat: float = 5.2e-3) -> tuple[float, float, float]:
@@ -46,7 +54,7 @@ def test_coupling_order_one_step_by_hand(tmp_path, make_fmu):
     plant's outputs at t_k and q_d(t_k): redo every step by hand with fresh FMU instances."""
     (plan,) = _plans(tmp_path, T=2.5e-5, betas=[2.0])
     assert plan.n_steps == 6
-    sim = master.simulate(plan, record_every_step=True)
+    sim = case_run.simulate(plan, record_every_step=True)
     rows = sim.rows
     col = {c: i for i, c in enumerate(results.COLUMNS)}
     assert rows.shape == (plan.n_steps + 1, len(results.COLUMNS))
@@ -92,9 +100,9 @@ def test_coupling_order_one_step_by_hand(tmp_path, make_fmu):
 
 def test_declared_dependencies_give_the_order(make_fmu):
     P, C = make_fmu("plant"), make_fmu("controller")
-    assert master.feedthrough(P, ("q[1]", "q[2]", "I_P[1]", "I_P[2]")) == set()
-    assert master.feedthrough(C, ("u_P[1]", "u_P[2]")) >= {"q[1]", "q[2]", "I_P[1]", "I_P[2]"}
-    assert master.coupling_order(P, C) == ("plant", "controller")
+    assert pair.feedthrough(P, ("q[1]", "q[2]", "I_P[1]", "I_P[2]")) == set()
+    assert pair.feedthrough(C, ("u_P[1]", "u_P[2]")) >= {"q[1]", "q[2]", "I_P[1]", "I_P[2]"}
+    assert pair.coupling_order(P, C) == ("plant", "controller")
 
 
 # ----------------------------------------------------------------------------------- step size
@@ -114,20 +122,20 @@ def test_h_lim_against_the_formula(tmp_path, beta):
 
 
 def test_h_limit_per_joint_and_without_limit():
-    assert master.h_limit([1e-3, 2e-3], [1.0, 1.0], 100.0) == pytest.approx(1e-3 * math.log(101 / 99))
-    assert master.h_limit([1e-3, 1e-3], [2.0, 1.0], 1.5) == pytest.approx(1e-3 * math.log(2.5 / 0.5))
-    assert master.h_limit([1e-3], [2.0], 2.0) == math.inf
-    h, n, _ = master.choose_step(1.0, math.inf, None, 0.5, False)
-    assert h == master.DEFAULT_H_NO_LIMIT and n == 10000
+    assert explicit.h_limit([1e-3, 2e-3], [1.0, 1.0], 100.0) == pytest.approx(1e-3 * math.log(101 / 99))
+    assert explicit.h_limit([1e-3, 1e-3], [2.0, 1.0], 1.5) == pytest.approx(1e-3 * math.log(2.5 / 0.5))
+    assert explicit.h_limit([1e-3], [2.0], 2.0) == math.inf
+    h, n, _ = base.choose_step(1.0, math.inf, None, 0.5, False)
+    assert h == base.DEFAULT_H_NO_LIMIT and n == 10000
 
 
 def test_requested_step_above_the_limit_is_refused():
-    with pytest.raises(master.InputError) as e:
-        master.choose_step(0.01, 9.805e-6, 2e-5, 0.5, False, "x")
+    with pytest.raises(errors.InputError) as e:
+        base.choose_step(0.01, 9.805e-6, 2e-5, 0.5, False, "x")
     assert "2e-05" in str(e.value) and "9.805e-06" in str(e.value)
-    h, n, note = master.choose_step(0.01, 9.805e-6, 3e-6, 0.5, False)
+    h, n, note = base.choose_step(0.01, 9.805e-6, 3e-6, 0.5, False)
     assert n == 3334 and h == 0.01 / 3334 and "rounded down" in note
-    h, n, _ = master.choose_step(0.01, 9.805e-6, 2e-5, 0.5, True)
+    h, n, _ = base.choose_step(0.01, 9.805e-6, 2e-5, 0.5, True)
     assert n == 500
 
 
@@ -136,8 +144,8 @@ def test_requested_step_above_the_limit_is_refused():
 def test_divergence_is_detected(tmp_path):
     (plan,) = _plans(tmp_path, T=0.005, step={"h_fraction": 3.0, "allow_unstable": True})
     assert plan.h > 2.9 * plan.h_lim
-    with pytest.raises(master.DivergenceError) as e:
-        master.simulate(plan)
+    with pytest.raises(errors.DivergenceError) as e:
+        case_run.simulate(plan)
     msg = str(e.value)
     assert "diverged at t = " in msg and "\n" not in msg
     assert "I_P" in msg or "u_P" in msg or "not finite" in msg
@@ -174,8 +182,8 @@ def test_results_round_trip(tmp_path, capsys, make_fmu):
     P, C = make_fmu("plant"), make_fmu("controller")
     for c, raw in zip(r.cases, doc["cases"]):
         assert c.csv == f"{c.name}.csv" and c.T == 0.005 and c.n_steps * c.h == pytest.approx(0.005, rel=1e-12)
-        assert set(c.plant_parameters) == set(master.parameter_names(P))
-        assert set(master.parameter_names(C)) <= set(c.controller_parameters)
+        assert set(c.plant_parameters) == set(pair.parameter_names(P))
+        assert set(pair.parameter_names(C)) <= set(c.controller_parameters)
         for k in ("gamma_s", "gamma_e", "gamma_I", "rho_Pm_hat"):
             assert c.controller_parameters[k] > 0
         assert c.controller_parameters["beta"] == c.beta
@@ -292,8 +300,8 @@ def test_parallel_sweep_equals_serial_bitwise(tmp_path):
     for jobs in (1, 2):
         out = tmp_path / f"j{jobs}"
         out.mkdir()
-        plans = master.make_plans(_scen(T=0.004, betas=[2.0, 4.0]), out, master.DEFAULT_PLANT,
-                                  master.DEFAULT_CONTROLLER)
+        plans = planning.make_plans(_scen(T=0.004, betas=[2.0, 4.0]), out, paths.DEFAULT_PLANT,
+                                  paths.DEFAULT_CONTROLLER)
         summ = sweep.run_sweep(plans, jobs=jobs, progress=False)
         outs[jobs] = (out, summ)
     (o1, s1), (o2, s2) = outs[1], outs[2]
@@ -324,24 +332,24 @@ def test_interrupt_names_what_finished(tmp_path, monkeypatch, capsys):
 
 
 def test_recording_grid():
-    k = master.log_indices(10**6, 100)
+    k = observers.log_indices(10**6, 100)
     assert k[0] == 1 and k[-1] == 10**6 and np.all(np.diff(k) > 0)
     assert 400 <= len(k) <= 601  # duplicates among the first integers merge
-    assert master.log_indices(1, 100).tolist() == [1]
-    assert master.log_indices(10**6, 0).size == 0
+    assert observers.log_indices(1, 100).tolist() == [1]
+    assert observers.log_indices(10**6, 0).size == 0
     # stride: at most max_rows rows and at least every max_dt
-    assert master.recording_stride(5.0, 4.9e-6, 10000, 1e-3) == 102
-    assert master.recording_stride(0.01, 4.9e-6, 10000, 1e-3) == 1
-    assert master.recording_stride(100.0, 1e-5, 10000, 1e-3) == 100
+    assert observers.recording_stride(5.0, 4.9e-6, 10000, 1e-3) == 102
+    assert observers.recording_stride(0.01, 4.9e-6, 10000, 1e-3) == 1
+    assert observers.recording_stride(100.0, 1e-5, 10000, 1e-3) == 100
 
 
 def test_recorded_rows_resolve_the_start(tmp_path):
     (plan,) = _plans(tmp_path, T=0.02, recording={"max_rows": 10, "log_per_decade": 20})
-    sim = master.simulate(plan)
+    sim = case_run.simulate(plan)
     t = sim.rows[:, 0]
     assert t[0] == 0.0 and t[1] == plan.h and t[-1] == plan.n_steps * plan.h
     assert np.all(np.diff(t) > 0)
     k = np.round(t / plan.h).astype(int)
-    expect = set(range(0, plan.n_steps + 1, plan.stride)) | set(master.log_indices(plan.n_steps, 20).tolist()) \
+    expect = set(range(0, plan.n_steps + 1, plan.stride)) | set(observers.log_indices(plan.n_steps, 20).tolist()) \
         | {plan.n_steps}
     assert set(k.tolist()) == expect

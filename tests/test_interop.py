@@ -16,8 +16,12 @@ import numpy as np
 import pytest
 
 from harness import cli
+from harness.coupling import explicit
 from harness.tools import interop
-from harness.coupling import master
+from harness.system.plan import CasePlan
+from harness.execution import case as case_run
+from harness.system import pair
+from harness.system import paths
 from harness.tools import ssp
 
 SSD = "{http://ssp-standard.org/SSP1/SystemStructureDescription}"
@@ -48,7 +52,7 @@ def test_the_reference_is_constant_and_start_values_are_the_harness_s(gs_plan):
     qd, qdd = traj.evaluate(np.arange(gs_plan.n_steps + 1) * gs_plan.h)
     assert np.all(qd == qd[0]) and not np.any(qdd)
     sv = interop.start_values(gs_plan)
-    sim = master.simulate(gs_plan)
+    sim = case_run.simulate(gs_plan)
     assert [sv.controller["u_bar[1]"], sv.controller["u_bar[2]"]] == sim.summary["u_bar"]
     assert [sv.plant["q0[1]"], sv.plant["q0[2]"]] == gs_plan.q0
     assert sv.controller["beta"] == 2.0 and sv.controller["q_d_dot[1]"] == 0.0
@@ -115,7 +119,7 @@ def test_jacobi_halves_the_stable_step(work):
     plan = interop.make_plan(base, out_dir=work)
     L = [plan_param(plan, "L[1]"), plan_param(plan, "L[2]")]
     R = [plan_param(plan, "R[1]"), plan_param(plan, "R[2]")]
-    hj = interop.jacobi_h_limit(L, R, plan.gamma_I)
+    hj = explicit.h_limit_jacobi(L, R, plan.gamma_I)
     assert 0.45 < hj / plan.h_lim < 0.55
     for frac, jacobi_stable in ((0.75, False), (0.4, True)):
         n = 200
@@ -135,8 +139,8 @@ def test_jacobi_halves_the_stable_step(work):
         assert grows != jacobi_stable, (frac, detail, I0)
 
 
-def plan_param(plan: master.CasePlan, name: str) -> float:
-    cp = master.initialise(plan, "_pp")
+def plan_param(plan: CasePlan, name: str) -> float:
+    cp = pair.initialise(plan, "_pp")
     try:
         return cp.plant_parameters[name]
     finally:
@@ -156,7 +160,7 @@ def ssp_case(work):
                     '"step": {"h": 5e-7}}')
     out = work / "system.ssp"
     assert cli.main(["ssp", str(scen), "--beta", "4", "-o", str(out)]) == 0
-    plan = ssp.plan_for(scen, None, 4.0, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER, work)
+    plan = ssp.plan_for(scen, None, 4.0, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER, work)
     return scen, out, plan
 
 
@@ -166,7 +170,7 @@ def test_ssp_archive_holds_the_system(ssp_case):
         names = set(z.namelist())
         assert {"SystemStructure.ssd", "resources/rled_plant.fmu", "resources/oya_controller.fmu",
                 "resources/plant.ssv", "resources/controller.ssv"} <= names
-        assert z.read("resources/rled_plant.fmu") == master.DEFAULT_PLANT.read_bytes()
+        assert z.read("resources/rled_plant.fmu") == paths.DEFAULT_PLANT.read_bytes()
         root = ET.fromstring(z.read("SystemStructure.ssd"))
         ssv = {n: ET.fromstring(z.read(f"resources/{n}.ssv")) for n in ("plant", "controller")}
     assert root.tag == f"{SSD}SystemStructureDescription" and root.get("version") == "1.0"
@@ -175,10 +179,10 @@ def test_ssp_archive_holds_the_system(ssp_case):
     assert comps["plant"].get("source") == "resources/rled_plant.fmu"
     conns = {(c.get("startElement"), c.get("startConnector"), c.get("endElement"), c.get("endConnector"))
              for c in root.iter(f"{SSD}Connection")}
-    assert conns == set(master.CONNECTIONS)
+    assert conns == set(pair.CONNECTIONS)
     for name, comp in comps.items():   # every connected variable is a declared connector
         decl = {c.get("name"): c.get("kind") for c in comp.iter(f"{SSD}Connector")}
-        for a, va, b, vb in master.CONNECTIONS:
+        for a, va, b, vb in pair.CONNECTIONS:
             if a == name:
                 assert decl[va] == "output"
             if b == name:
@@ -187,7 +191,7 @@ def test_ssp_archive_holds_the_system(ssp_case):
             for n, s in ssv.items()}
     sv = interop.start_values(plan)
     assert vals["plant"] == sv.plant and vals["controller"] == sv.controller
-    assert vals["controller"]["beta"] == 4.0 and vals["controller"]["u_bar[2]"] == master.simulate(plan).summary["u_bar"][1]
+    assert vals["controller"]["beta"] == 4.0 and vals["controller"]["u_bar[2]"] == case_run.simulate(plan).summary["u_bar"][1]
     exp = root.find(f"{SSD}DefaultExperiment")
     assert float(exp.get("stopTime")) == 0.005
 
@@ -214,7 +218,7 @@ def test_ssp_default_step_is_a_quarter_of_h_lim(work):
     with zipfile.ZipFile(out) as z:
         root = ET.fromstring(z.read("SystemStructure.ssd"))
     step = float(next(e for e in root.iter() if e.tag.endswith("FixedStepAlgorithm")).get("baseStepSize"))
-    plan = ssp.plan_for(scen, None, None, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER, work)
+    plan = ssp.plan_for(scen, None, None, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER, work)
     assert step == math.floor(0.25 * plan.h_lim * 1e9) / 1e9
     assert step * 1e9 == round(step * 1e9)
 
@@ -225,12 +229,12 @@ def test_ssp_refusals_exit_2_one_line(work, ssp_case, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1, err
         return rc, err[0]
-    rc, line = run("ssp", str(master.ROOT / "harness" / "scenarios" / "paper.json"), "-o", str(work / "p.ssp"))
+    rc, line = run("ssp", str(paths.ROOT / "harness" / "scenarios" / "paper.json"), "-o", str(work / "p.ssp"))
     assert rc == 2 and "not constant" in line and not (work / "p.ssp").exists()
     scen = ssp_case[0]
     rc, line = run("ssp", str(scen), "--case", "nope", "-o", str(work / "x.ssp"))
     assert rc == 2 and "no case 'nope'" in line
-    rc, line = run("ssp", str(scen), "--plant", str(master.DEFAULT_CONTROLLER), "-o", str(work / "x.ssp"))
+    rc, line = run("ssp", str(scen), "--plant", str(paths.DEFAULT_CONTROLLER), "-o", str(work / "x.ssp"))
     assert rc == 2 and "swapped" in line
     rc, line = run("ssp", str(scen), "-o", str(work / "no" / "such" / "x.ssp"))
     assert rc == 2 and "cannot write the SSP archive" in line

@@ -8,7 +8,7 @@ import numpy as np
 from fmpy import read_model_description
 
 from harness.paper import monolithic
-from harness.coupling.master import DEFAULT_CONTROLLER, DEFAULT_PLANT
+from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT
 from harness.system.trajectory import DEFAULT_EXPONENTIAL, from_spec
 from fmu_src.model import rled as model
 

@@ -9,21 +9,35 @@ import numpy as np
 import pytest
 from fmpy.fmi2 import FMU2Slave
 
-from harness.coupling import master
+from harness.system.plan import CasePlan
+from harness.execution import case as case_run
+from harness.system import errors
+from harness.system import pair
+from harness.system import paths
+from harness.execution import planning
 from harness.paper import monolithic
 from harness.coupling import newton
 from harness.coupling.kernels import newton as newton_kernel
 from harness.execution.scenario import load_scenario
 
 MULT = 300.0  # macro step / h_lim
+from harness.coupling.kernels import build as kernel_build
+from harness.observe import observers
 
 
-def plans(tmp: Path, T: float, betas: list[float], cases: list[str], loop: str = "c") -> list[master.CasePlan]:
+def simulate(plan, h_first: float, h_max: float, record_every_step: bool = False) -> case_run.Simulated:  # noqa: ANN001
+    """One Newton case with the given first and longest macro step (the scheme's step options)."""
+    plan.coupling, plan.h = "newton", h_max
+    plan.options = {**plan.options, "h_first": h_first}
+    return case_run.simulate(plan, record_every_step=record_every_step)
+
+
+def plans(tmp: Path, T: float, betas: list[float], cases: list[str], loop: str = "c") -> list[CasePlan]:
     sc = load_scenario(None)
     sc.data["T"] = T
     sc.data["betas"] = betas
     sc.data["cases"] = [c for c in sc.data["cases"] if c["name"] in cases]
-    return master.make_plans(sc, tmp, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER, loop=loop)
+    return planning.make_plans(sc, tmp, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER, loop=loop)
 
 
 def test_hermite_derivatives_reproduce_a_cubic() -> None:
@@ -42,7 +56,7 @@ def test_hermite_derivatives_reproduce_a_cubic() -> None:
 
 def test_the_newton_master_matches_the_monolithic_solution(tmp_path: Path) -> None:
     for plan in plans(tmp_path, 0.6, [2.0], ["zero", "caption"]):
-        sim = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+        sim = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
         rows = sim.rows
         t, qt = rows[:, 0], rows[:, 5:7] - rows[:, 1:3]
         mono = monolithic.simulate(sim.summary["plant_parameters"], sim.summary["controller_parameters"],
@@ -56,7 +70,7 @@ def test_the_newton_master_matches_the_monolithic_solution(tmp_path: Path) -> No
 
 def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) -> None:
     plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
-    cp = master.initialise(plan, "_rb")
+    cp = pair.initialise(plan, "_rb")
     nm = newton.NewtonMaster(cp, plan.make_trajectory())
     try:
         y = nm.plant_outputs()
@@ -64,7 +78,7 @@ def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) ->
         nm.C.slave.setReal(nm.c_in, [*y[2:4], *y[4:6], *qd, *qdd])
         u = np.array(nm.C.slave.getReal(nm.c_out))[:2]
         H = 20 * plan.h_lim
-        keep = newton._State(nm.P), newton._State(nm.C)
+        keep = newton.FmuState(nm.P), newton.FmuState(nm.C)
         for s in keep:
             s.save()
         first = nm.macro_step(0.0, H, u.copy(), y)
@@ -86,7 +100,7 @@ def test_the_step_policy_recovers_from_a_non_convergence(tmp_path: Path, monkeyp
     would): the master must roll both back and halve; an FMU refuses a doStep whose time is not
     its own, so a missing rollback cannot go unnoticed."""
     plan = plans(tmp_path, 0.05, [2.0], ["caption"], loop="python")[0]
-    ref = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    ref = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     real = newton.NewtonMaster.evaluate
     failed: list[float] = []
 
@@ -98,7 +112,7 @@ def test_the_step_policy_recovers_from_a_non_convergence(tmp_path: Path, monkeyp
         return out
 
     monkeypatch.setattr(newton.NewtonMaster, "evaluate", flaky)
-    sim = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    sim = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     assert failed and sim.summary["counts"]["halvings"] == 1
     assert sim.rows[-1, 0] == pytest.approx(0.05, rel=1e-12)
     q_ref, q = ref.rows[-1, 5:7], sim.rows[-1, 5:7]
@@ -107,7 +121,7 @@ def test_the_step_policy_recovers_from_a_non_convergence(tmp_path: Path, monkeyp
 
 def test_the_accepted_state_is_that_of_the_converged_u(tmp_path: Path) -> None:
     plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
-    cp = master.initialise(plan, "_acc")
+    cp = pair.initialise(plan, "_acc")
     nm = newton.NewtonMaster(cp, plan.make_trajectory())
     try:
         y = nm.plant_outputs()
@@ -124,19 +138,19 @@ def test_the_accepted_state_is_that_of_the_converged_u(tmp_path: Path) -> None:
 def test_no_convergence_stops_with_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     plan = plans(tmp_path, 0.05, [2.0], ["caption"], loop="python")[0]
     monkeypatch.setattr(newton.NewtonMaster, "macro_step", lambda self, *a, **k: None)
-    with pytest.raises(master.RunError, match="no convergence at t = 0"):
-        newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    with pytest.raises(errors.RunError, match="no convergence at t = 0"):
+        simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
 
 
 # ------------------------------------------------------------- the C kernel against the reference
 
-def both(plan: master.CasePlan) -> dict[str, master.Simulated | tuple[type, str]]:
+def both(plan: CasePlan) -> dict[str, case_run.Simulated | tuple[type, str]]:
     """The run with each loop: the Simulated, or (exception type, message)."""
     out: dict = {}
     for loop in ("c", "python"):
         plan.loop = loop
         try:
-            out[loop] = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+            out[loop] = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
         except Exception as exc:  # noqa: BLE001
             out[loop] = (type(exc), str(exc))
     return out
@@ -144,7 +158,7 @@ def both(plan: master.CasePlan) -> dict[str, master.Simulated | tuple[type, str]
 
 def assert_same(out: dict) -> None:
     c, py = out["c"], out["python"]
-    assert isinstance(c, master.Simulated) and isinstance(py, master.Simulated), (c, py)
+    assert isinstance(c, case_run.Simulated) and isinstance(py, case_run.Simulated), (c, py)
     assert c.rows.shape == py.rows.shape
     assert np.array_equal(c.rows, py.rows)
     assert c.summary["extrema"] == py.summary["extrema"]
@@ -170,13 +184,13 @@ def test_the_c_kernel_equals_the_python_reference_with_halvings(tmp_path: Path,
 
 def test_the_c_kernel_continues_across_row_buffers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     plan = plans(tmp_path, 0.05, [2.0], ["caption"], loop="c")[0]
-    ref = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    ref = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     monkeypatch.setattr(newton, "ROWS_BLOCK", 3)
     monkeypatch.setattr(newton, "REF_CAP", 2)
     fills: list[int] = []
     real_evaluate = newton.Reference.evaluate
     monkeypatch.setattr(newton.Reference, "evaluate", lambda self, n: (fills.append(n), real_evaluate(self, n)))
-    sim = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    sim = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     assert np.array_equal(sim.rows, ref.rows) and sim.summary["counts"] == ref.summary["counts"]
     assert len(fills) >= sim.summary["counts"]["macro_steps"] // 2 and max(fills) == 2
 
@@ -187,7 +201,7 @@ def test_no_convergence_gives_the_same_clear_error_from_the_c_kernel(tmp_path: P
     out = both(plans(tmp_path, 0.05, [2.0], ["caption"])[0])
     assert out["c"] == out["python"]
     exc_type, msg = out["c"]
-    assert exc_type is master.RunError
+    assert exc_type is errors.RunError
     assert msg.startswith("Newton master: no convergence at t = 0 s even with a macro step of ")
     assert msg.endswith(f"after {newton.MAX_HALVINGS} halvings")
 
@@ -201,14 +215,14 @@ def test_an_fmu_error_in_the_c_kernel_is_a_non_convergence(tmp_path: Path, monke
     roll back and halve, with the same rows and counts."""
     plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
     plan.loop = "c"
-    ref = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    ref = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     failed: list[tuple[str, float]] = []
     keep: list = []
     real_functions = newton_kernel.fmu_functions
 
     def functions(slave):  # noqa: ANN001, ANN202
         f = real_functions(slave)
-        if slave.instanceName.startswith("plant"):
+        if slave.instance_name.startswith("plant"):
             real = DOSTEP(f.step)
 
             def step(c, t, h, flag):  # noqa: ANN001, ANN202
@@ -249,7 +263,7 @@ def test_a_failing_state_save_stops_the_c_kernel(tmp_path: Path, monkeypatch: py
 
     def functions(slave):  # noqa: ANN001, ANN202
         f = real_functions(slave)
-        if slave.instanceName.startswith("controller"):
+        if slave.instance_name.startswith("controller"):
             real = GETSTATE(f.get_state)
 
             def get_state(c, p):  # noqa: ANN001, ANN202
@@ -260,8 +274,8 @@ def test_a_failing_state_save_stops_the_c_kernel(tmp_path: Path, monkeypatch: py
         return f
 
     monkeypatch.setattr(newton_kernel, "fmu_functions", functions)
-    with pytest.raises(master.RunError, match=r"oya_controller\.fmu: fmi2GetFMUstate failed"):
-        newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    with pytest.raises(errors.RunError, match=r"oya_controller\.fmu: fmi2GetFMUstate failed"):
+        simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     assert calls[0] == 5
 
 
@@ -291,16 +305,16 @@ def test_a_failing_reference_is_raised_from_both_loops(tmp_path: Path) -> None:
 
 def test_the_reference_table_is_the_trajectory_at_the_step_ends(tmp_path: Path) -> None:
     plan = plans(tmp_path, 0.05, [2.0], ["zero"])[0]
-    sim = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    sim = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     qd, qdd = plan.make_trajectory().evaluate(sim.rows[:, 0])  # (a lookup off by one entry: ~1e-4)
     np.testing.assert_allclose(sim.rows[:, 1:3], qd, rtol=1e-13, atol=0)
     np.testing.assert_allclose(sim.rows[:, 3:5], qdd, rtol=1e-13, atol=1e-300)
 
 
 def test_the_newton_kernel_builds_with_the_warnings_as_errors(tmp_path: Path) -> None:
-    lib = newton_kernel.build(tmp_path / "libnewton.so")
+    lib = kernel_build.build("newton", tmp_path / "libnewton.so")
     assert lib.is_file()
-    assert not newton_kernel.fastloop.stale(lib, newton_kernel.SOURCES)
+    assert not kernel_build.stale(lib, kernel_build.sources("newton"))
 
 
 def test_recorded_rows_follow_the_explicit_masters_rule() -> None:
@@ -313,7 +327,7 @@ def test_recorded_rows_follow_the_explicit_masters_rule() -> None:
         t.append(min(T, t[-1] + h))
         h = min(2 * h, 3e-4)
     t = np.array(t)
-    k = newton.recorded(t, T, max_rows, max_dt, per_decade)
+    k = observers.time_rule(t, T, max_rows, max_dt, per_decade)
     assert k[0] == 0 and k[-1] == t.size - 1 and np.all(np.diff(k) > 0)
     dt, grow = min(max_dt, T / max_rows), 10 ** (1 / per_decade)
     kept = t[k]
@@ -333,9 +347,9 @@ def test_recorded_rows_follow_the_explicit_masters_rule() -> None:
 def test_the_csv_rows_are_a_subset_of_every_macro_step(tmp_path: Path) -> None:
     plan = plans(tmp_path, 0.05, [2.0], ["zero"])[0]
     plan.max_rows, plan.max_dt, plan.log_per_decade = 5, 0.01, 1  # rows 10 ms or a factor 10 apart
-    full = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim, record_every_step=True)
-    rec = newton.simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
-    k = newton.recorded(full.rows[:, 0], plan.T, plan.max_rows, plan.max_dt, plan.log_per_decade)
+    full = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim, record_every_step=True)
+    rec = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    k = observers.time_rule(full.rows[:, 0], plan.T, plan.max_rows, plan.max_dt, plan.log_per_decade)
     assert np.array_equal(rec.rows, full.rows[k]) and rec.rows.shape[0] < full.rows.shape[0]
     assert rec.summary["extrema"] == full.summary["extrema"]  # over every step either way
     assert rec.summary["h"] == full.summary["h"]
@@ -346,12 +360,12 @@ def test_a_fixed_macro_step_from_the_first_step_on(tmp_path: Path) -> None:
     with no growth from h_lim; the run still agrees with the growing policy's."""
     sc = load_scenario(None).with_overrides(T=0.05, betas=[2.0], cases=["zero"], coupling="newton")
     sc.data["step"]["h"] = 2.5e-3
-    plan = master.make_plans(sc, tmp_path, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER)[0]
-    assert plan.newton_fixed and plan.h == 2.5e-3 and "fixed macro step" in plan.step_note
-    sim = master.simulate(plan, record_every_step=True)
+    plan = planning.make_plans(sc, tmp_path, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER)[0]
+    assert plan.options["fixed"] and plan.h == 2.5e-3 and "fixed macro step" in plan.step_note
+    sim = case_run.simulate(plan, record_every_step=True)
     dt = np.diff(sim.rows[:, 0])
     assert sim.summary["counts"]["halvings"] == 0 and np.allclose(dt, 2.5e-3, rtol=1e-9, atol=0)
-    grow = newton.simulate(plan, h_first=plan.h_lim, h_max=2.5e-3, record_every_step=True)
+    grow = simulate(plan, h_first=plan.h_lim, h_max=2.5e-3, record_every_step=True)
     assert np.diff(grow.rows[:, 0])[0] < 1e-4  # the other policy starts at h_lim
     qt = lambda s: np.hypot(*(s.rows[-1, 5:7] - s.rows[-1, 1:3]))  # noqa: E731
     assert abs(qt(sim) - qt(grow)) <= 0.01 * np.max(sim.rows[:, 15])

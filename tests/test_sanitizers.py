@@ -190,12 +190,12 @@ def _python_under_sanitizers(tmp_path: Path) -> dict[str, str]:
     """The environment for a Python process with the sanitizer runtimes preloaded (the kernels
     are libraries that Python loads through ctypes) and both kernels built sanitized. Leak
     detection is off: CPython itself keeps memory to the end."""
-    from harness.coupling.kernels import fastloop
+    from harness.coupling.kernels import build
     env = {**os.environ, "ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1", "UBSAN_OPTIONS": SAN_ENV["UBSAN_OPTIONS"]}
+    include = build.write_layout_header(tmp_path).parent
     for var, src in KERNELS.items():
         out = tmp_path / f"{Path(src).stem}_san.so"
-        subprocess.run(["gcc", *fastloop.CFLAGS, *SAN_FLAGS, str(ROOT / "harness" / "coupling" / "kernels" / src), "-o", str(out),
-                        "-lm"], check=True)
+        subprocess.run(build.compile_command(build.SRC_DIR / src, out, include, "gcc", SAN_FLAGS), check=True)
         env[var] = str(out)
     libs = [subprocess.run(["gcc", f"-print-file-name={n}"], capture_output=True, text=True).stdout.strip()
             for n in ("libasan.so", "libubsan.so")]

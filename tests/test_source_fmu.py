@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.coupling import master
+from harness.system import paths
 
 VENV_BIN = Path(sys.executable).parent
 RUN = ["paper", "--T", "0.005", "--betas", "2", "--cases", "caption", "--no-check", "--no-progress"]
@@ -31,7 +31,7 @@ def strip_binaries(src: Path, dst: Path) -> None:
 
 def harness_run(out: Path, plant: Path, controller: Path) -> bytes:
     proc = subprocess.run([sys.executable, "-m", "harness", *RUN, "--plant", str(plant), "--controller",
-                           str(controller), "-o", str(out)], cwd=master.ROOT, capture_output=True, text=True,
+                           str(controller), "-o", str(out)], cwd=paths.ROOT, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
     return (out / "caption_beta2.csv").read_bytes()
@@ -39,7 +39,7 @@ def harness_run(out: Path, plant: Path, controller: Path) -> bytes:
 
 @pytest.fixture(scope="module")
 def dist_csv(tmp_path_factory) -> bytes:
-    return harness_run(tmp_path_factory.mktemp("dist_run"), master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER)
+    return harness_run(tmp_path_factory.mktemp("dist_run"), paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER)
 
 
 def test_fmpy_compile_rebuilds_both_fmus_with_identical_results(tmp_path, dist_csv):
@@ -48,7 +48,7 @@ def test_fmpy_compile_rebuilds_both_fmus_with_identical_results(tmp_path, dist_c
     rebuilt = {}
     for kind, mid in IDS.items():
         fmu = tmp_path / f"{mid}.fmu"
-        strip_binaries(master.ROOT / "dist" / f"{mid}.fmu", fmu)
+        strip_binaries(paths.ROOT / "dist" / f"{mid}.fmu", fmu)
         proc = subprocess.run([str(VENV_BIN / "fmpy"), "compile", str(fmu)], capture_output=True, text=True,
                               timeout=300)
         assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -63,7 +63,7 @@ def test_documented_gcc_command_rebuilds_both_fmus_with_identical_results(tmp_pa
     rebuilt = {}
     for kind, mid in IDS.items():
         src = tmp_path / f"{mid}_src"
-        with zipfile.ZipFile(master.ROOT / "dist" / f"{mid}.fmu") as z:
+        with zipfile.ZipFile(paths.ROOT / "dist" / f"{mid}.fmu") as z:
             z.extractall(src)
         shutil.rmtree(src / "binaries")
         (src / "binaries" / "linux64").mkdir(parents=True)

@@ -38,17 +38,22 @@ from __future__ import annotations
 
 import ctypes
 import math
-import time
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable
+from typing import Any
 
 import numpy as np
 from fmpy.fmi1 import FMICallException
 
-from harness.coupling import master
-from harness.coupling.master import PLANT_OUT, RunError
-from harness.output.results import COLUMNS
+from harness.coupling.base import Scheme
+from harness.coupling.explicit import h_limit
+from harness.coupling.kernels import newton as nk
+from harness.observe.block import recorded_rows_block
+from harness.observe.observers import Observer
+from harness.system.errors import RunError
+from harness.system.fmu import Fmu
+from harness.system.layout import CTRL_IN, CTRL_OUT, PLANT_IN, PLANT_OUT
+from harness.system.pair import Coupled
+from harness.system.plan import CasePlan
 
 NEWTON_TOL = 1e-5
 MAX_ITER = 8
@@ -142,48 +147,39 @@ class Reference:
         return float(e[1]), float(e[2]), float(e[3]), float(e[4])
 
 
-class _State:
+class FmuState:
     """One reusable FMU-state buffer of an FMU (fmi2GetFMUstate overwrites it in place)."""
 
-    def __init__(self, fmu) -> None:  # noqa: ANN001 (harness.fmu.Fmu)
+    def __init__(self, fmu: Fmu) -> None:
         self.fmu = fmu
         self.ptr = ctypes.c_void_p()
 
-    def _call(self, name: str, arg) -> None:  # noqa: ANN001
-        s = self.fmu.slave
-        try:
-            ok = getattr(s, name)(s.component, arg) == 0
-        except FMICallException:
-            ok = False
-        if not ok:
-            raise RunError(f"{self.fmu.path.name}: {name} failed")
-
     def save(self) -> None:
-        self._call("fmi2GetFMUstate", ctypes.byref(self.ptr))
+        if not self.fmu.save_state(self.ptr):
+            raise RunError(f"{self.fmu.path.name}: fmi2GetFMUstate failed")
 
     def restore(self) -> None:
-        self._call("fmi2SetFMUstate", self.ptr)
+        if not self.fmu.restore_state(self.ptr):
+            raise RunError(f"{self.fmu.path.name}: fmi2SetFMUstate failed")
 
     def free(self) -> None:
-        s = self.fmu.slave
-        if self.ptr.value:
-            s.fmi2FreeFMUstate(s.component, ctypes.byref(self.ptr))
+        self.fmu.free_state(self.ptr)
 
 
 class NewtonMaster:
     """The Python reference loop's pieces (run() strings them together)."""
 
-    def __init__(self, cp: master.Coupled, traj, T: float = 0.0, h_max: float = 0.0) -> None:  # noqa: ANN001
+    def __init__(self, cp: Coupled, traj, T: float = 0.0, h_max: float = 0.0) -> None:  # noqa: ANN001
         """T, h_max: for the reference table's predicted times (0: only the times asked for)."""
         self.P, self.C = cp.plant, cp.controller
         self.traj = traj
         self.ref = Reference(traj, T, h_max)
         self.counts = Counts()
-        self.sP, self.sC = _State(self.P), _State(self.C)
+        self.sP, self.sC = FmuState(self.P), FmuState(self.C)
         self.p_out = self.P.vrs(PLANT_OUT)            # q_dot, q, I_P
-        self.p_u = self.P.vrs(["u_P[1]", "u_P[2]"])
-        self.c_in = self.C.vrs(master.CTRL_IN)        # q, I_P, q_d, q_d_dot
-        self.c_out = self.C.vrs(["u_P[1]", "u_P[2]", "s_hat[1]", "s_hat[2]"])
+        self.p_u = self.P.vrs(PLANT_IN)
+        self.c_in = self.C.vrs(CTRL_IN)        # q, I_P, q_d, q_d_dot
+        self.c_out = self.C.vrs(CTRL_OUT)
         q1, q2 = self.C.vr["q[1]"], self.C.vr["q[2]"]
         d1, d2 = self.C.vr["q_d[1]"], self.C.vr["q_d[2]"]
         self.c_der_vr = [q1, q1, q1, q2, q2, q2, d1, d1, d1, d2, d2, d2]
@@ -293,36 +289,17 @@ def _non_finite(t: float) -> RunError:
     return RunError(f"Newton master: non-finite values at t = {t:.9g} s")
 
 
-def run(cp: master.Coupled, traj, T: float, h_first: float, h_max: float,  # noqa: ANN001
-        progress: Callable[[float], None] | None = None, loop: str = "c") -> tuple[np.ndarray, dict, Counts]:
-    """Run [0, T]; the rows (results.COLUMNS, one per macro step) and the extrema. loop: "c" the
-    C kernel, "python" the reference loop (bitwise the same)."""
-    if loop not in master.LOOPS:
-        raise ValueError(f"loop {loop!r}: expected one of {', '.join(master.LOOPS)}")
-    nm = NewtonMaster(cp, traj, T, h_max)
-    try:
-        y = nm.plant_outputs()
-        ref = point_reference(traj, 0.0)
-        nm.C.slave.setReal(nm.c_in, [y[2], y[3], y[4], y[5], *ref])
-        out = list(nm.C.slave.getReal(nm.c_out))
-        row0 = _row(0.0, ref, y, out)
-        if loop == "python":
-            rows, peak, counts = _run_python(nm, T, h_first, h_max, y, out, ref, row0, progress)
-        else:
-            rows, peak, counts = _run_c(nm, T, h_first, h_max, y, out, ref, row0, progress)
-    finally:
-        nm.free()
-    return rows, _extrema(rows, peak), counts
-
-
 def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[float], out: list[float],
-                ref: Ref, row0: list[float], progress: Callable[[float], None] | None):  # noqa: ANN202
-    rows = [row0]
+                ref: Ref, feed: _Feed) -> tuple[tuple[float, float], Counts]:
+    pending: list[list[float]] = []
     peak = (0.0, 0.0)
     u = (out[0], out[1])
     t, H, halvings = 0.0, h_first, 0
     t_stop = T * (1.0 - 1e-14)
     while t < t_stop:
+        if len(pending) >= ROWS_BLOCK:
+            feed.rows(np.array(pending), final=False)
+            pending = []
         Hs = min(H, T - t)
         res = nm.macro_step(t, Hs, u, y, ref)
         if res is None:
@@ -342,19 +319,17 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
         nm.counts.macro_steps += 1
         y, ref = y1, ref1
         row = _row(t, ref, y, out)
-        rows.append(row)
+        pending.append(row)
         if not all(math.isfinite(v) for v in row):
+            feed.failed(np.array(pending))
             raise _non_finite(t)
         H = min(2.0 * Hs, h_max)
-        if progress is not None:
-            progress(t)
-    return np.array(rows), peak, nm.counts
+    feed.rows(np.array(pending).reshape(-1, nk.COLS), final=True)
+    return peak, nm.counts
 
 
 def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[float], out: list[float],
-           ref: Ref, row0: list[float], progress: Callable[[float], None] | None):  # noqa: ANN202
-    from harness.coupling.kernels import newton as nk
-
+           ref: Ref, feed: _Feed) -> tuple[tuple[float, float], Counts]:
     failures: list[BaseException] = []
 
     def ref_eval(n: int) -> int:
@@ -368,8 +343,7 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
     cb = nk.REF_EVAL(ref_eval)
     vrs = {"vr_pout": nm.p_out, "vr_pu": nm.p_u, "vr_cin": nm.c_in, "vr_cout": nm.c_out,
            "vr_cder": nm.c_der_vr, "der_order": nm.c_der_order}
-    k = nk.Kernel(nm.P.slave, nm.C.slave, vrs, T, h_max, NEWTON_TOL, FD_REL, MAX_ITER, MAX_HALVINGS,
-                  nm.ref.table, cb)
+    k = nk.Kernel(nm.P, nm.C, vrs, T, h_max, NEWTON_TOL, FD_REL, MAX_ITER, MAX_HALVINGS, nm.ref.table, cb)
     st = k.st
     st.t, st.H = 0.0, h_first
     st.u[:] = out[:2]
@@ -377,20 +351,22 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
     st.out[:] = out
     st.ref[:] = ref
     buf = np.empty((ROWS_BLOCK, nk.COLS))
-    chunks = [np.array([row0])]
+    pending = np.empty((0, nk.COLS))   # held back one call, so that the last non-empty one is final
     try:
         while True:
             status, n = k.run(buf.ctypes.data, ROWS_BLOCK, ROWS_BLOCK)
-            chunks.append(buf[:n].copy())
+            if status in (nk.NW_MORE, nk.NW_DONE) and n:
+                feed.rows(pending, final=False)
+                pending = buf[:n].copy()
             if status == nk.NW_MORE:
-                if progress is not None:
-                    progress(st.t)
                 continue
             if status == nk.NW_DONE:
                 break
             if status == nk.NW_NO_CONVERGENCE:
                 raise _no_convergence(st.err_t, st.err_H)
             if status == nk.NW_NON_FINITE:
+                feed.rows(pending, final=False)
+                feed.failed(buf[:n].copy())
                 raise _non_finite(st.err_t)
             if status == nk.NW_STATE_FAILED:
                 fmu = (nm.P, nm.C)[st.err_fmu]
@@ -401,77 +377,99 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
     finally:
         k.release()
         del cb
-    if progress is not None:
-        progress(st.t)
+    feed.rows(pending, final=True)
     counts = Counts(plant_steps=st.plant_steps, controller_steps=st.controller_steps, rollbacks=st.rollbacks,
                     newton_iterations=st.newton_iterations, macro_steps=st.macro_steps,
                     halvings=st.halvings_total)
-    return np.concatenate(chunks), (st.peak, st.t_peak), counts
+    return (st.peak, st.t_peak), counts
 
 
 def _row(t: float, ref: Ref, y, out) -> list[float]:  # noqa: ANN001
-    """One row of results.COLUMNS (the kernel writes the same)."""
+    """One row of layout.COLUMNS (the kernel writes the same)."""
     return [t, ref[0], ref[1], ref[2], ref[3], y[2], y[3], y[0], y[1], y[4], y[5], out[0], out[1], out[2],
             out[3], _norm2(y[2] - ref[0], y[3] - ref[1])]
 
 
-def _extrema(arr: np.ndarray, interior: tuple[float, float]) -> dict:
-    """Peaks at the macro-step ends; for ||q_tilde|| also inside the steps (interior_peak)."""
-    col = {c: i for i, c in enumerate(COLUMNS)}
-    n = arr[:, col["q_tilde_norm"]]
-    k = int(np.argmax(n))
-    peak = max((float(n[k]), float(arr[k, 0])), (float(interior[0]), float(interior[1])))
-    return {"max_q_tilde_norm": peak[0], "t_max_q_tilde_norm": peak[1],
-            "q_tilde_norm_T": float(n[-1]),
-            "peak_abs_u_P": [float(np.max(np.abs(arr[:, col[f"u_P[{i}]"]]))) for i in (1, 2)],
-            "peak_abs_I_P": [float(np.max(np.abs(arr[:, col[f"I_P[{i}]"]]))) for i in (1, 2)]}
+class Newton(Scheme):
+    """The strong-coupling scheme (this module's docstring)."""
+
+    name = "newton"
+    fixed_steps = False
+    description = ("newton: implicit coupling solved by Newton with rollback, controller inputs as cubic "
+                   "Hermite curves over each macro step (approximates the continuous-time closed loop)")
+
+    def limit(self, cp: Coupled) -> float:
+        """No stability limit of its own: the explicit h_lim is the unit of its macro steps."""
+        return h_limit(cp.L, cp.R, cp.gamma_I)
+
+    def plan(self, plan: CasePlan, cp: Coupled) -> None:
+        plan.h_lim = self.limit(cp)
+        max_factor = float(plan.step.get("newton_max_factor", 1000.0))
+        max_h = plan.step.get("newton_max_h", 3e-3)
+        if plan.h_requested is not None:
+            # a fixed macro step: the first step too (halved on non-convergence, then doubled back)
+            plan.h = min(plan.h_requested, plan.T)
+            plan.options = {"fixed": True, "h_first": plan.h}
+            plan.n_steps = max(1, math.ceil(plan.T / plan.h))
+            plan.step_note = (f"Newton, fixed macro step h = {plan.h:.6g} s = {plan.h / plan.h_lim:.4g} h_lim "
+                              f"(halved where Newton does not converge)")
+        else:  # macro steps grow from h_lim to max_factor h_lim (<= max_h)
+            cap = math.inf if max_h is None else float(max_h)
+            plan.h = min(max_factor * plan.h_lim, cap, plan.T)
+            plan.options = {"fixed": False, "h_first": min(plan.h_lim, plan.h)}
+            plan.n_steps = max(1, math.ceil(plan.T / plan.h))  # at least: the policy starts small
+            plan.step_note = (f"Newton, macro steps from h_lim up to {plan.h / plan.h_lim:.4g} h_lim "
+                              f"(min({max_factor:g} h_lim, {cap:g} s))")
+        plan.stride = 1
+
+    def run(self, cp: Coupled, plan: CasePlan, observers: Observer) -> dict[str, Any]:
+        """Run [0, T]: the rows (one per macro step) through the observers, block by block."""
+        self.check_loop(plan)
+        T, h_max = plan.T, plan.h
+        h_first = plan.options.get("h_first", min(plan.h_lim, plan.h))
+        traj = plan.make_trajectory()
+        nm = NewtonMaster(cp, traj, T, h_max)
+        feed = _Feed(observers)
+        try:
+            y = nm.plant_outputs()
+            ref = point_reference(traj, 0.0)
+            nm.C.slave.setReal(nm.c_in, [y[2], y[3], y[4], y[5], *ref])
+            out = list(nm.C.slave.getReal(nm.c_out))
+            feed.rows(np.array([_row(0.0, ref, y, out)]), final=T <= 0.0)
+            run = _run_python if plan.loop == "python" else _run_c
+            peak, counts = run(nm, T, h_first, h_max, y, out, ref, feed)
+        finally:
+            nm.free()
+        observers.peak_inside(*peak)
+        return {"h": feed.h_longest, "h_first": h_first, "h_max": h_max, "t_end": feed.t_end,
+                "n_steps": counts.macro_steps, "counts": counts.__dict__}
 
 
-def recorded(t: np.ndarray, T: float, max_rows: int, max_dt: float, log_per_decade: int) -> np.ndarray:
-    """Indices of the macro-step ends the CSV keeps (the explicit master's rule, for variable
-    steps): the first and the last, and each one at least min(max_dt, T/max_rows) after the last
-    kept one, or at least the factor 10^(1/log_per_decade) later in time (so the short first
-    steps, log-spaced in time, are all there). Extrema are taken over every step regardless."""
-    dt = min(max_dt, T / max_rows)
-    grow = 10.0 ** (1.0 / log_per_decade)
-    keep = [0]
-    last = float(t[0])
-    for k in range(1, len(t) - 1):
-        tk = float(t[k])
-        if tk - last >= dt or tk >= grow * last:
-            keep.append(k)
-            last = tk
-    if len(t) > 1:
-        keep.append(len(t) - 1)
-    return np.asarray(keep, dtype=np.int64)
+class _Feed:
+    """Hands the rows of a run to the observers as blocks (the row index is the macro step)."""
 
+    def __init__(self, observers: Observer) -> None:
+        self.observers = observers
+        self.k = 0
+        self.t_end = 0.0
+        self.h_longest = 0.0
 
-def simulate(plan: master.CasePlan, h_first: float, h_max: float, record_every_step: bool = False) -> master.Simulated:
-    """One case with the Newton master; the same summary fields as master.simulate, plus counts.
-    The rows: the recorded macro-step ends (recorded()), or every one with record_every_step."""
-    t_wall = time.perf_counter()
-    cp = master.initialise(plan, f"_{plan.index}")
-    try:
-        rows, ex, counts = run(cp, plan.make_trajectory(), plan.T, h_first, h_max, loop=plan.loop)
-    finally:
-        warnings = [str(r) for f in (cp.plant, cp.controller) for r in f.log if r.status == 1]
-        cp.free()
-    wall = time.perf_counter() - t_wall
-    ex["max_q_tilde_norm_deg"] = math.degrees(ex["max_q_tilde_norm"])
-    ex["q_tilde_norm_T_deg"] = math.degrees(ex["q_tilde_norm_T"])
-    h_longest = float(np.max(np.diff(rows[:, 0])))
-    if not record_every_step:
-        rows = rows[recorded(rows[:, 0], plan.T, plan.max_rows, plan.max_dt, plan.log_per_decade)]
-    summary = {
-        "name": plan.name, "group": plan.group, "beta": plan.beta, "q_tilde0_deg": plan.q_tilde0_deg,
-        "h": h_longest, "h_max": h_max, "h_lim": cp.h_lim, "coupling": "newton",
-        "loop": plan.loop, "h_note": plan.step_note,
-        "h_first": h_first, "n_steps": counts.macro_steps, "us_per_step": wall / max(1, counts.macro_steps) * 1e6,
-        "T": plan.T, "t_end": float(rows[-1, 0]), "wall_s": wall, "stride": 1, "rows": int(rows.shape[0]),
-        "csv": Path(plan.csv).name, "plant_parameters": cp.plant_parameters,
-        "controller_parameters": cp.controller_parameters, "q0": plan.q0, "q_d0": plan.q_d0,
-        "u_bar": cp.u_hold, "I_P0": [cp.y0["I_P[1]"], cp.y0["I_P[2]"]], "tau_dist": plan.tau_dist,
-        "trajectory": plan.trajectory_description, "extrema": ex, "warnings": warnings[:50],
-        "counts": counts.__dict__,
-    }
-    return master.Simulated(summary, rows)
+    def rows(self, rows: np.ndarray, final: bool) -> None:
+        if not len(rows):
+            return
+        t = rows[:, 0]
+        if self.k:
+            self.h_longest = max(self.h_longest, float(t[0]) - self.t_end)
+        if len(t) > 1:
+            self.h_longest = max(self.h_longest, float(np.max(np.diff(t))))
+        b = recorded_rows_block(rows, self.k, final, len(rows) if self.k else len(rows) - 1)
+        self.observers.block(b)
+        self.k += len(rows)
+        self.t_end = float(t[-1])
+
+    def failed(self, rows: np.ndarray) -> None:
+        """Rows ending in a non-finite one: the divergence guard's look at them."""
+        if len(rows):
+            b = recorded_rows_block(rows, self.k, False, 0)
+            b.valid = len(rows)
+            self.observers.block_failed(b)

@@ -62,6 +62,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from harness import coupling
 from harness.system.trajectory import DEFAULT_EXPONENTIAL, SPLINE_BCS
 
 PAPER_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper.json"
@@ -283,12 +284,9 @@ def normalise(raw: Any, src: str = "scenario", base_dir: Path | None = None) -> 
     return out
 
 
-COUPLINGS = ("gauss-seidel", "jacobi", "newton")
-
-
 def _coupling(v: Any, src: str, what: str) -> str:
-    if not isinstance(v, str) or v not in COUPLINGS:
-        raise ScenarioError(f"{src}: {what}: expected one of {', '.join(COUPLINGS)}, got {v!r}")
+    if not isinstance(v, str) or v not in coupling.NAMES:
+        raise ScenarioError(f"{src}: {what}: expected one of {', '.join(coupling.NAMES)}, got {v!r}")
     return v
 
 

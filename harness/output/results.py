@@ -52,10 +52,8 @@ from typing import Any
 
 import numpy as np
 
-COLUMNS: tuple[str, ...] = (
-    "t", "q_d[1]", "q_d[2]", "q_d_dot[1]", "q_d_dot[2]", "q[1]", "q[2]", "q_dot[1]", "q_dot[2]",
-    "I_P[1]", "I_P[2]", "u_P[1]", "u_P[2]", "s_hat[1]", "s_hat[2]", "q_tilde_norm",
-)
+from harness.system.layout import COLUMNS
+
 SUMMARY = "summary.json"
 CASE_KEYS = ("name", "beta", "q_tilde0_deg", "h", "h_lim", "n_steps", "T", "wall_s", "csv",
              "plant_parameters", "controller_parameters", "q0", "q_d0", "trajectory", "extrema")

@@ -6,6 +6,7 @@ clear errors for a missing or unusable FMU file.
 """
 from __future__ import annotations
 
+import ctypes
 import shutil
 import zipfile
 from dataclasses import dataclass, field
@@ -14,6 +15,7 @@ from functools import lru_cache
 from typing import Any, Callable, Iterable, Sequence
 
 from fmpy import extract, read_model_description
+from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
 from fmpy.fmi2 import calloc as fmpy_calloc, free as fmpy_free
@@ -77,6 +79,39 @@ class Fmu:
 
     def messages(self, min_status: int = 0) -> list[str]:
         return [r.message for r in self.log if r.status >= min_status]
+
+    def last_error(self) -> str:
+        """The last message the FMU logged with status Discard or worse."""
+        msgs = self.messages(2)
+        return msgs[-1] if msgs else "no message from the FMU"
+
+    def component_address(self) -> int:
+        """The fmi2Component of this instance, as an integer address (for the C kernels)."""
+        comp = self.slave.component
+        return comp if isinstance(comp, int) else ctypes.cast(comp, ctypes.c_void_p).value
+
+    def function_address(self, name: str) -> int:
+        """The address of one FMI function of the loaded binary (fmi2DoStep, ...): the same C
+        function fmpy calls, for the C kernels and for ctypes prototypes that skip fmpy's per-call
+        argument checks. This wrapper is the only place that reads fmpy's function table."""
+        return ctypes.cast(self.slave._functions[name], ctypes.c_void_p).value
+
+    def save_state(self, state: ctypes.c_void_p) -> bool:
+        """fmi2GetFMUstate into state (allocated on the first call, then overwritten): True if OK."""
+        return self._state_call("fmi2GetFMUstate", ctypes.byref(state))
+
+    def restore_state(self, state: ctypes.c_void_p) -> bool:
+        return self._state_call("fmi2SetFMUstate", state)
+
+    def free_state(self, state: ctypes.c_void_p) -> None:
+        if state.value:
+            self.slave.fmi2FreeFMUstate(self.slave.component, ctypes.byref(state))
+
+    def _state_call(self, name: str, arg: Any) -> bool:
+        try:
+            return getattr(self.slave, name)(self.slave.component, arg) == 0
+        except FMICallException:
+            return False
 
     def free(self) -> None:
         try:

@@ -59,6 +59,12 @@ class Trajectory:
         """(q_d, q_d_dot), each of shape (len(t), 2), for an array of times."""
         raise NotImplementedError
 
+    def evaluate_rows(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q_d, q_d_dot), each of shape (2, len(t)): evaluate() transposed, bitwise (what the C
+        kernels read: one row per joint)."""
+        qd, qdd = self.evaluate(t)
+        return qd.T, qdd.T
+
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(q_d, q_d_dot), each of shape (2,), at one time (what an ODE solver wants)."""
         qd, qdd = self.evaluate(np.array([float(t)]))
@@ -89,14 +95,21 @@ class ExponentialTrajectory(Trajectory):
         return self._q0.copy()
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self._formula(np.asarray(t, dtype=float).reshape(-1, 1), np.exp, self._q0, self.q_f)
+        return self.formula(np.asarray(t, dtype=float).reshape(-1, 1), np.exp, self._q0, self.q_f)
+
+    def evaluate_rows(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The formula with t as a row and q_d(0), q_f as columns: the same elementwise operations
+        as evaluate(), without broadcasting a (len(t), 1) column against a (2,) row, which numpy
+        runs with an inner loop of 2 (about 5x slower)."""
+        return self.formula(np.asarray(t, dtype=float).reshape(1, -1), np.exp, self._q0.reshape(2, 1),
+                             self.q_f.reshape(2, 1))
 
     def symbolic(self, t):  # noqa: ANN001, ANN201 (CasADi expression in, CasADi expressions out)
         """(q_d, q_d_dot) as CasADi expressions of a symbolic t (for the monolithic solve)."""
         import casadi as ca
-        return self._formula(t, ca.exp, ca.DM(self._q0), ca.DM(self.q_f))
+        return self.formula(t, ca.exp, ca.DM(self._q0), ca.DM(self.q_f))
 
-    def _formula(self, t, exp, q0, q_f):  # noqa: ANN001, ANN202
+    def formula(self, t, exp, q0, q_f):  # noqa: ANN001, ANN202
         a = self.a
         e = exp(-a * t)
         d = q0 - q_f

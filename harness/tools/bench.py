@@ -59,25 +59,33 @@ from typing import Any, Callable
 
 import numpy as np
 
-from harness.coupling.kernels import fastloop
-from harness.coupling import master
+from harness import coupling
+from harness.coupling.kernels import build as kernel_build, fastloop
+from harness.execution import case as case_run
+from harness.system.plan import CasePlan
+from harness.coupling import explicit
+from harness.system import layout
+from harness.observe import observers
+from harness.system import pair
+from harness.system import paths
+from harness.execution import planning
 from harness.execution import scenario
 
-ROOT = master.ROOT
+ROOT = paths.ROOT
 DEFAULT_OUT = ROOT / "results" / "bench.json"
 MASTERS = ("c_loop", "fast", "python", "fmpy_naive", "libcosim", "container")
 
 
-def bench_plan(beta: float, n: int, loop: str, out_dir: Path) -> master.CasePlan:
+def bench_plan(beta: float, n: int, loop: str, out_dir: Path) -> CasePlan:
     """The paper's caption case at beta, h = 0.5 h_lim rounded down to whole ns, n steps."""
     d = {"T": 5.0, "betas": [beta], "cases": [{"name": "caption", "q_tilde0_deg": [5.0, -5.0]}]}
-    (plan,) = master.make_plans(scenario.from_dict(d), out_dir, master.DEFAULT_PLANT, master.DEFAULT_CONTROLLER,
+    (plan,) = planning.make_plans(scenario.from_dict(d), out_dir, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER,
                                 loop=loop)
     h_ns = math.floor(0.5 * plan.h_lim * 1e9)
     plan.h = h_ns * 1e-9
     plan.n_steps = n
     plan.T = n * plan.h
-    plan.stride = master.recording_stride(plan.T, plan.h, plan.max_rows, plan.max_dt)
+    plan.stride = observers.recording_stride(plan.T, plan.h, plan.max_rows, plan.max_dt)
     return plan
 
 
@@ -89,17 +97,17 @@ def _timed(fn: Callable[[], Any]) -> float:
 
 # ------------------------------------------------------------------------------------ masters
 
-def run_c_loop(plan: master.CasePlan) -> float:
-    cp = master.initialise(plan, "_bench")
+def run_c_loop(plan: CasePlan) -> float:
+    cp = pair.initialise(plan, "_bench")
     try:
-        k = fastloop.Kernel(cp.plant.slave, cp.controller.slave,
-                            (cp.plant.vrs(master.PLANT_OUT), cp.controller.vrs(master.CTRL_IN),
-                             cp.controller.vrs(master.CTRL_OUT), cp.plant.vrs(master.PLANT_IN)),
-                            master.W, (master.OFF_PLANT_OUT, master.OFF_CTRL_IN, master.OFF_CTRL_OUT, 0),
+        k = fastloop.Kernel(cp.plant, cp.controller,
+                            (cp.plant.vrs(layout.PLANT_OUT), cp.controller.vrs(layout.CTRL_IN),
+                             cp.controller.vrs(layout.CTRL_OUT), cp.plant.vrs(layout.PLANT_IN)),
+                            layout.W, (layout.OFF_PLANT_OUT, layout.OFF_CTRL_IN, layout.OFF_CTRL_OUT, 0),
                             plan.h, False)
         # the reference at t_0 .. t_{n-1}, as the master evaluates it (not timed)
-        qd, qdd = master._reference(plan.make_trajectory(), np.arange(plan.n_steps, dtype=np.int64) * plan.h)
-        ref = (qd.ctypes.data, qdd.ctypes.data, plan.n_steps, master._I["q_d[1]"])
+        qd, qdd = explicit.reference_rows(plan.make_trajectory(), np.arange(plan.n_steps, dtype=np.int64) * plan.h)
+        ref = (qd.ctypes.data, qdd.ctypes.data, plan.n_steps, layout.BUF["q_d[1]"])
         res: list = []
         w = _timed(lambda: res.append(k.bare(0, plan.n_steps, ref)))
         if res[0] is not None:
@@ -109,21 +117,21 @@ def run_c_loop(plan: master.CasePlan) -> float:
         cp.free()
 
 
-def run_master_loop(plan: master.CasePlan) -> float:
-    cp = master.initialise(plan, "_bench")
+def run_master_loop(plan: CasePlan) -> float:
+    cp = pair.initialise(plan, "_bench")
     try:
-        return _timed(lambda: master._loop(plan, cp, None, plan.stride,
-                                           master.log_indices(plan.n_steps, plan.log_per_decade)))
+        obs, _ = case_run.observers(plan, cp)
+        return _timed(lambda: coupling.scheme(plan.coupling).run(cp, plan, obs))
     finally:
         cp.free()
 
 
-def run_fmpy_naive(plan: master.CasePlan) -> float:
-    cp = master.initialise(plan, "_bench")
+def run_fmpy_naive(plan: CasePlan) -> float:
+    cp = pair.initialise(plan, "_bench")
     try:
         P, C = cp.plant.slave, cp.controller.slave
-        v_pout, v_cin = cp.plant.vrs(master.PLANT_OUT), cp.controller.vrs(master.CTRL_IN)
-        v_cout, v_pin = cp.controller.vrs(master.CTRL_OUT), cp.plant.vrs(master.PLANT_IN)
+        v_pout, v_cin = cp.plant.vrs(layout.PLANT_OUT), cp.controller.vrs(layout.CTRL_IN)
+        v_cout, v_pin = cp.controller.vrs(layout.CTRL_OUT), cp.plant.vrs(layout.PLANT_IN)
         h, n = plan.h, plan.n_steps
         ts = np.arange(n) * h
         qd, qdd = plan.make_trajectory().evaluate(ts)
@@ -143,12 +151,12 @@ def run_fmpy_naive(plan: master.CasePlan) -> float:
         cp.free()
 
 
-def run_libcosim(plan: master.CasePlan) -> float:
+def run_libcosim(plan: CasePlan) -> float:
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimSlave import CosimLocalSlave
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     log_output_level(CosimLogLevel.ERROR)
-    cp = master.initialise(plan, "_probe")   # u_hold and the variable references
+    cp = pair.initialise(plan, "_probe")   # u_hold and the variable references
     try:
         u_hold, vr_p, vr_c = cp.u_hold, dict(cp.plant.vr), dict(cp.controller.vr)
     finally:
@@ -164,7 +172,7 @@ def run_libcosim(plan: master.CasePlan) -> float:
     for name, v in (("beta", plan.beta), ("u_bar[1]", u_hold[0]), ("u_bar[2]", u_hold[1]),
                     ("q_d[1]", qd0[0]), ("q_d[2]", qd0[1]), ("q_d_dot[1]", qdd0[0]), ("q_d_dot[2]", qdd0[1])):
         ex.real_initial_value(ic, vr_c[name], float(v))
-    for fr, fv, to, tv in master.CONNECTIONS:
+    for fr, fv, to, tv in pair.CONNECTIONS:
         src, dst = (ip, ic) if fr == "plant" else (ic, ip)
         sv, dv = (vr_p, vr_c) if fr == "plant" else (vr_c, vr_p)
         ex.connect_real_variables(src, sv[fv], dst, dv[tv])
@@ -184,12 +192,12 @@ FMU;rled_plant.fmu;;;
 FMU;oya_controller.fmu;;;
 """ + "".join(f"LINK;{'rled_plant' if a == 'plant' else 'oya_controller'}.fmu;{b};"
               f"{'rled_plant' if c == 'plant' else 'oya_controller'}.fmu;{d}\n"
-              for a, b, c, d in master.CONNECTIONS) + "".join(
-    f"INPUT;;{n};oya_controller.fmu;{n}\n" for n in master.CTRL_IN[4:]) + "".join(
+              for a, b, c, d in pair.CONNECTIONS) + "".join(
+    f"INPUT;;{n};oya_controller.fmu;{n}\n" for n in layout.CTRL_IN[4:]) + "".join(
     f"OUTPUT;rled_plant.fmu;{n};;\n" for n in ("q[1]", "q[2]", "I_P[1]", "I_P[2]"))
 
 
-def make_container(plan: master.CasePlan, work: Path) -> Path:
+def make_container(plan: CasePlan, work: Path) -> Path:
     """fmucontainer -sequential of the two FMUs, internal step h; the container's path."""
     work.mkdir(parents=True, exist_ok=True)
     shutil.copy(plan.plant_path, work / "rled_plant.fmu")
@@ -204,7 +212,7 @@ def make_container(plan: master.CasePlan, work: Path) -> Path:
     return out
 
 
-def run_container(plan: master.CasePlan, fmu_path: Path, u_hold: list[float]) -> float:
+def run_container(plan: CasePlan, fmu_path: Path, u_hold: list[float]) -> float:
     from harness.system.fmu import load
     f = load(fmu_path, "container")
     try:
@@ -221,8 +229,8 @@ def run_container(plan: master.CasePlan, fmu_path: Path, u_hold: list[float]) ->
         ts = np.arange(n) * h
         qd, qdd = plan.make_trajectory().evaluate(ts)
         ref = np.ascontiguousarray(np.hstack([qd, qdd]))
-        vr = (ctypes.c_uint * 4)(*f.vrs(master.CTRL_IN[4:]))
-        _, cset, cstep = master._raw(f)
+        vr = (ctypes.c_uint * 4)(*f.vrs(layout.CTRL_IN[4:]))
+        _, cset, cstep = explicit.raw_functions(f)
         comp = s.component
         a_vr, base = ctypes.addressof(vr), ref.ctypes.data
         tl = ts.tolist()
@@ -243,15 +251,15 @@ def run_container(plan: master.CasePlan, fmu_path: Path, u_hold: list[float]) ->
 
 # ------------------------------------------------------------------------------- FMU compute
 
-def dostep_ns(plan: master.CasePlan, h: float, n: int) -> dict[str, float]:
-    cp = master.initialise(plan, "_dostep")
+def dostep_ns(plan: CasePlan, h: float, n: int) -> dict[str, float]:
+    cp = pair.initialise(plan, "_dostep")
     try:
         lib = fastloop.library()
         out = {}
         # the controller's u_P(0) on the plant, like the loop's first step
         cp.plant.set({"u_P[1]": cp.u0[0], "u_P[2]": cp.u0[1]})
         for key, f in (("controller", cp.controller), ("plant", cp.plant)):
-            fm = fastloop.fmi_functions(f.slave)
+            fm = fastloop.fmi_functions(f)
             t0 = time.perf_counter()
             st = lib.fl_time_dostep(ctypes.byref(fm), 0.0, h, n)
             w = time.perf_counter() - t0
@@ -263,7 +271,7 @@ def dostep_ns(plan: master.CasePlan, h: float, n: int) -> dict[str, float]:
         cp.free()
 
 
-def rk4_floor_ns(plan: master.CasePlan, n: int, work: Path) -> dict[str, Any]:
+def rk4_floor_ns(plan: CasePlan, n: int, work: Path) -> dict[str, Any]:
     """ns per rled_rk4 call, compiled from the plant FMU's sources/ like the FMU."""
     src = work / "plant_sources"
     with zipfile.ZipFile(plan.plant_path) as z:
@@ -273,7 +281,7 @@ def rk4_floor_ns(plan: master.CasePlan, n: int, work: Path) -> dict[str, Any]:
     gen_o, drv_o = work / "rled_gen.o", work / "rk4_floor.o"
     for cmd in (["gcc", "-std=c11", "-O2", "-fPIC", f"-I{s}", "-c", str(s / "rled_gen.c"), "-o", str(gen_o)],
                 ["gcc", "-std=c11", "-O2", "-fPIC", "-Wall", "-Wextra", "-Werror", f"-I{s}", "-c",
-                 str(fastloop.SRC_DIR / "rk4_floor.c"), "-o", str(drv_o)],
+                 str(kernel_build.SRC_DIR / "rk4_floor.c"), "-o", str(drv_o)],
                 ["gcc", "-shared", "-o", str(so), str(gen_o), str(drv_o), "-lm"]):
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode:
@@ -282,7 +290,7 @@ def rk4_floor_ns(plan: master.CasePlan, n: int, work: Path) -> dict[str, Any]:
     sizes = (ctypes.c_longlong * 5)()
     lib.fl_rk4_sizes(sizes)
     nx, nu, nt, npar = sizes[0], sizes[1], sizes[2], sizes[3]
-    cp = master.initialise(plan, "_rk4")
+    cp = pair.initialise(plan, "_rk4")
     try:
         pp = cp.plant_parameters
         x0 = [plan.q0[0], plan.q0[1], 0.0, 0.0, cp.y0["I_P[1]"], cp.y0["I_P[2]"]][:nx]
@@ -308,7 +316,7 @@ def rk4_floor_ns(plan: master.CasePlan, n: int, work: Path) -> dict[str, Any]:
             "ns_per_rhs_evaluation": w / n * 1e9 / 4, "n_params": int(npar)}
 
 
-def ctrl_floor_ns(plan: master.CasePlan, n: int, work: Path, h: float = 1e-6) -> dict[str, Any]:
+def ctrl_floor_ns(plan: CasePlan, n: int, work: Path, h: float = 1e-6) -> dict[str, Any]:
     """ns per held-input step of the controller's equations (harness/coupling/kernels/ctrl_floor.c),
     compiled from the controller FMU's sources/ like the FMU, at the case's gains."""
     src = work / "controller_sources"
@@ -319,13 +327,13 @@ def ctrl_floor_ns(plan: master.CasePlan, n: int, work: Path, h: float = 1e-6) ->
     objs = [work / "oya_eqs.o", work / "ctrl_floor.o"]
     for cmd in (["gcc", "-std=c11", "-O2", "-fPIC", f"-I{s}", "-c", str(s / "oya_eqs.c"), "-o", str(objs[0])],
                 ["gcc", "-std=c11", "-O2", "-fPIC", "-Wall", "-Wextra", "-Werror", f"-I{s}", "-c",
-                 str(fastloop.SRC_DIR / "ctrl_floor.c"), "-o", str(objs[1])],
+                 str(kernel_build.SRC_DIR / "ctrl_floor.c"), "-o", str(objs[1])],
                 ["gcc", "-shared", "-o", str(so), *map(str, objs), "-lm"]):
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode:
             raise RuntimeError(f"{' '.join(cmd)}: {r.stderr.strip()[-400:]}")
     lib = ctypes.CDLL(str(so))
-    cp = master.initialise(plan, "_ctrl")
+    cp = pair.initialise(plan, "_ctrl")
     try:
         c = cp.controller_parameters
         g = [c["gamma_s"], c["gamma_e"], c["gamma_I"]]
@@ -411,7 +419,7 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
         log(f"bench: RLED pair, caption case, beta = {beta:g}, h = {plan_c.h * 1e9:.0f} ns "
             f"(0.5 h_lim = {0.5 * plan_c.h_lim * 1e9:.1f} ns, rounded down to whole ns), {steps:,} steps, "
             f"{reps} repetitions")
-        cp = master.initialise(plan_c, "_uhold")
+        cp = pair.initialise(plan_c, "_uhold")
         u_hold = list(cp.u_hold)
         cp.free()
         runners: dict[str, Callable[[], float]] = {

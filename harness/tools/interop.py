@@ -5,7 +5,7 @@ Three coupling schemes of the same sampled-data loop (t_k = k h, zero-order hold
 plant's outputs q, q_dot, I_P, ``u`` the controller's u_P = g(x_c, q, I_P, q_d, q_d_dot), which
 has direct feedthrough):
 
-``gauss-seidel``  the harness (harness/master.py): read y(t_k), set it on the controller, read
+``gauss-seidel``  the harness (harness/coupling/explicit.py): read y(t_k), set it on the controller, read
                   u(t_k) = g(x_c(t_k), y(t_k)), set it on the plant, step both. No delay.
 ``jacobi``        libcosim's fixed-step algorithm: every FMU steps with the inputs it was given,
                   then every output is read, then transferred. The controller's output is read
@@ -22,7 +22,7 @@ has direct feedthrough):
                   the step.
 
 ``loop(plan, scheme)`` runs any of them on the FMUs through fmpy (initialised by
-harness.master.initialise, so in the paper's order); ``run_libcosim`` couples them in libcosim
+harness.system.pair.initialise, so in the paper's order); ``run_libcosim`` couples them in libcosim
 (libcosimpy) directly; ``build_container`` makes an fmucontainer FMU of the pair. Every run
 returns rows ``ROW_COLUMNS`` at every communication point: y(t_k) and the u applied to the plant
 over [t_k, t_k+1) (at t_n = T: the last u read).
@@ -41,7 +41,13 @@ from typing import Any
 
 import numpy as np
 
-from harness.coupling import master
+from harness.coupling import explicit
+from harness.system.plan import CasePlan
+from harness.execution import case as case_run
+from harness.system import layout
+from harness.system import pair
+from harness.system import paths
+from harness.execution import planning
 from harness.execution.scenario import Scenario, from_dict
 
 ROW_COLUMNS = ("t", "q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]", "u_P[1]", "u_P[2]")
@@ -49,7 +55,7 @@ Y = ("q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]")
 U = ("u_P[1]", "u_P[2]")
 SCHEMES = ("gauss-seidel", "jacobi", "plant-first")
 # connections (from, variable, to, variable), as in harness.master.CONNECTIONS
-CONNECTIONS = master.CONNECTIONS
+CONNECTIONS = pair.CONNECTIONS
 VENV_BIN = Path(sys.executable).parent
 
 
@@ -70,14 +76,14 @@ def constant_reference_scenario(q_tilde0_deg: list[float] = (5.0, -5.0), beta: f
     return from_dict(raw, "interop scenario")
 
 
-def make_plan(scen: Scenario, plant: str | Path = master.DEFAULT_PLANT,
-              controller: str | Path = master.DEFAULT_CONTROLLER, out_dir: str | Path | None = None,
-              allow_unstable: bool = False) -> master.CasePlan:
+def make_plan(scen: Scenario, plant: str | Path = paths.DEFAULT_PLANT,
+              controller: str | Path = paths.DEFAULT_CONTROLLER, out_dir: str | Path | None = None,
+              allow_unstable: bool = False) -> CasePlan:
     """The (single) case plan of a one-case scenario; with allow_unstable, h may exceed the
     Gauss-Seidel h_lim (never needed below: the comparisons run under both limits)."""
     if allow_unstable:
         scen = scen.with_overrides(allow_unstable=True)
-    plans = master.make_plans(scen, Path(out_dir or tempfile.gettempdir()), plant, controller)
+    plans = planning.make_plans(scen, Path(out_dir or tempfile.gettempdir()), plant, controller)
     if len(plans) != 1:
         raise ValueError(f"expected a one-case scenario, got {len(plans)} cases")
     return plans[0]
@@ -93,7 +99,7 @@ class StartValues:
     gamma_I: float
 
 
-def start_values(plan: master.CasePlan, hold_reference: bool = False) -> StartValues:
+def start_values(plan: CasePlan, hold_reference: bool = False) -> StartValues:
     """Initialise the pair once as the harness does, and return every value another master has
     to set: the plant's parameters, the controller's (with u_bar = u_hold read from the plant)
     and, for a constant reference, q_d = q_d(0), q_d_dot = 0 as the controller's input starts
@@ -102,33 +108,24 @@ def start_values(plan: master.CasePlan, hold_reference: bool = False) -> StartVa
     qd, qdd = traj.evaluate(np.linspace(0.0, plan.T, 101))
     if not hold_reference and not (np.all(qd == qd[0]) and not np.any(qdd)):
         raise ValueError(f"{plan.name}: the reference is not constant; other masters here hold it constant")
-    cp = master.initialise(plan, "_sv")
+    cp = pair.initialise(plan, "_sv")
     try:
         plant = {k: float(v) for k, v in plan.plant_overrides.items()}
         plant.update({"tau_dist[1]": float(plan.tau_dist[0]), "tau_dist[2]": float(plan.tau_dist[1])})
         ctrl = {k: float(v) for k, v in plan.controller_overrides.items()}
         ctrl.update({"u_bar[1]": float(cp.u_hold[0]), "u_bar[2]": float(cp.u_hold[1]),
                      "q_d[1]": float(qd[0][0]), "q_d[2]": float(qd[0][1]), "q_d_dot[1]": 0.0, "q_d_dot[2]": 0.0})
-        return StartValues(plant, ctrl, cp.h_lim, cp.gamma_I)
+        return StartValues(plant, ctrl, explicit.h_limit(cp.L, cp.R, cp.gamma_I), cp.gamma_I)
     finally:
         cp.free()
 
 
-def jacobi_h_limit(L: list[float], R: list[float], gamma_I: float) -> float:
-    """Stability limit of the Jacobi coupling's current loop (see the module doc): b < 1."""
-    out = math.inf
-    for Li, Ri in zip(L, R):
-        if gamma_I > Ri:
-            out = min(out, (Li / Ri) * math.log(gamma_I / (gamma_I - Ri)))
-    return out
-
-
 # ------------------------------------------------------------------------- reference loops (fmpy)
 
-def loop(plan: master.CasePlan, scheme: str, clock: str = "harness") -> np.ndarray:
+def loop(plan: CasePlan, scheme: str, clock: str = "harness") -> np.ndarray:
     """Run the plan's case in one of SCHEMES with plain fmpy calls; rows of ROW_COLUMNS, one per
     communication point 0 .. n. ``gauss-seidel`` is the harness's scheme (and must equal
-    harness.master.simulate bitwise: tests/test_interop.py checks it); the others are what
+    harness.execution.case.simulate bitwise: tests/test_interop.py checks it); the others are what
     other masters do. ``clock``: "harness" steps from t_k = k h by h; "ns" as libcosim does,
     t_k = (k h_ns) / 1e9 in double and h_k = t_{k+1} - t_k (libcosim counts integer nanoseconds
     and passes the difference of the converted times, which varies in the last bits)."""
@@ -136,7 +133,7 @@ def loop(plan: master.CasePlan, scheme: str, clock: str = "harness") -> np.ndarr
         raise ValueError(f"scheme: one of {', '.join(SCHEMES)}, got {scheme!r}")
     if clock not in ("harness", "ns"):
         raise ValueError(f"clock: 'harness' or 'ns', got {clock!r}")
-    cp = master.initialise(plan, f"_{scheme}")
+    cp = pair.initialise(plan, f"_{scheme}")
     P, C = cp.plant, cp.controller
     n, h = plan.n_steps, plan.h
     traj = plan.make_trajectory()
@@ -146,7 +143,7 @@ def loop(plan: master.CasePlan, scheme: str, clock: str = "harness") -> np.ndarr
     hs = np.diff(ts) if clock == "ns" else np.full(n, h)
     qd, qdd = traj.evaluate(ts)
     vy, vu = P.vrs(Y), C.vrs(U)
-    vcin, vpin = C.vrs(master.CTRL_IN), P.vrs(U)
+    vcin, vpin = C.vrs(layout.CTRL_IN), P.vrs(U)
     ps, cs = P.slave, C.slave
     rows = np.empty((n + 1, len(ROW_COLUMNS)))
     rows[:, 0] = ts
@@ -195,16 +192,16 @@ def loop(plan: master.CasePlan, scheme: str, clock: str = "harness") -> np.ndarr
     return rows
 
 
-def harness_rows(plan: master.CasePlan, coupling: str = "gauss-seidel") -> tuple[np.ndarray, str]:
+def harness_rows(plan: CasePlan, coupling: str = "gauss-seidel") -> tuple[np.ndarray, str]:
     """The harness master's own run of the plan, every step, as ROW_COLUMNS rows, and where the
     rows came from. Note: the master records u_P as computed at t_k, which in its Jacobi mode is
     not the u_P applied over [t_k, t_k+1): compare the plant's columns."""
     if coupling not in ("gauss-seidel", "jacobi"):
         raise ValueError(f"coupling: 'gauss-seidel' or 'jacobi', got {coupling!r}")
     if coupling != plan.coupling:
-        plan = master.prepare(master.CasePlan(**{**master.plan_dict(plan), "coupling": coupling}))
-    sim = master.simulate(plan, record_every_step=True)
-    return _from_csv_columns(sim.rows), f"harness.master.simulate ({coupling})"
+        plan = planning.prepare(CasePlan(**{**plan.as_dict(), "coupling": coupling}))
+    sim = case_run.simulate(plan, record_every_step=True)
+    return _from_csv_columns(sim.rows), f"harness.execution.case.simulate ({coupling})"
 
 
 def _from_csv_columns(rec: np.ndarray) -> np.ndarray:
@@ -262,7 +259,7 @@ def _libcosim_run(ex: Any, n: int, h: float) -> np.ndarray:
     return rows
 
 
-def run_libcosim(plan: master.CasePlan, sv: StartValues | None = None) -> np.ndarray:
+def run_libcosim(plan: CasePlan, sv: StartValues | None = None) -> np.ndarray:
     """The pair in libcosim's fixed-step (Jacobi) algorithm, connected and parameterised through
     the libcosimpy API (no SSP): ROW_COLUMNS rows at every step."""
     from libcosimpy.CosimExecution import CosimExecution
@@ -285,7 +282,7 @@ def run_libcosim(plan: master.CasePlan, sv: StartValues | None = None) -> np.nda
     return _libcosim_run(ex, plan.n_steps, plan.h)
 
 
-def run_libcosim_ssp(ssp_path: str | Path, plan: master.CasePlan) -> np.ndarray:
+def run_libcosim_ssp(ssp_path: str | Path, plan: CasePlan) -> np.ndarray:
     """An SSP archive (harness/ssp.py) run by libcosim's from_ssp_file at the plan's h."""
     from libcosimpy.CosimExecution import CosimExecution
     quiet_libcosim()
@@ -300,7 +297,7 @@ CONTAINER_Y = {"q[1]": "q_1", "q[2]": "q_2", "q_dot[1]": "q_dot_1", "q_dot[2]": 
 CONTAINER_U = {"u_P[1]": "u_P_1", "u_P[2]": "u_P_2"}
 
 
-def container_config(plan: master.CasePlan, sv: StartValues, plant_name: str, controller_name: str) -> dict[str, Any]:
+def container_config(plan: CasePlan, sv: StartValues, plant_name: str, controller_name: str) -> dict[str, Any]:
     """fmucontainer's JSON: the plant first, then the controller (that is the stepping order of
     -sequential), the six connections, the start values, the outputs exposed."""
     return {
@@ -316,7 +313,7 @@ def container_config(plan: master.CasePlan, sv: StartValues, plant_name: str, co
     }
 
 
-def build_container(plan: master.CasePlan, work: str | Path, sv: StartValues | None = None) -> tuple[Path, str]:
+def build_container(plan: CasePlan, work: str | Path, sv: StartValues | None = None) -> tuple[Path, str]:
     """Build rled_pair.fmu with `fmucontainer -sequential` in work/; (path, the tool's log)."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -336,7 +333,7 @@ def build_container(plan: master.CasePlan, work: str | Path, sv: StartValues | N
     return out, log
 
 
-def run_container(fmu: str | Path, plan: master.CasePlan) -> np.ndarray:
+def run_container(fmu: str | Path, plan: CasePlan) -> np.ndarray:
     """Simulate the container FMU with fmpy at the plan's h (one container step per
     communication step); ROW_COLUMNS rows at every step."""
     from fmpy import simulate_fmu

@@ -37,7 +37,12 @@ from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 from harness.tools import interop
-from harness.coupling import master
+from harness.system.plan import CasePlan
+from harness.coupling import base
+from harness.system import errors
+from harness.system import pair
+from harness.system import paths
+from harness.execution import planning
 
 NS_SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 NS_SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
@@ -47,16 +52,16 @@ FMU_MIME = "application/x-fmu-sharedlibrary"
 SSP_H_FRACTION = 0.25
 
 
-class SspError(master.InputError):
+class SspError(errors.InputError):
     """The scenario cannot be exported as asked (exit 2)."""
 
 
-def ssp_step(plan: master.CasePlan) -> float:
+def ssp_step(plan: CasePlan) -> float:
     """The archive's fixed step: step.h of the scenario, else 0.25 h_lim in whole nanoseconds."""
     if plan.h_requested is not None:
         return plan.h
     if not math.isfinite(plan.h_lim):
-        return master.DEFAULT_H_NO_LIMIT
+        return base.DEFAULT_H_NO_LIMIT
     return math.floor(SSP_H_FRACTION * plan.h_lim * 1e9) / 1e9
 
 
@@ -87,7 +92,7 @@ def _connectors(fmu_path: str, used: set[str]) -> str:
     return "\n".join(out)
 
 
-def system_structure(plan: master.CasePlan, sv: interop.StartValues, h: float,
+def system_structure(plan: CasePlan, sv: interop.StartValues, h: float,
                      plant_src: str, controller_src: str) -> str:
     """The SystemStructure.ssd text."""
     comps = []
@@ -123,7 +128,7 @@ def system_structure(plan: master.CasePlan, sv: interop.StartValues, h: float,
             f'</ssd:SystemStructureDescription>\n')
 
 
-def _is_constant(plan: master.CasePlan) -> bool:
+def _is_constant(plan: CasePlan) -> bool:
     import numpy as np
     traj = plan.make_trajectory()
     ts = np.linspace(0.0, plan.T, 101)
@@ -131,7 +136,7 @@ def _is_constant(plan: master.CasePlan) -> bool:
     return bool(np.all(qd == qd[0]) and not np.any(qdd))
 
 
-def export(plan: master.CasePlan, out: str | Path, hold_reference: bool = False) -> tuple[Path, float]:
+def export(plan: CasePlan, out: str | Path, hold_reference: bool = False) -> tuple[Path, float]:
     """Write the SSP archive of one case plan; (path, the archive's step)."""
     out = Path(out)
     if not _is_constant(plan):
@@ -159,7 +164,7 @@ def export(plan: master.CasePlan, out: str | Path, hold_reference: bool = False)
 
 
 def plan_for(scenario_path: str | Path, case: str | None, beta: float | None,
-             plant: str | Path, controller: str | Path, out_dir: Path) -> master.CasePlan:
+             plant: str | Path, controller: str | Path, out_dir: Path) -> CasePlan:
     """The case plan of (case, beta) of a scenario file (the first of each by default; any
     positive beta may be given)."""
     from harness.execution.scenario import load_scenario
@@ -168,7 +173,7 @@ def plan_for(scenario_path: str | Path, case: str | None, beta: float | None,
     if case is not None and case not in names:
         raise SspError(f"{scenario_path}: --case: no case {case!r} (it has {', '.join(names)})")
     scen = scen.with_overrides(cases=[case or names[0]], betas=[beta if beta is not None else scen.betas[0]])
-    plans = master.make_plans(scen, out_dir, plant, controller)
+    plans = planning.make_plans(scen, out_dir, plant, controller)
     return plans[0]
 
 
@@ -180,8 +185,8 @@ def add_parser(sub, parser_class, debug_default) -> None:  # noqa: ANN001, ARG00
     sp.add_argument("-o", "--out", metavar="FILE.ssp", required=True, help="the archive to write")
     sp.add_argument("--case", metavar="NAME", help="initial-error case (default: the first)")
     sp.add_argument("--beta", type=float, metavar="B", help="beta (default: the scenario's first)")
-    sp.add_argument("--plant", metavar="PATH", default=str(master.DEFAULT_PLANT), help="plant FMU")
-    sp.add_argument("--controller", metavar="PATH", default=str(master.DEFAULT_CONTROLLER), help="controller FMU")
+    sp.add_argument("--plant", metavar="PATH", default=str(paths.DEFAULT_PLANT), help="plant FMU")
+    sp.add_argument("--controller", metavar="PATH", default=str(paths.DEFAULT_CONTROLLER), help="controller FMU")
     sp.add_argument("--hold-reference", action="store_true",
                     help="export a non-constant reference held at q_d(0) (a different experiment)")
     sp.add_argument("--debug", action="store_true", default=debug_default, help=argparse.SUPPRESS)
@@ -192,7 +197,7 @@ def cli_main(args) -> int:  # noqa: ANN001
     import tempfile
     if args.beta is not None and not (math.isfinite(args.beta) and args.beta > 0):
         raise SspError(f"--beta: expected a positive finite number, got {args.beta!r}")
-    master.check_fmus(args.plant, args.controller)
+    pair.check_fmus(args.plant, args.controller)
     with tempfile.TemporaryDirectory() as tmp:
         plan = plan_for(args.scenario, args.case, args.beta, args.plant, args.controller, Path(tmp))
         path, h = export(plan, args.out, hold_reference=args.hold_reference)

@@ -1,6 +1,6 @@
 """ctypes binding of the C stepping kernel (harness/coupling/kernels/fastloop.c).
 
-The kernel runs the master's inner loop (harness/master.py) in C: it calls the FMUs' own
+The kernel runs the explicit schemes' inner loop (harness/coupling/explicit.py) in C: it calls the FMUs' own
 fmi2GetReal / fmi2SetReal / fmi2DoStep, the function pointers of the libraries fmpy loaded,
 with the components fmpy instantiated, in exactly the order of the Python reference loop, and
 writes the same block buffer. fmpy still extracts, loads, instantiates and initialises.
@@ -9,60 +9,15 @@ fl_block_stats also copies the reference into the rows and takes, while stepping
 otherwise computes with numpy per block (the abs-max of every column, ||q_tilde|| of every row and
 its argmax), with the same IEEE operations (no contraction), so bitwise the same.
 
-The shared library is built by ``./build.sh`` (``python -m harness.fastloop build``) into
-``build/kernel/libfastloop.so`` with ``gcc -O2 -Wall -Wextra -Werror -ffp-contract=off``; when it is missing or
-older than its sources it is (re)built on first use (atomically, so parallel workers may race).
+Built and loaded by harness/coupling/kernels/build.py (build/kernel/libfastloop.so).
 """
 from __future__ import annotations
 
 import ctypes
-import os
-import subprocess
-import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
-from harness.system.paths import KERNEL_BUILD, ROOT  # noqa: F401 (ROOT: for the tools)
-
-SRC_DIR = Path(__file__).resolve().parent
-SOURCES = [SRC_DIR / "fastloop.c", SRC_DIR / "fastloop.h"]
-DEFAULT_LIB = KERNEL_BUILD / "libfastloop.so"
-# -ffp-contract=off: no fused multiply-add, so the kernel's arithmetic (fl_block_stats: ||q_tilde||)
-# is numpy's operation by operation, bitwise
-CFLAGS = ["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-shared", "-fPIC"]
-LDLIBS = ["-lm"]   # sqrt (its errno path)
-
-
-class KernelError(RuntimeError):
-    """The kernel cannot be built or loaded."""
-
-
-def build(out: Path = DEFAULT_LIB, cc: str | None = None, source: Path = SRC_DIR / "fastloop.c") -> Path:
-    """Compile a kernel source (default: fastloop.c) into the shared library out (atomically);
-    the path."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".libfastloop.", suffix=".so", dir=out.parent)
-    os.close(fd)
-    cmd = [cc or os.environ.get("CC", "gcc"), *CFLAGS, str(source), "-o", tmp, *LDLIBS]
-    try:
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            raise KernelError(f"building the kernel failed: {' '.join(cmd)}\n{r.stderr.strip()}")
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
-
-
-def stale(lib: Path, sources: list[Path] = SOURCES) -> bool:
-    """The library is missing or older than one of its sources."""
-    if not lib.is_file():
-        return True
-    m = lib.stat().st_mtime
-    return any(s.stat().st_mtime > m for s in sources)
+from harness.coupling.kernels.build import KernelError, load
 
 
 class fl_fmu(ctypes.Structure):
@@ -95,25 +50,12 @@ class fl_stats(ctypes.Structure):
 _LIB: Any = None
 
 
-def load_or_build(lib_path: Path, sources: list[Path], build_fn: Any, what: str) -> Any:
-    """The shared library lib_path (ctypes.CDLL), built by build_fn first when it is missing or
-    older than its sources; KernelError when that fails."""
-    if stale(lib_path, sources):
-        try:
-            build_fn(lib_path)
-        except (OSError, KernelError) as exc:
-            raise KernelError(f"{what} {lib_path} is missing and cannot be built: {exc} "
-                              f"(run ./build.sh, or use --loop python)") from None
-    return ctypes.CDLL(str(lib_path))
-
-
 def library(path: Path | None = None) -> Any:
     """The loaded kernel (built first if missing or stale)."""
     global _LIB
     if _LIB is not None and path is None:
         return _LIB
-    lib = load_or_build(Path(path or os.environ.get("HARNESS_FASTLOOP_LIB", DEFAULT_LIB)), SOURCES, build,
-                        "the C kernel")
+    lib = load("fastloop", path)
     P = ctypes.POINTER
     lib.fl_block.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong,
                              ctypes.c_void_p, ctypes.c_void_p, P(fl_result)]
@@ -135,25 +77,23 @@ def library(path: Path | None = None) -> Any:
     return lib
 
 
-def fmi_functions(slave: Any) -> fl_fmu:
-    """The component and the fmi2GetReal/SetReal/DoStep addresses of an fmpy FMU2Slave."""
-    f = slave._functions
-    addr = {n: ctypes.cast(f[n], ctypes.c_void_p).value for n in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep")}
-    comp = slave.component
-    comp = comp if isinstance(comp, int) else ctypes.cast(comp, ctypes.c_void_p).value
-    return fl_fmu(comp, addr["fmi2GetReal"], addr["fmi2SetReal"], addr["fmi2DoStep"])
+def fmi_functions(fmu: Any) -> fl_fmu:
+    """The component and the fmi2GetReal/SetReal/DoStep addresses of an FMU (harness.system.fmu.Fmu,
+    or anything with its component_address() and function_address(name))."""
+    return fl_fmu(fmu.component_address(), *(fmu.function_address(n) for n in ("fmi2GetReal", "fmi2SetReal",
+                                                                                 "fmi2DoStep")))
 
 
 class Kernel:
     """One coupled pair's configuration, ready to run blocks."""
 
-    def __init__(self, plant_slave: Any, ctrl_slave: Any, vrs: tuple[list[int], list[int], list[int], list[int]],
+    def __init__(self, plant: Any, ctrl: Any, vrs: tuple[list[int], list[int], list[int], list[int]],
                  width: int, offsets: tuple[int, int, int, int], h: float, jacobi: bool) -> None:
         self.lib = library()
         VR = ctypes.c_uint
         self._vr = [(VR * len(v))(*v) for v in vrs]
         c = fl_config()
-        c.plant, c.ctrl = fmi_functions(plant_slave), fmi_functions(ctrl_slave)
+        c.plant, c.ctrl = fmi_functions(plant), fmi_functions(ctrl)
         c.vr_pout, c.vr_cin, c.vr_cout, c.vr_pin = (ctypes.addressof(a) for a in self._vr)
         c.n_pout, c.n_cin, c.n_cout, c.n_pin = (len(v) for v in vrs)
         c.width = width
@@ -211,25 +151,3 @@ class Kernel:
             failed = self.lib.fl_bare_ref(self._cfg_p, k0, steps, ctypes.addressof(row), *ref,
                                           ctypes.addressof(self.u_prev), self._res_p)
         return self.res if failed else None
-
-
-def build_cli(argv: list[str], module: str, label: str, build_fn: Any, default: Path) -> int:
-    """`python -m <module> build [OUT.so]` of a kernel: 0 built, 1 failed, 2 usage."""
-    if argv[:1] == ["build"]:
-        out = Path(argv[1]) if len(argv) > 1 else default
-        try:
-            print(f"{label}: {build_fn(out)}")
-        except KernelError as exc:
-            sys.stderr.write(f"{exc}\n")
-            return 1
-        return 0
-    sys.stderr.write(f"usage: python -m {module} build [OUT.so]\n")
-    return 2
-
-
-def main(argv: list[str]) -> int:
-    return build_cli(argv, "harness.coupling.kernels.fastloop", "fastloop", build, DEFAULT_LIB)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))

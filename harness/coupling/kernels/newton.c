@@ -21,7 +21,8 @@
 
 #include <math.h>
 
-#define NW_COLS 16
+#include "layout.h"  /* generated from harness/system/layout.py: the columns of a row */
+#define NW_COLS LAYOUT_COLS
 
 /* the derivatives of orders 1-3 at the start of the cubic through (y0, v0), (y1, v1) over H */
 static void hermite(double y0, double v0, double y1, double v1, double H, double d[3])
@@ -317,22 +318,22 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             s->ref[i] = ref1[i];
         }
         row = rows + (size_t)n * NW_COLS;
-        row[0] = s->t;
-        row[1] = ref1[0];
-        row[2] = ref1[1];
-        row[3] = ref1[2];
-        row[4] = ref1[3];
-        row[5] = y1[2];
-        row[6] = y1[3];
-        row[7] = y1[0];
-        row[8] = y1[1];
-        row[9] = y1[4];
-        row[10] = y1[5];
-        row[11] = out[0];
-        row[12] = out[1];
-        row[13] = out[2];
-        row[14] = out[3];
-        row[15] = norm2(y1[2] - ref1[0], y1[3] - ref1[1]);
+        row[COL_T] = s->t;
+        row[COL_Q_D_1] = ref1[0];
+        row[COL_Q_D_2] = ref1[1];
+        row[COL_Q_D_DOT_1] = ref1[2];
+        row[COL_Q_D_DOT_2] = ref1[3];
+        row[COL_Q_1] = y1[2];
+        row[COL_Q_2] = y1[3];
+        row[COL_Q_DOT_1] = y1[0];
+        row[COL_Q_DOT_2] = y1[1];
+        row[COL_I_P_1] = y1[4];
+        row[COL_I_P_2] = y1[5];
+        row[COL_U_P_1] = out[0];
+        row[COL_U_P_2] = out[1];
+        row[COL_S_HAT_1] = out[2];
+        row[COL_S_HAT_2] = out[3];
+        row[COL_Q_TILDE_NORM] = norm2(y1[2] - ref1[0], y1[3] - ref1[1]);
         n++;
         for (i = 0; i < NW_COLS; i++) {
             if (!isfinite(row[i])) {

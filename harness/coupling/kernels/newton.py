@@ -1,33 +1,26 @@
 """ctypes binding of the Newton master's C kernel (harness/coupling/kernels/newton.c, newton.h).
 
-The kernel runs all macro steps of a Newton run (harness/newton.py has the Python reference and
+The kernel runs all macro steps of a Newton run (harness/coupling/newton.py has the Python reference and
 the description): it calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep /
 fmi2GetFMUstate / fmi2SetFMUstate / fmi2SetRealInputDerivatives, the function pointers of the
 libraries fmpy loaded, with the components fmpy instantiated. The reference trajectory stays in
 Python: the kernel writes the times the step policy will ask for into a table and calls back
-(``ref_eval``) for q_d, q_d_dot there, through the same harness.newton.Reference code the Python
+(``ref_eval``) for q_d, q_d_dot there, through the same harness.coupling.newton.Reference code the Python
 path uses.
 
-The shared library is built by ``./build.sh`` (``python -m harness.newton_kernel build``) into
-``build/kernel/libnewton.so`` with harness.fastloop.build; when it is missing or older than its
-sources it is (re)built on first use (atomically).
+Built and loaded by harness/coupling/kernels/build.py (build/kernel/libnewton.so).
 """
 from __future__ import annotations
 
 import ctypes
-import os
-import sys
 from pathlib import Path
 from typing import Any
 
-from harness.coupling.kernels import fastloop
-
-SRC = fastloop.SRC_DIR / "newton.c"
-SOURCES = [SRC, fastloop.SRC_DIR / "newton.h"]
-DEFAULT_LIB = fastloop.KERNEL_BUILD / "libnewton.so"
+from harness.coupling.kernels.build import load
+from harness.system.layout import N_COLUMNS
 
 NW_DONE, NW_MORE, NW_NO_CONVERGENCE, NW_NON_FINITE, NW_STATE_FAILED, NW_REF_FAILED = range(6)
-COLS = 16  # harness.results.COLUMNS
+COLS = N_COLUMNS  # the kernel's rows: layout.COLUMNS (layout.h)
 
 REF_EVAL = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_longlong)
 _V = ctypes.c_void_p
@@ -64,19 +57,12 @@ FMI_NAMES = {"get": "fmi2GetReal", "set": "fmi2SetReal", "step": "fmi2DoStep", "
              "set_der": "fmi2SetRealInputDerivatives"}
 
 
-def fmu_functions(slave: Any) -> nw_fmu:
-    """The component and FMI function addresses of an fmpy FMU2Slave (see FMI_NAMES)."""
-    f = slave._functions
-    comp = slave.component
-    comp = comp if isinstance(comp, int) else ctypes.cast(comp, ctypes.c_void_p).value
-    return nw_fmu(comp, *(ctypes.cast(f[n], ctypes.c_void_p).value for n in FMI_NAMES.values()))
+def fmu_functions(fmu: Any) -> nw_fmu:
+    """The component and FMI function addresses of an FMU (harness.system.fmu.Fmu; see FMI_NAMES)."""
+    return nw_fmu(fmu.component_address(), *(fmu.function_address(n) for n in FMI_NAMES.values()))
 
 
 _LIB: Any = None
-
-
-def build(out: Path = DEFAULT_LIB, cc: str | None = None) -> Path:
-    return fastloop.build(out, cc, source=SRC)
 
 
 def library(path: Path | None = None) -> Any:
@@ -84,8 +70,7 @@ def library(path: Path | None = None) -> Any:
     global _LIB
     if _LIB is not None and path is None:
         return _LIB
-    lib = fastloop.load_or_build(Path(path or os.environ.get("HARNESS_NEWTON_LIB", DEFAULT_LIB)), SOURCES, build,
-                                 "the Newton kernel")
+    lib = load("newton", path)
     P = ctypes.POINTER
     lib.nw_run.argtypes = [P(nw_config), P(nw_state), ctypes.c_void_p, LL, LL, P(LL)]
     lib.nw_run.restype = ctypes.c_int
@@ -140,11 +125,3 @@ class Kernel:
             return self.lib.nw_floor(ctypes.byref(self.cfg), ctypes.byref(st), t0, H, n_macro, n_eval)
         finally:
             self.lib.nw_release(ctypes.byref(self.cfg), ctypes.byref(st))
-
-
-def main(argv: list[str]) -> int:
-    return fastloop.build_cli(argv, "harness.coupling.kernels.newton", "newton kernel", build, DEFAULT_LIB)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))
