@@ -15,7 +15,7 @@ int plant_params_map(fmu_instance *inst, plant_params *pp, const char *suffix) {
             snprintf(name, sizeof name, "%s%s", names[i], suffix);
         pp->vr[i] = fmu_find_var(inst->model, name);
         if (pp->vr[i] < 0) {
-            fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error, "model parameter %s has no variable", name);
+            fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR, "model parameter %s has no variable", name);
             return -1;
         }
     }

@@ -4,7 +4,7 @@
 #ifndef PLANT_PARAMS_H
 #define PLANT_PARAMS_H
 
-#include "fmu_core.h"
+#include "fmu_instance.h"
 #include "rled_params.h"
 
 typedef struct {

@@ -1,6 +1,6 @@
 /* The controller FMU's model: Theorem 1's controller (oya_eqs.c) around the nominal plant model
  * (the CasADi-generated code of rled/model.py, evaluated with the *_hat parameters). The FMI
- * glue is in fmu_core.c. */
+ * glue is in fmi2_api.c and fmu_instance.c. */
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -136,7 +136,7 @@ static int compute_design(fmu_instance *inst) {
     oya_gains k = oya_gains_29(r[VR_beta], r[VR_gamma_0], gs, ge, gI, rho_l_used(inst));
     double rho = nominal_rho_Pm(cw);
     if (!(rho > 0.0) || !isfinite(rho)) {
-        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "the nominal parameters give an inertia matrix M_P_hat that is not positive definite"
                 " (rho_Pm_hat = %g): check m1_hat, m2_hat, I1_hat, I2_hat, J_hat", rho);
         return -1;
@@ -165,7 +165,7 @@ static int check_parameters(fmu_instance *inst) {
     const double beta = inst->r[VR_beta], g0 = inst->r[VR_gamma_0];
     /* (39): outside it the paper's stability guarantee does not hold, but the law still runs */
     if (!(beta >= 2.0) || !(beta > sqrt(5.0 / g0)))
-        fmu_log(inst, FMU_LOGSTATUSWARNING, fmi2Warning,
+        fmu_log(inst, FMU_LOGSTATUSWARNING, FMU_WARNING,
                 "beta = %g violates (39) (beta >= 2 and beta > sqrt(5 / gamma_0) = %g): Theorem 2's"
                 " guarantee does not hold", beta, sqrt(5.0 / g0));
     return 0;
@@ -230,13 +230,13 @@ static int set_input_derivative(fmu_instance *inst, unsigned vr, int order, doub
     else if (vr == VR_q_d_1 || vr == VR_q_d_2)
         slot = X_DQD + OYA_POLY_ORDER * (int)(vr - VR_q_d_1);
     else {
-        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "fmi2SetRealInputDerivatives: %s takes no derivatives (only q[i] and q_d[i] do)",
                 inst->model->vars[vr].name);
         return -1;
     }
     if (order < 1 || order > OYA_POLY_ORDER) {
-        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "fmi2SetRealInputDerivatives: order %d of %s refused (1 to %d)", order,
                 inst->model->vars[vr].name, OYA_POLY_ORDER);
         return -1;
@@ -275,7 +275,7 @@ static int do_step(fmu_instance *inst, double t, double h) {
         qt_end[1] = qt[1];
     }
     if (!isfinite(w_next[0]) || !isfinite(w_next[1]) || !isfinite(integ[0]) || !isfinite(integ[1])) {
-        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "fmi2DoStep: the observer state became non-finite in [%g, %g]; the step is refused", t, t + h);
         return -1;
     }

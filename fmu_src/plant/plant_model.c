@@ -1,6 +1,6 @@
 /* The RLED plant FMU's model: eqs. (1)-(2) through the CasADi-generated code of rled/model.py,
  * integrated by fixed-step RK4 with inputs held over the communication step. The FMI glue is in
- * fmu_core.c; this file only knows the plant. */
+ * fmi2_api.c and fmu_instance.c; this file only knows the plant. */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -85,7 +85,7 @@ static double mass_min_eig(plant_work *pw, double *bad_q2) {
 static int check_parameters(fmu_instance *inst) {
     double bad_q2 = 0.0;
     if (!(mass_min_eig(load_params(inst), &bad_q2) > 0.0)) {
-        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "the parameters give an inertia matrix M_P that is not positive definite at q2 = %g rad"
                 " (check m1, m2, I1, I2, J)", bad_q2);
         return -1;
@@ -104,7 +104,7 @@ static int substep_bound(fmu_instance *inst, plant_work *pw) {
     }
     inst->r[VR_h_substep] = fmin(r[VR_h_max], RK4_STEP_PER_TAU / rate);
     if (!(inst->r[VR_h_substep] > 0.0)) {
-        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error, "the RK4 sub-step bound is %g s (M_P's least eigenvalue %g)",
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR, "the RK4 sub-step bound is %g s (M_P's least eigenvalue %g)",
                 inst->r[VR_h_substep], rho_Pm);
         return -1;
     }
@@ -149,7 +149,7 @@ static int do_step(fmu_instance *inst, double t, double h) {
     double x[RLED_N_X], xn[RLED_N_X], dt;
     long n;
     if (n_real > MAX_SUBSTEPS) {
-        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "fmi2DoStep: a step of %g s needs %.0f RK4 sub-steps of at most h_substep = %g s; the limit is"
                 " %.0f per call: use shorter communication steps or a larger h_max", h, n_real, h_max,
                 MAX_SUBSTEPS);
@@ -166,7 +166,7 @@ static int do_step(fmu_instance *inst, double t, double h) {
         if ((k + 1) % FINITE_CHECK_EVERY == 0 || k + 1 == n) {
             for (int i = 0; i < RLED_N_X; i++) {
                 if (!isfinite(x[i])) {
-                    fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+                    fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                             "fmi2DoStep: the state became non-finite in [%g, %g]; the step is refused", t,
                             t + h);
                     return -1;
@@ -176,7 +176,7 @@ static int do_step(fmu_instance *inst, double t, double h) {
     }
     if (fabs(x[X_QD]) > RUNAWAY_Q_DOT || fabs(x[X_QD + 1]) > RUNAWAY_Q_DOT || fabs(x[X_I]) > RUNAWAY_I ||
         fabs(x[X_I + 1]) > RUNAWAY_I) {
-        fmu_log(inst, FMU_LOGSTATUSERROR, fmi2Error,
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "fmi2DoStep: the state diverges at t = %g (q_dot = [%g, %g] rad/s, I_P = [%g, %g] A);"
                 " the step is refused", t + h, x[X_QD], x[X_QD + 1], x[X_I], x[X_I + 1]);
         return -1;

@@ -9,6 +9,7 @@ rled/model.py -> rled_gen.c (CasADi), gcc -> binaries/linux64/<id>.so, and the s
 from __future__ import annotations
 
 import argparse
+import re
 import shutil
 import subprocess
 import sys
@@ -32,6 +33,7 @@ GENERATED = {"rled_gen.c"}
 class FmuDef:
     spec: str            # modelDescription/<spec>.toml
     model_dir: str       # fmu_src/<model_dir>/ holds the model's own C files
+    api: str = "fmi2"    # the FMI API file fmu_src/common/<api>_api.c around the version-neutral core
 
 
 FMUS = [FmuDef("plant", "plant"), FmuDef("controller", "controller")]
@@ -40,6 +42,14 @@ FMUS = [FmuDef("plant", "plant"), FmuDef("controller", "controller")]
 def fmi_headers() -> Path:
     import fmpy
     return Path(fmpy.__file__).parent / "c-code"
+
+
+def common_sources(fd: FmuDef) -> list[Path]:
+    """fmu_src/common/'s files for this FMU: the neutral core and helpers, and only its own FMI API
+    file (an fmi3_api.c beside fmi2_api.c would implement a different FMU's interface)."""
+    own = f"{fd.api}_api.c"
+    return [f for f in sorted((ROOT / "fmu_src" / "common").glob("*.[ch]"))
+            if not (re.fullmatch(r"fmi\d+_api\.c", f.name) and f.name != own)]
 
 
 def run(cmd: list[str]) -> None:
@@ -63,7 +73,7 @@ def build_one(fd: FmuDef, build: Path, dist: Path, gen: Path, cflags: list[str])
     (src / f"{ident}_vars.h").write_text(mdgen.render_header(spec))
     (src / "fmu_log_categories.h").write_text(mdgen.render_log_header())
     # sources/: everything needed to rebuild, flat, including the FMI headers
-    for f in (ROOT / "fmu_src" / "common").glob("*.[ch]"):
+    for f in common_sources(fd):
         shutil.copy(f, src)
     for f in (ROOT / "fmu_src" / fd.model_dir).glob("*.[ch]"):
         shutil.copy(f, src)

@@ -591,7 +591,7 @@ static fmi2Status w_getreal(inst_t *I, const fmi2ValueReference *vr, size_t n, d
 }
 
 /* A step with valid arguments that fails puts the FMU in the error state, or -- when the model
- * refused the step before doing any work (fmu_core.h, FMU_STEP_REFUSED) -- leaves it in
+ * refused the step before doing any work (fmu_instance.h, FMU_STEP_REFUSED) -- leaves it in
  * stepComplete at the same time. Which one: fmi2GetRealStatus is legal in stepComplete only.
  * Every later call is then checked against the mode found here. */
 static void resolve_failed_step(inst_t *I) {
@@ -799,7 +799,7 @@ static fmi2Status w_setstate(inst_t *I, state_t *S, fmi2FMUstate raw) {
 static void check_layout(lib_t *L, const unsigned char *b, size_t n);
 
 /* ------------------------------------------------------------------------------------------- */
-/* serialized layout of fmu_core.c (header, r[n_vars], x[n_states], FNV-1a checksum), used only
+/* serialized layout of fmu_instance.c (header, r[n_vars], x[n_states], FNV-1a checksum), used only
  * to tamper with bytes and recompute the checksum; verified on the first serialized state and the
  * tamper tests skipped if it does not match */
 
