@@ -7,29 +7,25 @@ hand arithmetic written out below; never from the FMU itself.
 
 Relative errors of a signal over a run are measured as max_k |x_k - x_ref_k| / max_k |x_ref_k|
 (a signal that crosses zero has no pointwise relative error).
+
+The FMI behaviour the controller shares with the plant (validation by two tools, call sequence,
+reset, FMU state in and out of process, two instances, NaN/inf refused for every parameter and
+input, ...) is in test_fmi_conformance.py.
 """
 from __future__ import annotations
 
-import json
 import math
-import re
-import subprocess
-import sys
-from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import pytest
 import scipy.integrate
-from fmpy.fmi1 import FMICallException
-from fmpy.fmi2 import FMU2Slave
-from fmpy.validation import validate_fmu
 
+from fmi_raw import expect_error, mentions
 from harness.fmu import Fmu
 from harness.oya_reference import (GE_NAMES, GI_NAMES, GS_NAMES, HighPrecisionObserver, OyaReference,
                                    gains_29, mass_matrix_hat, rho_Pm)
 
-ROOT = Path(__file__).resolve().parents[1]
 MakeFmu = Callable[..., Fmu]
 Vec = Sequence[float]
 
@@ -59,23 +55,6 @@ def input_values(q: Vec, I_P: Vec, q_d: Vec, q_d_dot: Vec) -> dict[str, float]:
 def outputs(f: Fmu) -> tuple[np.ndarray, np.ndarray]:
     v = np.array(f.get(U_P + S_HAT))
     return v[:2], v[2:]
-
-
-def mentions(message: str, name: str) -> bool:
-    """Does the message name the variable (as a whole token: q[1] is not in q_d[1])?"""
-    return re.search(r"(?<![\w\[])" + re.escape(name) + r"(?![\w\[])", message) is not None
-
-
-def expect_error(f: Fmu, call: Callable[[], object], *words: str) -> None:
-    """call must return fmi2Error, with a new error log line that contains every word."""
-    n = len(f.log)
-    with pytest.raises(FMICallException) as exc:
-        call()
-    assert exc.value.status == 3, f"expected fmi2Error, got status {exc.value.status}"
-    errors = [r.message for r in f.log[n:] if r.status == 3]
-    assert errors, "fmi2Error without a log line"
-    for w in words:
-        assert any(mentions(m, w) for m in errors), f"no error line names {w!r}: {errors}"
 
 
 def rtol_15(ref: OyaReference) -> float:
@@ -167,21 +146,7 @@ def log_uniform_steps(rng: np.random.Generator, n: int) -> np.ndarray:
     return 10.0 ** rng.uniform(-7.0, -3.0, n)
 
 
-# ------------------------------------------------------------------ (1) validation
-
-def test_fmpy_validate_reports_no_problems(controller_path: Path) -> None:
-    assert validate_fmu(str(controller_path)) == []
-
-
-def test_fmutool_check_passes(controller_path: Path) -> None:
-    fmutool = Path(sys.executable).parent / "fmutool"
-    res = subprocess.run([str(fmutool), "-input", str(controller_path), "-check"], capture_output=True,
-                         text=True, timeout=120)
-    text = res.stdout + res.stderr
-    assert res.returncode == 0, text
-    assert "compliant with FMI-2.0" in text, text
-    assert "No semantic error" in text, text
-    assert not re.search(r"^\s*(ERROR|WARNING)\b", text, re.M), text
+# ------------------------------------------------------------------ (1) model structure
 
 
 def test_model_structure_declares_the_real_feedthrough(make_fmu: MakeFmu) -> None:
@@ -383,134 +348,8 @@ def test_observer_keeps_precision_at_large_beta(make_fmu: MakeFmu, beta: float, 
     assert err["Z"] <= 1e-13 + 16.0 * err["Z_resolution"], err
 
 
-# ------------------------------------------------------------------ (5) state and instances
 
-def random_sequence(rng: np.random.Generator, n: int) -> list[tuple[list[float], float]]:
-    """n random (input values, step size) pairs, as plain data."""
-    out = []
-    for _ in range(n):
-        q, I_P, q_d, qdd = random_inputs(rng)
-        out.append((list(input_values(q, I_P, q_d, qdd).values()), float(log_uniform_steps(rng, 1)[0])))
-    return out
-
-
-def play(f: Fmu, t: float, seq: list[tuple[list[float], float]]) -> list[list[float]]:
-    """Apply each input set, read u_P, s_hat, step; return the readings (and a final one)."""
-    names = list(input_values(ZERO, ZERO, ZERO, ZERO))
-    out = []
-    for vals, h in seq:
-        f.set(dict(zip(names, vals)))
-        out.append(f.get(U_P + S_HAT))
-        f.slave.doStep(t, h)
-        t += h
-    out.append(f.get(U_P + S_HAT))
-    return out
-
-
-def prepared(make_fmu: MakeFmu, beta: float, seed: int, name: str | None = None) -> tuple[Fmu, float]:
-    f = make_fmu("controller", name=name)
-    Twin(f, {"beta": beta, "u_bar[1]": 3.0, "u_bar[2]": -4.0}, Q0, [1.5, -0.5], QD0)
-    seq = random_sequence(np.random.default_rng(seed), 40)
-    play(f, 0.0, seq)
-    return f, sum(h for _, h in seq)
-
-
-def test_state_save_restore_gives_identical_continuation(make_fmu: MakeFmu) -> None:
-    f, t = prepared(make_fmu, 10.0, 1)
-    state = f.slave.getFMUstate()
-    seq = random_sequence(np.random.default_rng(2), 60)
-    first = play(f, t, seq)
-    f.slave.setFMUstate(state)
-    second = play(f, t, seq)
-    assert first == second
-    f.slave.freeFMUstate(state)
-
-
-CHILD = r"""
-import json, sys
-sys.path.insert(0, sys.argv[1])
-from harness.fmu import load
-fmu_path, state_path, seq_path, out_path = sys.argv[2:6]
-f = load(fmu_path, "fresh")
-state = f.slave.deSerializeFMUstate(open(state_path, "rb").read())
-f.slave.setFMUstate(state)
-job = json.load(open(seq_path))
-names, t = job["names"], job["t"]
-rows = []
-for vals, h in job["seq"]:
-    f.set(dict(zip(names, vals)))
-    rows.append(f.get(job["read"]))
-    f.slave.doStep(t, h)
-    t += h
-rows.append(f.get(job["read"]))
-json.dump({"rows": rows, "calculated": f.get(job["calculated"])}, open(out_path, "w"))
-f.free()
-"""
-
-
-def test_serialized_state_continues_identically_in_fresh_process(make_fmu: MakeFmu, controller_path: Path,
-                                                                 tmp_path: Path) -> None:
-    f, t = prepared(make_fmu, 10.0, 3)
-    state = f.slave.getFMUstate()
-    data = bytes(f.slave.serializeFMUstate(state))
-    f.slave.freeFMUstate(state)
-    seq = random_sequence(np.random.default_rng(4), 60)
-    here = play(f, t, seq)
-    (tmp_path / "state.bin").write_bytes(data)
-    (tmp_path / "seq.json").write_text(json.dumps({
-        "names": list(input_values(ZERO, ZERO, ZERO, ZERO)), "t": t, "seq": seq, "read": U_P + S_HAT,
-        "calculated": CALCULATED}))
-    res = subprocess.run([sys.executable, "-c", CHILD, str(ROOT), str(controller_path), str(tmp_path / "state.bin"),
-                          str(tmp_path / "seq.json"), str(tmp_path / "out.json")],
-                         capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stdout + res.stderr
-    there = json.loads((tmp_path / "out.json").read_text())
-    assert there["rows"] == here  # JSON floats round-trip exactly
-    assert there["calculated"] == f.get(CALCULATED)  # the parameters (beta = 10) came with the state
-
-
-def test_instances_are_independent_when_interleaved(make_fmu: MakeFmu) -> None:
-    """Two instances of the SAME loaded binary (beta = 2 and beta = 10), calls interleaved,
-    give exactly what each gives alone."""
-    seq_a = random_sequence(np.random.default_rng(5), 50)
-    seq_b = random_sequence(np.random.default_rng(6), 50)
-    alone = []
-    for beta, seq in ((2.0, seq_a), (10.0, seq_b)):
-        f, t = prepared(make_fmu, beta, 8)
-        alone.append(play(f, t, seq))
-    fa, ta = prepared(make_fmu, 2.0, 8, name="A")
-    # instance B from the same unzip directory, so the same dlopen()ed library as A
-    md = fa.model_description
-    sb = FMU2Slave(guid=md.guid, unzipDirectory=str(fa.unzip_dir), modelIdentifier=md.coSimulation.modelIdentifier,
-                   instanceName="B")
-    try:
-        assert sb.dll._handle == fa.slave.dll._handle
-        sb.instantiate(callbacks=fa._callbacks)
-        fb = Fmu(path=fa.path, instance_name="B", model_description=md, slave=sb, vr=fa.vr, unzip_dir=fa.unzip_dir)
-        # B: same preparation as prepared(.., 10.0, 8), interleaved with nothing on A yet
-        Twin(fb, {"beta": 10.0, "u_bar[1]": 3.0, "u_bar[2]": -4.0}, Q0, [1.5, -0.5], QD0)
-        pre = random_sequence(np.random.default_rng(8), 40)
-        play(fb, 0.0, pre)
-        tb = sum(h for _, h in pre)
-        names = list(input_values(ZERO, ZERO, ZERO, ZERO))
-        rows_a, rows_b = [], []
-        for (va, ha), (vb, hb) in zip(seq_a, seq_b):
-            fa.set(dict(zip(names, va)))
-            fb.set(dict(zip(names, vb)))
-            rows_b.append(fb.get(U_P + S_HAT))
-            rows_a.append(fa.get(U_P + S_HAT))
-            fb.slave.doStep(tb, hb)
-            fa.slave.doStep(ta, ha)
-            ta, tb = ta + ha, tb + hb
-        rows_a.append(fa.get(U_P + S_HAT))
-        rows_b.append(fb.get(U_P + S_HAT))
-        assert rows_a == alone[0]
-        assert rows_b == alone[1]
-    finally:
-        sb.freeInstance()  # fmi2FreeInstance and the dlclose() that balances its dlopen()
-
-
-# ------------------------------------------------------------------ (6) bad input, call sequence
+# ------------------------------------------------------------------ (5) bad input, initialisation
 
 NON_POSITIVE = ([("beta", 0.0), ("beta", -2.0), ("gamma_0", 0.0), ("gamma_0", -1.3)]
                 + [(n, 0.0) for n in GS_NAMES + GE_NAMES + GI_NAMES]
@@ -539,24 +378,6 @@ def test_non_positive_parameters_are_refused(make_fmu: MakeFmu, in_init_mode: bo
     f.slave.exitInitializationMode()
 
 
-def test_nan_and_inf_are_refused_for_every_parameter_and_input(make_fmu: MakeFmu) -> None:
-    f = make_fmu("controller")
-    settable = [v.name for v in f.variables() if v.causality in ("parameter", "input")]
-    inputs = [v.name for v in f.variables("input")]
-    assert len(settable) == 8 + 39
-    for name in settable:
-        for bad in (math.nan, math.inf):
-            expect_error(f, lambda: f.set({name: bad}), name)
-    Twin(f, {}, Q0, ZERO, QD0)
-    for name in inputs:
-        expect_error(f, lambda: f.set({name: math.nan}), name)
-    # all or nothing: a good value next to a refused one is not taken either
-    u0, _ = outputs(f)
-    expect_error(f, lambda: f.slave.setReal([f.vr["q[1]"], f.vr["q[2]"]], [0.5, math.nan]), "q[2]")
-    assert f.get(["q[1]"]) == [Q0[0]]
-    assert np.array_equal(outputs(f)[0], u0)
-
-
 def test_singular_nominal_inertia_is_refused_at_initialisation(make_fmu: MakeFmu) -> None:
     """Each value is in range, but M_P_hat(q) is then singular (its (2,2) entry is 0)."""
     f = make_fmu("controller")
@@ -582,73 +403,6 @@ def test_beta_outside_39_is_a_warning(make_fmu: MakeFmu, beta: float, gamma_0: f
     np.testing.assert_allclose(outputs(f)[0], twin.reference()[0], rtol=rtol_15(twin.ref) + 1e-14)
     twin.step(1e-4)
     np.testing.assert_allclose(outputs(f)[0], twin.reference()[0], rtol=rtol_15(twin.ref) + 1e-13)
-
-
-def test_wrong_call_sequences_are_errors_and_harmless(make_fmu: MakeFmu) -> None:
-    f = make_fmu("controller")
-    vr_u = [f.vr["u_P[1]"]]
-    expect_error(f, lambda: f.slave.getReal(vr_u), "fmi2GetReal")
-    expect_error(f, lambda: f.slave.doStep(0.0, 1e-3), "fmi2DoStep")
-    expect_error(f, f.slave.exitInitializationMode, "fmi2ExitInitializationMode")
-    f.slave.setupExperiment(startTime=0.0)
-    f.slave.enterInitializationMode()
-    expect_error(f, f.slave.enterInitializationMode, "fmi2EnterInitializationMode")
-    expect_error(f, lambda: f.slave.doStep(0.0, 1e-3), "fmi2DoStep")
-    expect_error(f, lambda: f.set({"u_P[1]": 1.0}), "u_P[1]")
-    f.set(input_values(Q0, ZERO, QD0, ZERO))
-    f.slave.exitInitializationMode()
-    expect_error(f, f.slave.exitInitializationMode, "fmi2ExitInitializationMode")
-    expect_error(f, f.slave.enterInitializationMode, "fmi2EnterInitializationMode")
-    expect_error(f, lambda: f.slave.setupExperiment(startTime=0.0), "fmi2SetupExperiment")
-    for out in ("u_P[2]", "s_hat[1]", "gamma_s", "rho_Pm_hat", "Gamma_I[2]"):
-        expect_error(f, lambda: f.set({out: 1.0}), out)
-    for fixed in ("beta", "gamma_e3", "R_hat[1]", "u_bar[2]"):
-        expect_error(f, lambda: f.set({fixed: 3.0}), fixed)
-    expect_error(f, lambda: f.slave.doStep(0.5, 1e-3), "fmi2DoStep")  # not the FMU's time
-    for h in (0.0, -1e-3, math.nan, math.inf):
-        expect_error(f, lambda: f.slave.doStep(0.0, h), "fmi2DoStep")
-    # none of this changed anything: same outputs as an instance that saw only legal calls
-    assert f.get(["beta", "u_bar[2]"]) == [2.0, 0.0]
-    g = make_fmu("controller")
-    Twin(g, {}, Q0, ZERO, QD0)
-    for x in (f, g):
-        x.slave.doStep(0.0, 1e-4)
-    assert outputs(f)[0].tolist() == outputs(g)[0].tolist()
-    f.slave.terminate()
-    expect_error(f, lambda: f.slave.doStep(1e-4, 1e-4), "fmi2DoStep")
-    expect_error(f, lambda: f.set({"q[1]": 0.1}), "fmi2SetReal")
-    expect_error(f, f.slave.terminate, "fmi2Terminate")
-    assert outputs(f)[0].tolist() == outputs(g)[0].tolist()  # getReal is still allowed
-
-
-def test_instantiate_refuses_a_wrong_guid(make_fmu: MakeFmu) -> None:
-    f = make_fmu("controller")
-    md = f.model_description
-    other = FMU2Slave(guid="{00000000-0000-0000-0000-000000000000}", unzipDirectory=str(f.unzip_dir),
-                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName="wrong")
-    n = len(f.log)
-    try:
-        with pytest.raises(Exception, match="instantiate"):
-            other.instantiate(callbacks=f._callbacks)
-    finally:
-        other.freeLibrary()
-    assert any(r.status == 3 and "GUID" in r.message for r in f.log[n:]), f.log[n:]
-
-
-def test_reset_gives_a_fresh_instance(make_fmu: MakeFmu) -> None:
-    """fmi2Reset after a run with other parameters: the instance behaves exactly like a new one."""
-    f, t = prepared(make_fmu, 10.0, 31)
-    f.slave.terminate()
-    f.slave.reset()
-    expect_error(f, lambda: f.slave.getReal([f.vr["u_P[1]"]]), "fmi2GetReal")
-    g = make_fmu("controller")
-    seq = random_sequence(np.random.default_rng(32), 30)
-    runs = []
-    for x in (f, g):
-        Twin(x, {}, Q0, [0.5, 0.25], QD0)
-        assert x.get(["beta", "u_bar[1]", "gamma_s"]) == pytest.approx([2.0, 0.0, GAINS_29[2.0][0]], rel=1e-14)
-        runs.append(play(x, 0.0, seq))
-    assert runs[0] == runs[1]
 
 
 def test_outputs_follow_inputs_in_initialisation_mode(make_fmu: MakeFmu) -> None:

@@ -4,7 +4,7 @@ harness's loop in the SAME coupling scheme (harness/interop.py explains the thre
 
 Every run here holds the reference constant (exponential trajectory with q_f = q_d(0): q_d(t)
 = q_d(0) and q_d_dot = 0 exactly): SSP has no signal source, the container exposes no inputs.
-(fmutool -check of both FMUs is in test_plant_fmu.py and test_controller_fmu.py.)
+(fmutool -check of both FMUs is in test_fmi_conformance.py.)
 """
 from __future__ import annotations
 
