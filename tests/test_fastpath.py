@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from harness.coupling import limits
 from harness.coupling.kernels import build as kernel_build, fastloop
 from harness.system.plan import CasePlan
 from harness.execution import case as case_run
 from harness.system import errors
 from harness.coupling import explicit
 from harness.system import layout
-from harness.observe import observers
 from harness.system import pair
 from harness.system import paths
 from harness.execution import planning
@@ -345,16 +345,16 @@ def test_jacobi_limit_is_where_the_two_step_recursion_loses_stability():
     of the Gauss-Seidel limit for gamma_I >> R."""
     L, R = 5.2e-3 * 1.2, 1.0 * 1.2
     for gI in (50.0, 400.0, 5000.0):
-        hj = explicit.h_limit_jacobi([L], [R], gI)
+        hj = limits.h_limit_jacobi([L], [R], gI)
 
         def radius(h: float) -> float:
             a = math.exp(-R * h / L)
             b = gI / R * (1 - a)
             return max(abs(np.roots([1.0, -a, b])))
         assert radius(0.999 * hj) < 1.0 < radius(1.001 * hj)
-        ratio = hj / explicit.h_limit([L], [R], gI)
+        ratio = hj / limits.h_limit([L], [R], gI)
         assert 0.5 < ratio < 0.5 + R / gI
-    assert explicit.h_limit_jacobi([L], [R], 0.5 * R) == math.inf
+    assert limits.h_limit_jacobi([L], [R], 0.5 * R) == math.inf
 
 
 def test_jacobi_default_step_and_refusal(tmp_path):

@@ -682,7 +682,9 @@ def test_two_instances_interleaved_equal_each_alone(raw_factory: Callable[..., R
     b_ref = play(b_alone, model, 0.0, seq_b)
     assert a_ref != b_ref
     a, b = raw_factory("a"), raw_factory("b")
-    assert a.slave.dll._handle == b.slave.dll._handle  # one library, two instances
+    # one library, two instances: the same loaded function
+    assert ctypes.cast(a.slave.dll.fmi2DoStep, ctypes.c_void_p).value == \
+        ctypes.cast(b.slave.dll.fmi2DoStep, ctypes.c_void_p).value
     # initialise in an interleaved order too: B's parameters must not leak into A
     a.slave.setupExperiment(startTime=0.0)
     b.slave.setupExperiment(startTime=0.0)

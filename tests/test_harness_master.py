@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from harness.coupling import limits
 from harness.system.plan import CasePlan
 from harness.coupling import base
 from harness.execution import case as case_run
 from harness.system import errors
-from harness.coupling import explicit
 from harness.observe import observers
 from harness.system import pair
 from harness.system import paths
@@ -122,9 +122,9 @@ def test_h_lim_against_the_formula(tmp_path, beta):
 
 
 def test_h_limit_per_joint_and_without_limit():
-    assert explicit.h_limit([1e-3, 2e-3], [1.0, 1.0], 100.0) == pytest.approx(1e-3 * math.log(101 / 99))
-    assert explicit.h_limit([1e-3, 1e-3], [2.0, 1.0], 1.5) == pytest.approx(1e-3 * math.log(2.5 / 0.5))
-    assert explicit.h_limit([1e-3], [2.0], 2.0) == math.inf
+    assert limits.h_limit([1e-3, 2e-3], [1.0, 1.0], 100.0) == pytest.approx(1e-3 * math.log(101 / 99))
+    assert limits.h_limit([1e-3, 1e-3], [2.0, 1.0], 1.5) == pytest.approx(1e-3 * math.log(2.5 / 0.5))
+    assert limits.h_limit([1e-3], [2.0], 2.0) == math.inf
     h, n, _ = base.choose_step(1.0, math.inf, None, 0.5, False)
     assert h == base.DEFAULT_H_NO_LIMIT and n == 10000
 

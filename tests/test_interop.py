@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from harness import cli
-from harness.coupling import explicit
+from harness.coupling import limits
 from harness.tools import interop
 from harness.system.plan import CasePlan
 from harness.execution import case as case_run
@@ -119,7 +119,7 @@ def test_jacobi_halves_the_stable_step(work):
     plan = interop.make_plan(base, out_dir=work)
     L = [plan_param(plan, "L[1]"), plan_param(plan, "L[2]")]
     R = [plan_param(plan, "R[1]"), plan_param(plan, "R[2]")]
-    hj = explicit.h_limit_jacobi(L, R, plan.gamma_I)
+    hj = limits.h_limit_jacobi(L, R, plan.gamma_I)
     assert 0.45 < hj / plan.h_lim < 0.55
     for frac, jacobi_stable in ((0.75, False), (0.4, True)):
         n = 200

@@ -23,7 +23,7 @@ def _starts(path) -> dict[str, float]:  # noqa: ANN001
 def _setup(q0_deg: list[float]):  # noqa: ANN202
     ref = from_spec(DEFAULT_EXPONENTIAL, None)
     q0 = np.radians(q0_deg)
-    ctrl, p, z0 = monolithic._setup(_starts(DEFAULT_PLANT), {**_starts(DEFAULT_CONTROLLER), "beta": 10.0}, q0, ref)
+    ctrl, p, z0 = monolithic.initial_state(_starts(DEFAULT_PLANT), {**_starts(DEFAULT_CONTROLLER), "beta": 10.0}, q0, ref)
     return ctrl, p, z0, ref
 
 
@@ -55,7 +55,7 @@ def test_a_solve_matches_one_in_the_original_coordinates() -> None:
     s_hat and one of the transcription's ODE in s_e agree to 1e-7 of the motion of q."""
     ctrl, p, z0, ref = _setup([65.0, -50.0])
     t = np.linspace(0.0, 0.05, 51)
-    new = monolithic._cvodes(monolithic.closed_loop(ctrl, p, [0.0, 0.0]), z0, ref, t)
+    new = monolithic.cvodes(monolithic.closed_loop(ctrl, p, [0.0, 0.0]), z0, ref, t)
     rhs = model.numeric_functions()["rled_rhs"]
     z = ca.SX.sym("z", 10)
     ts = ca.SX.sym("t")

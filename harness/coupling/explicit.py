@@ -43,22 +43,23 @@ then goes to the observers (divergence guard, extrema, recorder, progress).
 from __future__ import annotations
 
 import ctypes
-import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
 from harness.coupling.base import Scheme, choose_step
+from harness.coupling.limits import h_limit, h_limit_jacobi
 from harness.coupling.kernels import fastloop
+from harness.coupling.kernels.build import KernelError
 from harness.observe.block import Block
 from harness.observe.observers import Observer, recording_stride
 from harness.system import trajectory as trajmod
 from harness.system.errors import InputError, RunError
 from harness.system.fmu import Fmu
-from harness.system.layout import (BUF, BUF_COLS, CTRL_IN, CTRL_OUT, OFF_CTRL_IN, OFF_CTRL_OUT, OFF_PLANT_OUT,
+from harness.system.layout import (BUF, CTRL_IN, CTRL_OUT, OFF_CTRL_IN, OFF_CTRL_OUT, OFF_PLANT_OUT,
                                    OFF_REFERENCE, PLANT_IN, PLANT_OUT, W)
-from harness.system.pair import Coupled, current_loop_limit
+from harness.system.pair import Coupled
 from harness.system.plan import CasePlan
 
 BLOCK = 8192                 # steps per block of the hot loop
@@ -69,16 +70,6 @@ DOSTEP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes
 # the FMI calls of one step, by the index the loops report (0..5): (plant?, function)
 CALLS = ((True, "fmi2GetReal"), (False, "fmi2SetReal"), (False, "fmi2GetReal"), (True, "fmi2SetReal"),
          (False, "fmi2DoStep"), (True, "fmi2DoStep"))
-
-
-def h_limit(L: list[float], R: list[float], gamma_I: float) -> float:
-    """Gauss-Seidel: h_lim = min_i (L_i/R_i) ln((gamma_I + R_i)/(gamma_I - R_i)) (inf when gamma_I <= R_i)."""
-    return current_loop_limit(L, R, gamma_I, lambda g, r: math.log((g + r) / (g - r)))
-
-
-def h_limit_jacobi(L: list[float], R: list[float], gamma_I: float) -> float:
-    """Jacobi: h_J = min_i (L_i/R_i) ln(gamma_I/(gamma_I - R_i)) (inf when gamma_I <= R_i)."""
-    return current_loop_limit(L, R, gamma_I, lambda g, r: math.log(g / (g - r)))
 
 
 def raw_functions(fmu: Fmu) -> tuple[Any, Any, Any]:
@@ -145,7 +136,7 @@ class Explicit(Scheme):
             try:
                 kern = fastloop.Kernel(P, C, (P.vrs(PLANT_OUT), C.vrs(CTRL_IN), C.vrs(CTRL_OUT), P.vrs(PLANT_IN)),
                                        W, (OFF_PLANT_OUT, OFF_CTRL_IN, OFF_CTRL_OUT, 0), h, self.jacobi)
-            except fastloop.KernelError as exc:
+            except KernelError as exc:
                 raise InputError(f"{plan.name}: {exc}") from None
             # the kernel copies the reference into the rows and takes the per-block abs-maxima and
             # ||q_tilde|| while stepping (the Python loop's numpy passes below, bitwise the same)
@@ -275,4 +266,4 @@ class Jacobi(Explicit):
     description = "jacobi (libcosim's scheme): the plant gets the controller's u_P one step late; zero-order hold, t_k = k h"
 
 
-BUF_COLUMNS = BUF_COLS
+

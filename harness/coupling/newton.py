@@ -42,15 +42,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from fmpy.fmi1 import FMICallException
 
 from harness.coupling.base import Scheme
-from harness.coupling.explicit import h_limit
+from harness.coupling.limits import h_limit
 from harness.coupling.kernels import newton as nk
 from harness.observe.block import recorded_rows_block
 from harness.observe.observers import Observer
 from harness.system.errors import RunError
-from harness.system.fmu import Fmu
+from harness.system.fmu import FMICallException, Fmu
 from harness.system.layout import CTRL_IN, CTRL_OUT, PLANT_IN, PLANT_OUT
 from harness.system.pair import Coupled
 from harness.system.plan import CasePlan

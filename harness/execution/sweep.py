@@ -21,9 +21,8 @@ import multiprocessing as mp
 import os
 import queue as queue_mod
 import signal
-import sys
 import time
-from typing import Any, Callable, TextIO
+from typing import Any, Callable
 
 from harness.execution.case import run_case
 from harness.observe.progress import Progress

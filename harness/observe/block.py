@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harness.system.layout import BUF, COL, CSV_FROM_BUF, N_COLUMNS
+from harness.system.layout import COL, CSV_FROM_BUF, N_COLUMNS
 
 
 @dataclass
@@ -53,4 +53,4 @@ def recorded_rows_block(rows: np.ndarray, k0: int, final: bool, steps: int) -> B
                  t_done=float(rows[-1, 0]) if m else 0.0)
 
 
-BUFFER = BUF
+

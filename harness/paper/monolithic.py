@@ -42,7 +42,7 @@ RTOL = 1e-9
 ATOL = 1e-11
 
 
-def _setup(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray, ref: Reference):
+def initial_state(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray, ref: Reference):
     """The controller transcription set up as the harness sets up the FMU: u_bar from the
     holding voltage, latched at rest at q0. Returns (ctrl, plant p vector, z0)."""
     fns = model.numeric_functions()
@@ -77,7 +77,7 @@ def closed_loop(ctrl: OyaReference, p: list[float], tau: list[float]) -> ca.Func
     return ca.Function("closed_loop", [z, q_d, q_d_dot], [ode])
 
 
-def _cvodes(f: ca.Function, z0: np.ndarray, ref, t_eval: np.ndarray) -> np.ndarray:  # noqa: ANN001
+def cvodes(f: ca.Function, z0: np.ndarray, ref, t_eval: np.ndarray) -> np.ndarray:  # noqa: ANN001
     z = ca.SX.sym("z", z0.size)
     t = ca.SX.sym("t")
     q_d, q_d_dot = ref.symbolic(t)
@@ -88,7 +88,7 @@ def _cvodes(f: ca.Function, z0: np.ndarray, ref, t_eval: np.ndarray) -> np.ndarr
     return np.column_stack([z0, out]).T
 
 
-def _radau(f: ca.Function, z0: np.ndarray, ref: Reference, t_eval: np.ndarray) -> np.ndarray:
+def radau(f: ca.Function, z0: np.ndarray, ref: Reference, t_eval: np.ndarray) -> np.ndarray:
     def rhs(t: float, z: np.ndarray) -> np.ndarray:
         q_d, q_d_dot = ref(t)
         return np.array(f(z, q_d, q_d_dot)).ravel()
@@ -106,9 +106,9 @@ def simulate(plant: dict[str, float], controller: dict[str, float], q0: np.ndarr
     constant disturbance torque tau_dist (Remark 3)."""
     q0 = np.asarray(q0, dtype=float)
     t_eval = np.asarray(t_eval, dtype=float)
-    ctrl, p, z0 = _setup(plant, controller, q0, ref)
+    ctrl, p, z0 = initial_state(plant, controller, q0, ref)
     f = closed_loop(ctrl, p, [float(v) for v in tau_dist])
-    Z = _cvodes(f, z0, ref, t_eval) if hasattr(ref, "symbolic") else _radau(f, z0, ref, t_eval)
+    Z = cvodes(f, z0, ref, t_eval) if hasattr(ref, "symbolic") else radau(f, z0, ref, t_eval)
     q_d = np.asarray(ref.evaluate(t_eval)[0]) if hasattr(ref, "evaluate") else np.array([ref(s)[0] for s in t_eval])
     return {"t": t_eval, "q": Z[:, :2], "q_tilde": Z[:, :2] - q_d, "q_dot": Z[:, 2:4], "I_P": Z[:, 4:6]}
 

@@ -30,7 +30,6 @@ over [t_k, t_k+1) (at t_n = T: the last u read).
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import subprocess
 import sys
@@ -41,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from harness.coupling import explicit
+from harness.coupling import limits
 from harness.system.plan import CasePlan
 from harness.execution import case as case_run
 from harness.system import layout
@@ -115,7 +114,7 @@ def start_values(plan: CasePlan, hold_reference: bool = False) -> StartValues:
         ctrl = {k: float(v) for k, v in plan.controller_overrides.items()}
         ctrl.update({"u_bar[1]": float(cp.u_hold[0]), "u_bar[2]": float(cp.u_hold[1]),
                      "q_d[1]": float(qd[0][0]), "q_d[2]": float(qd[0][1]), "q_d_dot[1]": 0.0, "q_d_dot[2]": 0.0})
-        return StartValues(plant, ctrl, explicit.h_limit(cp.L, cp.R, cp.gamma_I), cp.gamma_I)
+        return StartValues(plant, ctrl, limits.h_limit(cp.L, cp.R, cp.gamma_I), cp.gamma_I)
     finally:
         cp.free()
 

@@ -17,7 +17,7 @@ import ctypes
 from pathlib import Path
 from typing import Any
 
-from harness.coupling.kernels.build import KernelError, load
+from harness.coupling.kernels.build import load
 
 
 class fl_fmu(ctypes.Structure):
