@@ -40,7 +40,7 @@ commands:
             explicit coupling (beta = 10 needs ~1.3e7 steps of 0.39 us per case), about 3 s
             with --coupling newton.
   main      the same as paper (what ./build.sh run calls).
-  run       any scenario file (JSON or TOML; see harness/scenario.py for every key) into
+  run       any scenario file (JSON or TOML; see harness/execution/scenario.py for every key) into
             results/<scenario name>/ or -o OUT, then the checks, plots and report.
   check     the checks of an existing results folder; prints the table (writes nothing).
   report    the checks, plots and report.md of an existing results folder again.
@@ -162,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("results", help="results folder (with summary.json)")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks")
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    sp = sub.add_parser("bench", help="benchmark the masters (harness/bench.py; -h for its options)",
+    sp = sub.add_parser("bench", help="benchmark the masters (harness/tools/bench.py; -h for its options)",
                         add_help=False)
     sp.add_argument("bench_args", nargs=argparse.REMAINDER)
     from harness.tools import ssp  # the ssp subcommand

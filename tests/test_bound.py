@@ -1,4 +1,4 @@
-"""The constants of the bound (40) (harness/bound.py) against an independent computation.
+"""The constants of the bound (40) (harness/paper/bound.py) against an independent computation.
 
 The rho's are recomputed here from the textbook two-link formulas (tests/textbook.py), partly in
 closed form: for this arm M depends on q2 only through cos q2, dM/dq2 = -sin q2 [[2h, h], [h, 0]]
@@ -94,7 +94,7 @@ def test_rho_g1_is_the_sup_of_the_gravity_jacobian(consts: bound.BoundConstants)
 
 def test_eps_q_from_the_textbook_rhos(consts: bound.BoundConstants) -> None:
     """eps_q of (34), first line, with rho_q4^2 of (26), from rho's computed here from the textbook
-    arm (dense grids and the closed form of rho_f), not from harness/bound.py's."""
+    arm (dense grids and the closed form of rho_f), not from harness/paper/bound.py's."""
     lo, hi = _textbook_mass_eigs()
     rho_m, rho_f = hi / lo, (1 + math.sqrt(2)) * _coupling() / lo
     rho_b, rho_g1 = _textbook_coriolis_sup() / lo, _textbook_gravity_jacobian_sup() / lo

@@ -1,7 +1,7 @@
 """Acceptance tests of the controller FMU (issue 3): the observer-based robust controller of
 Oya, Su, Kobayashi (2004), observer (15), gains (29), control law (30).
 
-Expected values come from harness/oya_reference.py (a transcription of the paper in numpy and
+Expected values come from harness/paper/oya_reference.py (a transcription of the paper in numpy and
 `decimal`, in the observer's original coordinates, written independently of the C code) or from
 hand arithmetic written out below; never from the FMU itself.
 

@@ -1,4 +1,4 @@
-"""The C stepping kernel (harness/coupling/kernels/fastloop.c via harness/fastloop.py) against the pure
+"""The C stepping kernel (harness/coupling/kernels/fastloop.c via harness/coupling/kernels/fastloop.py) against the pure
 Python reference loop of harness/coupling/explicit.py: bitwise identical block buffers and results, the
 same errors (time, call, message); and the Jacobi coupling mode and its step limit.
 No timings are asserted here (see python -m harness bench)."""

@@ -1,6 +1,6 @@
 """The FMUs in masters we did not write: fmu-manipulation-toolbox's container FMU run by fmpy,
-libcosim (libcosimpy) directly and from the SSP archive of harness/ssp.py; each against the
-harness's loop in the SAME coupling scheme (harness/interop.py explains the three schemes).
+libcosim (libcosimpy) directly and from the SSP archive of harness/tools/ssp.py; each against the
+harness's loop in the SAME coupling scheme (harness/tools/interop.py explains the three schemes).
 
 Every run here holds the reference constant (exponential trajectory with q_f = q_d(0): q_d(t)
 = q_d(0) and q_d_dot = 0 exactly): SSP has no signal source, the container exposes no inputs.
@@ -60,7 +60,7 @@ def test_the_reference_is_constant_and_start_values_are_the_harness_s(gs_plan):
 
 def test_reference_gauss_seidel_loop_is_the_harness_bitwise(gs_plan):
     """interop.loop, the comparison loops' machinery, in the harness's scheme gives exactly the
-    numbers of harness.master.simulate: so the other schemes below differ ONLY by their scheme."""
+    numbers of harness.execution.case.simulate: so the other schemes below differ ONLY by their scheme."""
     rows, src = interop.harness_rows(gs_plan)
     assert "gauss-seidel" in src
     assert np.array_equal(interop.loop(gs_plan, "gauss-seidel"), rows)

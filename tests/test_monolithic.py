@@ -1,4 +1,4 @@
-"""The monolithic reference (harness/monolithic.py) integrates s_hat in place of the observer's
+"""The monolithic reference (harness/paper/monolithic.py) integrates s_hat in place of the observer's
 s_e: check that this is the same ODE as the transcription's own, in its original coordinates."""
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ import numpy as np
 
 Params = Mapping[str, float]
 
-# Section IV of the paper, typed in from shared/paper/NOTES.md (not read from the code under
+# Section IV of the paper, typed in from docs/paper.md (not read from the code under
 # test). TRUE plant: m_e = 3 kg, J and every electrical parameter at +20 % of nominal.
 PAPER_TRUE: dict[str, float] = {
     "l1": 0.6, "l2": 1.02, "lc1": 0.37, "lc2": 0.0234, "m1": 18.3, "m2": 28.5,

@@ -6,7 +6,7 @@ harness, the constants of the error bound (40). Nothing is typed in by hand: the
 is the Hessian of the kinetic energy, the Coriolis matrix comes from the Christoffel symbols and
 gravity is the gradient of the potential energy.
 
-Conventions (shared/paper/NOTES.md): vertical plane, gravity g along -y, q1 measured from the
+Conventions (docs/paper.md): vertical plane, gravity g along -y, q1 measured from the
 horizontal, q2 relative to link 1; I1, I2 are the link inertias about their centres of mass; the
 actuator inertia J is added on the diagonal of M_P; the end-effector is a point mass at the tip.
 """

@@ -27,7 +27,7 @@ control law itself never uses q_dot). Extrema are taken at the macro-step ends; 
 
 Two implementations of the loop, selected by CasePlan.loop, with bitwise the same rows, extrema
 and counts (tests/test_newton.py): "c" (default) the C kernel harness/coupling/kernels/newton.c through
-harness/newton_kernel.py, which calls the FMUs' own FMI functions; "python" the reference loop
+harness/coupling/kernels/newton.py, which calls the FMUs' own FMI functions; "python" the reference loop
 in this file. Both use plain scalar double arithmetic written the same way (norms as
 sqrt(a*a + b*b), the 2x2 Newton step by Cramer's rule, the kernel compiled without contraction
 into fused multiply-adds), and the same reference values: q_d, q_d_dot come from the

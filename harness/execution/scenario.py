@@ -17,7 +17,7 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
     trajectory   {"type": "exponential", "q_d0_deg": [60, -45], "q_f_deg": [80, -25], "a": 2}
                  or {"type": "csv", "path": "file.csv" (relative to the scenario file),
                  "units": "rad"|"deg", "spline_bc": "not-a-knot"|"clamped"|"natural"};
-                 see harness/trajectory.py.
+                 see harness/system/trajectory.py.
     plant        {}  overrides of plant FMU parameters by name ("m_e": 2.5, "R[1]": 2.0, ...);
                  default: the FMU's start values, the paper's TRUE plant. q0[i] comes from the
                  cases and cannot be set here.
@@ -28,7 +28,7 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
     step         {"h": null, "h_fraction": 0.5, "allow_unstable": false, "coupling": "gauss-seidel",
                   "newton_max_factor": 1000, "newton_max_h": 3e-3}
                  coupling: "gauss-seidel" (explicit, the default), "jacobi" (libcosim's scheme) or
-                 "newton" (strong coupling, harness/newton.py: macro steps up to
+                 "newton" (strong coupling, harness/coupling/newton.py: macro steps up to
                  min(newton_max_factor h_lim, newton_max_h s); newton_max_h null: no cap.
                  The cap is what keeps beta = 2 within 1 % of the monolithic solution: its error
                  grows like the step squared, 0.19 % at 3 ms, 0.7 % at 6 ms, 1.8 % at 10 ms);

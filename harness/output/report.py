@@ -129,7 +129,7 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
     c0 = results.cases[0] if results.cases else None
     L += ["## How the numbers were made", "",
           f"- Coupling scheme of this run: {results.summary.get('coupling', 'gauss-seidel')}.",
-          "- The default master `harness/master.py` (fmpy, FMU2Slave level): Gauss-Seidel coupling ordered by "
+          "- The default master `harness/coupling/explicit.py` (fmpy, FMU2Slave level): Gauss-Seidel coupling ordered by "
           "the declared dependencies. At each t_k = k h: read the plant's q, I_P; set them and the reference "
           "q_d(t_k), q_d_dot(t_k) on the controller; read its u_P(t_k) (direct feedthrough); set it on the "
           "plant; step both to t_k + h. A sampled-data loop with zero-order hold.",

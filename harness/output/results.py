@@ -14,7 +14,7 @@ Layout of ``<out>/``:
                                           calculated gamma_s, gamma_e, gamma_I, rho_Pm_hat,
                                           Gamma_I[i]},
                 "u_bar": [V, V], "I_P0": [A, A],
-                "trajectory": {its description, see harness/trajectory.py},
+                "trajectory": {its description, see harness/system/trajectory.py},
                 "extrema": {"max_q_tilde_norm": rad, "t_max_q_tilde_norm": s,
                             "q_tilde_norm_T": rad, "peak_abs_u_P": [V, V],
                             "peak_abs_I_P": [A, A]},

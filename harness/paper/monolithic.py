@@ -1,7 +1,7 @@
 """An independent monolithic solution of the closed loop, to check the co-simulation against.
 
 One ODE: the symbolic plant (fmu_src/model/rled.py through CasADi, not the FMU's C) and the
-continuous-time controller of harness/oya_reference.py (a separate Python transcription of (15),
+continuous-time controller of harness/paper/oya_reference.py (a separate Python transcription of (15),
 (29), (30) in the observer's original coordinates, not the C), with state
 z = [q, q_dot, I_P, s_e, Z]. No sampling and no zero-order hold: what differs from the
 co-simulation is the coupling.

@@ -1,6 +1,6 @@
 """Independent reference of the controller of Oya, Su, Kobayashi (2004), Theorem 1.
 
-Written from the paper and shared/paper/NOTES.md, not from the C code of the controller FMU, so
+Written from the paper and docs/paper.md, not from the C code of the controller FMU, so
 that tests can compare the two. Everything is in the ORIGINAL coordinates of the observer (15):
 
     s_hat  = ((gamma_e + 1)/beta + 1) q_tilde + s_e                          (15)
@@ -62,7 +62,7 @@ def gains_29(beta: Num, gamma_0: Num, gs: Sequence[Num], ge: Sequence[Num], gI: 
 
 def _vec(x):  # noqa: ANN001, ANN202
     """A float array; a CasADi symbolic column passes through, so that output() and derivative()
-    also build the expressions of the monolithic solve (harness/monolithic.py)."""
+    also build the expressions of the monolithic solve (harness/paper/monolithic.py)."""
     return x if isinstance(x, (ca.SX, ca.MX)) else np.asarray(x, dtype=float)
 
 

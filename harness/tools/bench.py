@@ -11,7 +11,7 @@ the initialisation is not timed. Masters:
               the controller gets the same reference q_d(t_k), q_d_dot(t_k) as from our master,
               evaluated before the timing (so the FMUs do the same work: with the reference left
               at 0, fl_bare, the FMUs' own work is cheaper, by about 20 ns per step)
-  fast        our master's fast path: master._loop with loop="c" (the kernel per block of 8192
+  fast        our master's fast path: the Gauss-Seidel scheme with loop="c" (the kernel per block of 8192
               steps, the reference per block with numpy, extrema, decimated recording, checks)
   python      our master's pure Python reference loop (loop="python"), same recording
   fmpy_naive  a naive fmpy loop: slave.getReal/setReal/doStep with Python lists every step

@@ -1,5 +1,5 @@
 """Running the plant and controller FMUs in masters we did not write, and reference loops to
-compare them with (tests/test_interop.py, tests/test_source_fmu.py, harness/ssp.py).
+compare them with (tests/test_interop.py, tests/test_source_fmu.py, harness/tools/ssp.py).
 
 Three coupling schemes of the same sampled-data loop (t_k = k h, zero-order hold; ``y`` the
 plant's outputs q, q_dot, I_P, ``u`` the controller's u_P = g(x_c, q, I_P, q_d, q_d_dot), which
@@ -53,7 +53,7 @@ ROW_COLUMNS = ("t", "q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]", 
 Y = ("q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]")
 U = ("u_P[1]", "u_P[2]")
 SCHEMES = ("gauss-seidel", "jacobi", "plant-first")
-# connections (from, variable, to, variable), as in harness.master.CONNECTIONS
+# connections (from, variable, to, variable), as in harness.system.pair.CONNECTIONS
 CONNECTIONS = pair.CONNECTIONS
 VENV_BIN = Path(sys.executable).parent
 
@@ -282,7 +282,7 @@ def run_libcosim(plan: CasePlan, sv: StartValues | None = None) -> np.ndarray:
 
 
 def run_libcosim_ssp(ssp_path: str | Path, plan: CasePlan) -> np.ndarray:
-    """An SSP archive (harness/ssp.py) run by libcosim's from_ssp_file at the plan's h."""
+    """An SSP archive (harness/tools/ssp.py) run by libcosim's from_ssp_file at the plan's h."""
     from libcosimpy.CosimExecution import CosimExecution
     quiet_libcosim()
     ex = CosimExecution.from_ssp_file(str(ssp_path), step_size=h_ns(plan.h))

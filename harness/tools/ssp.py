@@ -22,7 +22,7 @@ constant (an exponential trajectory with q_f_deg = q_d0_deg); for any other traj
 is refused unless ``--hold-reference`` (then the SSP holds q_d(0), a different experiment).
 
 Step size. SSP masters that step every FMU with the outputs of the previous step (libcosim's
-fixed-step algorithm: a Jacobi scheme, see harness/interop.py) delay the controller's output by
+fixed-step algorithm: a Jacobi scheme, see harness/tools/interop.py) delay the controller's output by
 one step, which about halves the stable step (the Jacobi limit ~ L/gamma_I against the harness's
 h_lim ~ 2 L/gamma_I). Unless the scenario fixes step.h, the archive's step is therefore
 0.25 h_lim (rounded down to whole nanoseconds, libcosim's time unit), not the harness's 0.5 h_lim.
@@ -113,7 +113,7 @@ def system_structure(plan: CasePlan, sv: interop.StartValues, h: float,
     nl = "\n"
     return (f'<?xml version="1.0" encoding="UTF-8"?>\n'
             f'<ssd:SystemStructureDescription xmlns:ssd="{NS_SSD}" xmlns:ssc="{NS_SSC}" xmlns:ssv="{NS_SSV}" '
-            f'xmlns:osp="{NS_OSP}" version="1.0" name="rled_oya" generationTool="rled-fmu harness/ssp.py">\n'
+            f'xmlns:osp="{NS_OSP}" version="1.0" name="rled_oya" generationTool="rled-fmu harness/tools/ssp.py">\n'
             f'  <ssd:System name="rled_oya" description={quoteattr(f"case {plan.name}: RLED arm under the Oya-Su-Kobayashi controller, constant reference")}>\n'
             f'    <ssd:Elements>\n{nl.join(comps)}\n    </ssd:Elements>\n'
             f'    <ssd:Connections>\n{conns}\n    </ssd:Connections>\n'
@@ -180,7 +180,7 @@ def plan_for(scenario_path: str | Path, case: str | None, beta: float | None,
 def add_parser(sub, parser_class, debug_default) -> None:  # noqa: ANN001, ARG001 (argparse objects)
     """The ``ssp`` subcommand (called by harness/cli.py)."""
     sp = sub.add_parser("ssp", help="export one case as an SSP archive (SystemStructure.ssd + both FMUs)",
-                        description=__doc__.split("\n\n")[0] + " See harness/ssp.py.")
+                        description=__doc__.split("\n\n")[0] + " See harness/tools/ssp.py.")
     sp.add_argument("scenario", help="scenario file (.json or .toml); its reference must be constant")
     sp.add_argument("-o", "--out", metavar="FILE.ssp", required=True, help="the archive to write")
     sp.add_argument("--case", metavar="NAME", help="initial-error case (default: the first)")

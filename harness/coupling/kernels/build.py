@@ -85,16 +85,29 @@ def stale(lib: Path, srcs: list[Path]) -> bool:
     return any(s.stat().st_mtime > m for s in srcs)
 
 
-def load(name: str, path: Path | None = None) -> Any:
-    """The kernel's shared library (ctypes.CDLL), built first when it is missing or stale."""
-    lib = Path(path or os.environ.get(f"HARNESS_{name.upper()}_LIB", default_library(name)))
-    if stale(lib, sources(name)):
+_LOADED: dict[str, Any] = {}   # name -> the library loaded from its default path (one per process)
+
+
+def load(name: str, path: Path | None = None, prototypes: dict[str, tuple[list, Any]] | None = None) -> Any:
+    """The kernel's shared library (ctypes.CDLL), built first when it is missing or stale, with
+    its functions' prototypes {name: (argtypes, restype)} set; loaded once per process from the
+    default path."""
+    if path is None and name in _LOADED:
+        return _LOADED[name]
+    lib_path = Path(path or os.environ.get(f"HARNESS_{name.upper()}_LIB", default_library(name)))
+    if stale(lib_path, sources(name)):
         try:
-            build(name, lib)
+            build(name, lib_path)
         except (OSError, KernelError) as exc:
-            raise KernelError(f"the {name} kernel {lib} is missing and cannot be built: {exc} "
+            raise KernelError(f"the {name} kernel {lib_path} is missing and cannot be built: {exc} "
                               f"(run ./build.sh, or use --loop python)") from None
-    return ctypes.CDLL(str(lib))
+    lib = ctypes.CDLL(str(lib_path))
+    for fn, (argtypes, restype) in (prototypes or {}).items():
+        f = getattr(lib, fn)
+        f.argtypes, f.restype = argtypes, restype
+    if path is None:
+        _LOADED[name] = lib
+    return lib
 
 
 def main(argv: list[str]) -> int:

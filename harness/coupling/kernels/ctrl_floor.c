@@ -1,5 +1,5 @@
 #define _POSIX_C_SOURCE 199309L
-/* The compute floor of the controller FMU's fmi2DoStep with held inputs (harness/bench.py):
+/* The compute floor of the controller FMU's fmi2DoStep with held inputs (harness/tools/bench.py):
  * N times the arithmetic of a step, compiled from the controller FMU's own sources/oya_eqs.c:
  * the observer at the new inputs (oya_observer_at, (15)) and its exact advance over h
  * (oya_advance). The law's constants (oya_law_init) are made once, as the FMU makes them at

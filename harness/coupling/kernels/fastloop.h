@@ -1,7 +1,7 @@
-/* fastloop: the master's inner stepping loop in C (see harness/fastloop.py, harness/master.py).
+/* fastloop: the master's inner stepping loop in C (see harness/coupling/kernels/fastloop.py, harness/coupling/explicit.py).
  *
  * It calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep (the function pointers of the
- * libraries fmpy loaded) in exactly the order of the Python reference loop of harness/master.py,
+ * libraries fmpy loaded) in exactly the order of the Python reference loop of harness/coupling/explicit.py,
  * writing every value into the same row-major block buffer (W doubles per step).
  */
 #ifndef FASTLOOP_H

@@ -47,34 +47,19 @@ class fl_stats(ctypes.Structure):
                 ("j_max", ctypes.c_longlong), ("rows", ctypes.c_longlong)]
 
 
-_LIB: Any = None
+P, LL, V, SZ, INT = ctypes.POINTER, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int
+PROTOTYPES = {
+    "fl_block": ([P(fl_config), LL, LL, LL, V, V, P(fl_result)], INT),
+    "fl_block_stats": ([P(fl_config), LL, LL, LL, V, V, P(fl_stats), P(fl_result)], INT),
+    "fl_bare": ([P(fl_config), LL, LL, V, V, P(fl_result)], INT),
+    "fl_bare_ref": ([P(fl_config), LL, LL, V, V, V, SZ, SZ, V, P(fl_result)], INT),
+    "fl_time_dostep": ([P(fl_fmu), ctypes.c_double, ctypes.c_double, LL], INT),
+}
 
 
 def library(path: Path | None = None) -> Any:
     """The loaded kernel (built first if missing or stale)."""
-    global _LIB
-    if _LIB is not None and path is None:
-        return _LIB
-    lib = load("fastloop", path)
-    P = ctypes.POINTER
-    lib.fl_block.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong,
-                             ctypes.c_void_p, ctypes.c_void_p, P(fl_result)]
-    lib.fl_block.restype = ctypes.c_int
-    lib.fl_block_stats.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong,
-                                   ctypes.c_void_p, ctypes.c_void_p, P(fl_stats), P(fl_result)]
-    lib.fl_block_stats.restype = ctypes.c_int
-    lib.fl_bare.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p,
-                            ctypes.c_void_p, P(fl_result)]
-    lib.fl_bare.restype = ctypes.c_int
-    lib.fl_bare_ref.argtypes = [P(fl_config), ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p,
-                                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_size_t,
-                                ctypes.c_void_p, P(fl_result)]
-    lib.fl_bare_ref.restype = ctypes.c_int
-    lib.fl_time_dostep.argtypes = [P(fl_fmu), ctypes.c_double, ctypes.c_double, ctypes.c_longlong]
-    lib.fl_time_dostep.restype = ctypes.c_int
-    if path is None:
-        _LIB = lib
-    return lib
+    return load("fastloop", path, PROTOTYPES)
 
 
 def fmi_functions(fmu: Any) -> fl_fmu:

@@ -1,7 +1,7 @@
-/* newton: see newton.h. The arithmetic is written exactly as in harness/newton.py (the Python
+/* newton: see newton.h. The arithmetic is written exactly as in harness/coupling/newton.py (the Python
  * reference): the same operations in the same order, in double precision, never contracted into
- * fused multiply-adds (so that both give bitwise the same results; harness/newton_kernel.py
- * builds this file with harness.fastloop.build, whose flags it cannot extend, hence the pragmas).
+ * fused multiply-adds (so that both give bitwise the same results; harness/coupling/kernels/newton.py
+ * builds this file with harness/coupling/kernels/build.py, whose flags it cannot extend, hence the pragmas).
  *
  * One evaluation of C(u) over [t, t + H] from the saved states (rollback first unless it is the
  * first evaluation of the macro step):

@@ -1,5 +1,5 @@
-/* newton: the Newton (strong-coupling) master's loop in C (see harness/newton.py, the Python
- * reference, and harness/newton_kernel.py, the ctypes binding).
+/* newton: the Newton (strong-coupling) master's loop in C (see harness/coupling/newton.py, the Python
+ * reference, and harness/coupling/kernels/newton.py, the ctypes binding).
  *
  * All macro steps of a run: per macro step [t, t + H], the implicit-Euler coupling r(u) = u - C(u)
  * solved by Newton with a finite-difference Jacobian and rollback through fmi2GetFMUstate /

@@ -62,25 +62,17 @@ def fmu_functions(fmu: Any) -> nw_fmu:
     return nw_fmu(fmu.component_address(), *(fmu.function_address(n) for n in FMI_NAMES.values()))
 
 
-_LIB: Any = None
+P = ctypes.POINTER
+PROTOTYPES = {
+    "nw_run": ([P(nw_config), P(nw_state), ctypes.c_void_p, LL, LL, P(LL)], ctypes.c_int),
+    "nw_release": ([P(nw_config), P(nw_state)], ctypes.c_int),
+    "nw_floor": ([P(nw_config), P(nw_state), D, D, LL, LL], ctypes.c_int),
+}
 
 
 def library(path: Path | None = None) -> Any:
     """The loaded kernel (built first if missing or stale)."""
-    global _LIB
-    if _LIB is not None and path is None:
-        return _LIB
-    lib = load("newton", path)
-    P = ctypes.POINTER
-    lib.nw_run.argtypes = [P(nw_config), P(nw_state), ctypes.c_void_p, LL, LL, P(LL)]
-    lib.nw_run.restype = ctypes.c_int
-    lib.nw_release.argtypes = [P(nw_config), P(nw_state)]
-    lib.nw_release.restype = ctypes.c_int
-    lib.nw_floor.argtypes = [P(nw_config), P(nw_state), D, D, LL, LL]
-    lib.nw_floor.restype = ctypes.c_int
-    if path is None:
-        _LIB = lib
-    return lib
+    return load("newton", path, PROTOTYPES)
 
 
 class Kernel:

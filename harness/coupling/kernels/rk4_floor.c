@@ -1,5 +1,5 @@
 #define _POSIX_C_SOURCE 199309L
-/* The compute floor of the plant FMU's fmi2DoStep (harness/bench.py): N calls of the generated
+/* The compute floor of the plant FMU's fmi2DoStep (harness/tools/bench.py): N calls of the generated
  * RK4 sub-step rled_rk4 (4 evaluations of the right-hand side) alone, compiled from the plant
  * FMU's own sources/rled_gen.c with the same flags as the benchmark kernel. */
 #include <stddef.h>
