@@ -358,7 +358,7 @@ def run_paper(coupling: str, out: Path) -> dict[str, Any]:
     summ = json.loads((out / "summary.json").read_text())
     chk = json.loads((out / "checks.json").read_text())
     mono = next((c for c in chk["checks"] if c["name"] == "monolithic agreement"), None)
-    return {"wall_s": wall, "exit": r.returncode, "all_pass": chk["all_pass"],
+    return {"wall_s": wall, "exit": r.returncode, "all_pass": chk.get("observed_pass", chk["all_pass"]),
             "plant_steps": sum(int(c.get("counts", {}).get("plant_steps", c["n_steps"])) for c in summ["cases"]),
             "max_mono_relative": max(row["relative"] for row in mono["table"]) if mono else None}
 

@@ -16,6 +16,10 @@ Each check returns a `Check`; `run_checks` runs them all. Criteria (stated once,
 - Corollary 1: for every case, ||q_tilde(T)|| <= COROLLARY_FRACTION * max ||q_tilde|| and still
   decreasing: the max of ||q_tilde|| over the last tenth of the run is below the max over the
   tenth before it.
+- Theorem 2 hypotheses (35)-(38): the gains against every constant of the proof
+  (harness.theorem2), one row per inequality and reading. It decides whether (40), Remark 2 and
+  Corollary 1 are guaranteed or only observed; it decides the exit status only with
+  --require-guarantee (kind "hypothesis").
 - monolithic agreement: an independent stiff solution (harness.monolithic: CVODES, or Radau for
   a CSV trajectory, on one ODE of the symbolic plant and a separate Python transcription of the
   controller) matches the co-simulation: max_t |q_tilde_cosim(t) - q_tilde_mono(t)| <= MONO_TOL * max_t |q_tilde_mono|.
@@ -30,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from harness import bound
+from harness import bound, theorem2
 
 DELTA_GROWTH_TOL = 0.05
 Q_RES = math.radians(1e-3)
@@ -46,6 +50,8 @@ class Check:
     table: list[dict[str, Any]] | None = None
     curves: dict[str, Any] = field(default_factory=dict)
     applicable: bool = True  # False: the run has nothing this check can judge (passed is then True)
+    kind: str = "observed"   # "observed": judged on the runs; "hypothesis": Theorem 2's (35)-(38)
+    extra: dict[str, Any] = field(default_factory=dict)  # more fields for checks.json
 
 
 def _qt(case) -> np.ndarray:  # noqa: ANN001 (results.Case)
@@ -178,6 +184,27 @@ def check_monolithic(results, workers: int = 1, rows: list | None = None) -> Che
                  f"max |q_tilde_cosim - q_tilde_mono| <= {MONO_TOL:g} max |q_tilde_mono| in every case", rows)
 
 
+HYPOTHESES = "Theorem 2 hypotheses (35)-(38)"
+GUARANTEED = ("bound (40)", "Remark 2", "Corollary 1")  # what Theorem 2 guarantees when (35)-(39) hold
+
+
+def check_hypotheses(results) -> Check:  # noqa: ANN001
+    rows = theorem2.results_rows(results)
+    ok, ok_all = theorem2.verdict(rows)
+    return Check(HYPOTHESES, ok, theorem2.describe(rows), theorem2.summary_rows(rows), kind="hypothesis",
+                 extra={"holds": ok, "holds_every_reading": ok_all,
+                        "default_reading": theorem2.DEFAULT.label(), "rows": rows})
+
+
+def qualify(checks: list[Check], hyp: Check) -> None:
+    """Say on the rows of (40), Remark 2 and Corollary 1 whether they are guaranteed or observed."""
+    pre = ("guaranteed by Theorem 2 (its hypotheses (35)-(39) hold) and observed: " if hyp.passed else
+           "observed on these runs, not guaranteed (Theorem 2's hypotheses fail): ")
+    for c in checks:
+        if c.name in GUARANTEED and c.applicable:
+            c.detail = pre + c.detail
+
+
 def run_checks(results, workers: int = 1, executor=None) -> list[Check]:  # noqa: ANN001
     """Every check; executor: a process pool that solves the monolithic references while this
     process does the rest (else they use `workers` processes of their own)."""
@@ -185,10 +212,14 @@ def run_checks(results, workers: int = 1, executor=None) -> list[Check]:  # noqa
         return [Check("cases", False, "the results hold no case: nothing to check")]
     mono = [executor.submit(_mono_case, c) for c in results.cases] if executor is not None else None
     table = bound_table(results)
-    return [
+    hyp = check_hypotheses(results)
+    out = [
         check_preconditions(results),
         check_bound(results, table),
+        hyp,
         check_remark2(results),
         check_corollary1(results),
         check_monolithic(results, workers, None if mono is None else [f.result() for f in mono]),
     ]
+    qualify(out, hyp)
+    return out

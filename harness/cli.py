@@ -45,6 +45,9 @@ commands:
   bench     the masters compared on the same FMUs (us/step, ratios), the FMUs' compute against
             its floor, and the whole paper end to end, into results/bench.json.
   ssp       one case as an SSP 1.0 archive with both FMUs and every parameter value.
+  design    the smallest gains that satisfy Theorem 2's hypotheses (35)-(38) for a scenario
+            under every reading of the text, as a "controller" table (-o gains.json); with
+            --run OUT, the scenario run with them and with its own gains, compared.
 
 coupling schemes (--coupling): gauss-seidel (default, explicit, h <= h_lim), jacobi (libcosim's,
 h <= about h_lim/2), newton (strong coupling with rollback, macro steps up to
@@ -58,11 +61,17 @@ examples:
   python -m harness check results/paper
 
 exit status:
-  0  every check passed         1  a check failed, the checks are unavailable, or the run failed
+  0  every check passed (the observed ones; with --require-guarantee Theorem 2's hypotheses
+     (35)-(38) too)
+  1  a check failed, the checks are unavailable, or the run failed
   2  bad input: a missing, corrupt or wrong FMU (e.g. --plant and --controller swapped), a bad
      scenario file or option, a step h above the stability limit h_lim, an unwritable output
      folder; one line on stderr says what and where
   130 interrupted (Ctrl-C): the cases that finished are named, no summary.json is written"""
+
+
+REQUIRE_HELP = ("exit 1 also when Theorem 2's hypotheses (35)-(38) fail (by default the observed checks "
+                "alone decide the exit status)")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -141,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "reference loop (bitwise the same results)")
         sp.add_argument("--no-check", action="store_true", help="only simulate: no checks, plots or report")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks (default: --jobs)")
+        sp.add_argument("--require-guarantee", action="store_true", help=REQUIRE_HELP)
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
 
     sp = sub.add_parser("run", help="run a scenario file, then check, plot, report",
@@ -159,12 +169,15 @@ def build_parser() -> argparse.ArgumentParser:
                             formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
         sp.add_argument("results", help="results folder (with summary.json)")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks")
+        sp.add_argument("--require-guarantee", action="store_true", help=REQUIRE_HELP)
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     sp = sub.add_parser("bench", help="benchmark the masters (harness/bench.py; -h for its options)",
                         add_help=False)
     sp.add_argument("bench_args", nargs=argparse.REMAINDER)
     from harness import ssp  # the ssp subcommand (harness/ssp.py)
     ssp.add_parser(sub, _Parser, argparse.SUPPRESS)
+    from harness import design  # the design subcommand (harness/design.py)
+    design.add_parser(sub, argparse.SUPPRESS)
     return p
 
 
@@ -230,16 +243,22 @@ def print_checks(checks: list | None, note: str | None, stream: Any = None) -> N
         stream.write(f"  {verdict}  {c.name:<{w}}  {c.detail}\n")
     n_fail = sum(1 for c in checks if not c.passed)
     stream.write(f"{len(checks) - n_fail} of {len(checks)} checks pass\n")
+    if any(getattr(c, "kind", "observed") == "hypothesis" and not c.passed for c in checks):
+        stream.write("Theorem 2's hypotheses fail: the bound (40), Remark 2 and Corollary 1 were observed on "
+                     "these runs, not guaranteed (exit status from the observed checks unless --require-guarantee)\n")
     stream.flush()
 
 
-def verdict(checks: list | None, note: str | None) -> int:
+def verdict(checks: list | None, note: str | None, require_guarantee: bool = False) -> int:
+    """EXIT_OK when every observed check passes (and, with require_guarantee, Theorem 2's
+    hypotheses hold too)."""
     if checks is None:
         sys.stderr.write(f"harness: checks unavailable: {note}\n")
         return EXIT_FAIL
-    if all(c.passed for c in checks):
+    failed = [c.name for c in checks if not c.passed
+              and (require_guarantee or getattr(c, "kind", "observed") == "observed")]
+    if not failed:
         return EXIT_OK
-    failed = [c.name for c in checks if not c.passed]
     sys.stderr.write(f"harness: {len(failed)} check(s) failed: {', '.join(failed)}\n")
     return EXIT_FAIL
 
@@ -278,7 +297,7 @@ def _plots(results: Any, out: Path, checks: list | None, parts: tuple[str, ...])
 EARLY_PARTS = ("trajectory", "q_tilde", "inputs")
 
 
-def finish(out: Path, workers: int, write: bool = True) -> int:
+def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool = False) -> int:
     """Checks (and, with write, plots and report) of a results folder; the exit status.
 
     With workers > 1 the checks' monolithic solves and the figures that need no check result
@@ -332,7 +351,7 @@ def finish(out: Path, workers: int, write: bool = True) -> int:
         write_checks(out, checks, note)
         rep = write_report(results, checks, note, in_report_order(plots))
         print(f"report: {rep}")
-    return verdict(checks, note)
+    return verdict(checks, note, require_guarantee)
 
 
 # ------------------------------------------------------------------------------------------- run
@@ -433,7 +452,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     sys.stdout.flush()
     if args.no_check:
         return EXIT_OK
-    return finish(out, args.checks_workers or jobs)
+    return finish(out, args.checks_workers or jobs, require_guarantee=args.require_guarantee)
 
 
 _DEBUG = False
@@ -465,9 +484,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             results = read_results(args.results)
             _, checks, note = run_checks(results, args.checks_workers or 1)
             print_checks(checks, note)
-            return verdict(checks, note)
+            return verdict(checks, note, args.require_guarantee)
         if args.command == "report":
-            return finish(Path(args.results), args.checks_workers or 1)
+            return finish(Path(args.results), args.checks_workers or 1, require_guarantee=args.require_guarantee)
+        if args.command == "design":
+            from harness import design
+            return design.cli_main(args)
         if args.command == "ssp":
             from harness import ssp
             return ssp.cli_main(args)

@@ -58,6 +58,31 @@ def check_rows(checks: list) -> list[dict[str, Any]]:
     return rows
 
 
+def _kind(c: Any) -> str:
+    return getattr(c, "kind", "observed")
+
+
+def headline(checks: list) -> str:
+    """FAIL when an observed check fails; PASS (observed, not guaranteed) when only Theorem 2's
+    hypotheses fail."""
+    if any(not c.passed for c in checks if _kind(c) == "observed"):
+        return "FAIL"
+    return "PASS (observed, not guaranteed)" if any(not c.passed for c in checks) else "PASS"
+
+
+def guarantee_note(checks: list) -> list[str]:
+    hyp = [c for c in checks if _kind(c) == "hypothesis"]
+    if not hyp:
+        return []
+    if all(c.passed for c in hyp):
+        return ["Theorem 2's hypotheses (35)-(38) hold for these gains: with (39), the bound (40), Remark 2 "
+                "and Corollary 1 are guaranteed, and were observed on these runs.", ""]
+    return ["Theorem 2's hypotheses (35)-(38) **fail** for these gains (table below): the bound (40), "
+            "Remark 2 and Corollary 1 were **observed** on these runs, **not guaranteed**. "
+            "`python -m harness design` gives gains for which they hold; `checks.json` has every "
+            "inequality under every reading.", ""]
+
+
 def cases_rows(results: Results) -> list[dict[str, Any]]:
     rows = []
     for c in results.cases:
@@ -114,8 +139,8 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
         L += [f"**Checks not run**: {checks_note or 'unavailable'}.", ""]
     else:
         n_fail = sum(1 for c in checks if not c.passed)
-        L += [f"**{'PASS' if n_fail == 0 else 'FAIL'}**: {len(checks) - n_fail} of {len(checks)} checks pass.", "",
-              md_table(check_rows(checks)), ""]
+        L += [f"**{headline(checks)}**: {len(checks) - n_fail} of {len(checks)} checks pass.", "",
+              *guarantee_note(checks), md_table(check_rows(checks)), ""]
         for ch in checks:
             if ch.table:
                 L += [f"### {ch.name}", "", fmt(ch.detail), "", md_table(list(ch.table)), ""]

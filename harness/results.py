@@ -140,9 +140,15 @@ CHECKS = "checks.json"
 def write_checks(out: str | Path, checks: list | None, note: str | None) -> Path:
     """Write ``checks.json``: every check's name, verdict, detail and table (for CI and the bench;
     the curves stay in the figures)."""
+    observed = [c for c in checks or [] if getattr(c, "kind", "observed") == "observed"]
+    hyp = [c for c in checks or [] if getattr(c, "kind", "observed") == "hypothesis"]
     doc = {"note": note, "all_pass": bool(checks) and all(c.passed for c in checks),
+           "observed_pass": bool(checks) and all(c.passed for c in observed),  # the default exit status
+           # Theorem 2 applies: its hypotheses were checked and hold
+           "guaranteed": bool(hyp) and all(c.passed for c in hyp),
            "checks": [{"name": c.name, "passed": c.passed, "applicable": getattr(c, "applicable", True),
-                       "detail": c.detail, "table": c.table} for c in checks or []]}
+                       "kind": getattr(c, "kind", "observed"), "detail": c.detail, "table": c.table,
+                       **getattr(c, "extra", {})} for c in checks or []]}
     path = Path(out) / CHECKS
     atomic_write_text(path, json.dumps(_clean(doc), indent=1, allow_nan=False) + "\n")
     return path

@@ -77,7 +77,10 @@ def good(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, int, str]:
 def test_the_real_controller_passes_every_check(good: tuple[int, int, str]) -> None:
     run_rc, check_rc, text = good
     assert run_rc == 0 and check_rc == 0, text
-    assert "5 of 5 checks pass" in text
+    for name in ("preconditions (39)", "bound (40)", "Remark 2", "Corollary 1", "monolithic agreement"):
+        assert f"PASS  {name}" in text, text
+    # Section IV's gains do not satisfy (37): reported, and by default not the exit status
+    assert "FAIL  Theorem 2 hypotheses (35)-(38)" in text and "observed on these runs, not guaranteed" in text
 
 
 def test_a_mis_signed_observer_gain_fails(tmp_path: Path, good: tuple[int, int, str]) -> None:
