@@ -63,15 +63,12 @@ def _dg(p: dict[str, float], q1: float, q2: float) -> np.ndarray:
 def _dg_sups() -> dict[str, dict[str, float]]:
     lo, lo_hat = _eigs("true")[0], _eigs("nominal")[0]
     c = 1.2 * lo_hat / lo  # K_N K_N_hat^-1 (scalar: both diagonals equal)
-    out: dict[str, dict[str, float]] = {k: {"2": 0.0, "F": 0.0} for k in ("g1", "gg", "gg1")}
-    for q1 in _grid(181):
-        for q2 in _grid(181):
-            A = _dg(PAPER_TRUE, q1, q2) / lo
-            Ah = _dg(PAPER_NOMINAL, q1, q2) / lo_hat
-            for nm, o in (("2", 2), ("F", "fro")):
-                for k, m in (("g1", A), ("gg", Ah), ("gg1", A - c * Ah)):
-                    out[k][nm] = max(out[k][nm], float(np.linalg.norm(m, o)))
-    return out
+    qs = [(q1, q2) for q1 in _grid(181) for q2 in _grid(181)]
+    A = np.array([_dg(PAPER_TRUE, *q) for q in qs]) / lo
+    Ah = np.array([_dg(PAPER_NOMINAL, *q) for q in qs]) / lo_hat
+    mats = {"g1": A, "gg": Ah, "gg1": A - c * Ah}
+    return {k: {nm: float(np.linalg.norm(m, o, axis=(1, 2)).max()) for nm, o in (("2", 2), ("F", "fro"))}
+            for k, m in mats.items()}
 
 
 # ------------------------------------------------------------------------------- the model's
