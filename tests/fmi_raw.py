@@ -1,22 +1,22 @@
-"""Raw FMI 2.0 access for the FMU tests, and the error assertions they share.
+"""Instances of one FMU on one loaded library for the FMU tests, and the error assertions they
+share.
 
-`Raw` is an FMU2Slave on an unzip directory chosen by the test (several instances can share one
-loaded library, which harness.system.fmu.load does not do: it unzips every instance separately), with
-its own callbacks and log.
+`raw_instances` makes harness.system.fmu.Fmu instances that all sit on one unzip directory
+chosen by the test (so they share one loaded library, as a tool that instantiates an FMU twice
+does), optionally with another GUID or not yet instantiated.
 """
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Protocol, Sequence
 
 import pytest
 from fmpy import extract
 from fmpy.fmi1 import FMICallException
-from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
-from fmpy.fmi2 import calloc as fmpy_calloc, free as fmpy_free
+from fmpy.fmi2 import FMU2Slave
+
+from harness.system.fmu import Fmu, load
 
 
 class FmuLike(Protocol):
@@ -29,63 +29,21 @@ class FmuLike(Protocol):
     def messages(self, min_status: int = 0) -> list[str]: ...
 
 
-@dataclass
-class Raw:
-    """An FMU2Slave on an unzip directory chosen by the test, with its own callbacks and log."""
 
-    slave: FMU2Slave
-    vr: dict[str, int]
-    log: list[tuple[int, str, str]] = field(default_factory=list)
-    callbacks: fmi2CallbackFunctions | None = None
-    instantiated: bool = False
-
-    def get(self, names: Sequence[str]) -> list[float]:
-        return list(self.slave.getReal([self.vr[n] for n in names]))
-
-    def set(self, values: dict[str, float]) -> None:
-        self.slave.setReal([self.vr[n] for n in values], [float(v) for v in values.values()])
-
-    def messages(self, min_status: int = 0) -> list[str]:
-        return [m for s, _, m in self.log if s >= min_status]
-
-    def free(self) -> None:
-        if self.instantiated:
-            self.slave.freeInstance()  # also unloads the library once
-        else:
-            self.slave.freeLibrary()
-
-
-def make_callbacks(log: list[tuple[int, str, str]]) -> fmi2CallbackFunctions:
-    def logger(env, name, status, category, message):  # noqa: ANN001 (ctypes callback)
-        log.append((int(status), (category or b"").decode(), (message or b"").decode().replace("%%", "%")))
-
-    cb = fmi2CallbackFunctions()
-    cb.logger = fmi2CallbackLoggerTYPE(logger)
-    cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy_calloc)
-    cb.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy_free)
-    return cb
-
-
-def raw_instances(fmu_path: Path, md, unzip_dir: Path) -> Iterator[Callable[..., Raw]]:  # noqa: ANN001
-    """For a fixture: yields factory(name, guid=None, instantiate=True) -> Raw, every instance on
+def raw_instances(fmu_path: Path, unzip_dir: Path) -> Iterator[Callable[..., Fmu]]:
+    """For a fixture: yields factory(name, guid=None, instantiate=True) -> Fmu, every instance on
     one unzip directory (one loaded library), all freed afterwards."""
     unzip = Path(extract(str(fmu_path), unzipdir=str(unzip_dir)))
-    made: list[Raw] = []
+    made: list[Fmu] = []
 
-    def factory(name: str, guid: str | None = None, instantiate: bool = True) -> Raw:
-        slave = FMU2Slave(guid=guid or md.guid, unzipDirectory=str(unzip),
-                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        raw = Raw(slave=slave, vr={v.name: v.valueReference for v in md.modelVariables})
-        raw.callbacks = make_callbacks(raw.log)
-        made.append(raw)
-        if instantiate:
-            slave.instantiate(callbacks=raw.callbacks)
-            raw.instantiated = True
-        return raw
+    def factory(name: str, guid: str | None = None, instantiate: bool = True) -> Fmu:
+        f = load(fmu_path, name, unzip_dir=unzip, guid=guid, instantiate=instantiate)
+        made.append(f)
+        return f
 
     yield factory
-    for raw in made:
-        raw.free()
+    for f in made:
+        f.free()
 
 
 # ---------------------------------------------------------------- error assertions

@@ -30,7 +30,7 @@ from fmpy import read_model_description
 from fmpy.fmi2 import fmi2CoSimulation, fmi2ModelExchange
 from fmpy.validation import validate_fmu
 
-from fmi_raw import FmuLike, Raw, assert_logged, expect_error, mentions, raw_instances
+from fmi_raw import FmuLike, assert_logged, expect_error, mentions, raw_instances
 from harness.system.fmu import Fmu
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -153,9 +153,9 @@ def model_md(model_path: Path):  # noqa: ANN201 (fmpy ModelDescription)
 
 
 @pytest.fixture
-def raw_factory(model_path: Path, model_md, tmp_path: Path) -> Iterator[Callable[..., Raw]]:  # noqa: ANN001
-    """raw_factory(name, guid=None, instantiate=True) -> Raw of the model, all on one library."""
-    yield from raw_instances(model_path, model_md, tmp_path / "unzipped")
+def raw_factory(model_path: Path, tmp_path: Path) -> Iterator[Callable[..., Fmu]]:
+    """raw_factory(name, guid=None, instantiate=True) -> Fmu of the model, all on one library."""
+    yield from raw_instances(model_path, tmp_path / "unzipped")
 
 
 # ================================================================ driving helpers
@@ -308,7 +308,7 @@ def test_library_has_no_mutable_static_data(model: Model, model_path: Path, tmp_
 # ================================================================ (3) instantiation
 
 
-def test_wrong_guid_fails_to_instantiate(raw_factory: Callable[..., Raw]) -> None:
+def test_wrong_guid_fails_to_instantiate(raw_factory: Callable[..., Fmu]) -> None:
     raw = raw_factory("wrong_guid", guid="{00000000-0000-0000-0000-000000000000}", instantiate=False)
     with pytest.raises(Exception, match="instantiate"):
         raw.slave.instantiate(callbacks=raw.callbacks)
@@ -316,7 +316,7 @@ def test_wrong_guid_fails_to_instantiate(raw_factory: Callable[..., Raw]) -> Non
     assert any("GUID" in m for m in raw.messages(min_status=3)), raw.log
 
 
-def test_model_exchange_refused(raw_factory: Callable[..., Raw], model_md) -> None:  # noqa: ANN001
+def test_model_exchange_refused(raw_factory: Callable[..., Fmu], model_md) -> None:  # noqa: ANN001
     raw = raw_factory("me", instantiate=False)
     resource = (Path(raw.slave.unzipDirectory) / "resources").as_uri()
     comp = raw.slave.fmi2Instantiate(b"me", fmi2ModelExchange, model_md.guid.encode(), resource.encode(),
@@ -670,7 +670,7 @@ def test_corrupted_serialized_states_are_refused(make_fmu: MakeFmu, model: Model
 # ================================================================ (8) two instances
 
 
-def test_two_instances_interleaved_equal_each_alone(raw_factory: Callable[..., Raw], model: Model) -> None:
+def test_two_instances_interleaved_equal_each_alone(raw_factory: Callable[..., Fmu], model: Model) -> None:
     """Two instances of the SAME loaded library (other parameters), calls interleaved, give
     exactly what each gives alone."""
     seq_a, seq_b = random_sequence(model, 5, 50), random_sequence(model, 6, 50)

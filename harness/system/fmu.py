@@ -49,8 +49,10 @@ class Fmu:
     vr: dict[str, int]
     unzip_dir: Path
     log: list[LogRecord] = field(default_factory=list)
-    _callbacks: object = None
-    _keep: list = field(default_factory=list)
+    callbacks: Any = None            # the fmi2CallbackFunctions it was (or is to be) instantiated with
+    keep_alive: list = field(default_factory=list)   # ctypes callbacks that must outlive the instance
+    owns_unzip_dir: bool = True
+    instantiated: bool = False
 
     @property
     def guid(self) -> str:
@@ -115,9 +117,13 @@ class Fmu:
 
     def free(self) -> None:
         try:
-            self.slave.freeInstance()
+            if self.instantiated:
+                self.slave.freeInstance()   # unloads the library too
+            else:
+                self.slave.freeLibrary()
         finally:
-            shutil.rmtree(self.unzip_dir, ignore_errors=True)
+            if self.owns_unzip_dir:
+                shutil.rmtree(self.unzip_dir, ignore_errors=True)
 
 
 def check_fmu_file(path: Path) -> None:
@@ -152,8 +158,14 @@ def _checked_description(path: str, size: int, mtime_ns: int) -> Any:
 
 
 def load(path: str | Path, instance_name: str, logging_on: bool = False,
-         echo: Callable[[LogRecord], None] | None = None) -> Fmu:
-    """Extract, read, load and instantiate (the FMU is then in the 'instantiated' state)."""
+         echo: Callable[[LogRecord], None] | None = None, *, unzip_dir: str | Path | None = None,
+         guid: str | None = None, instantiate: bool = True) -> Fmu:
+    """Extract, read, load and instantiate (the FMU is then in the 'instantiated' state).
+
+    unzip_dir: an FMU already extracted there (instances on one directory share one loaded
+    library; the directory is then the caller's, not removed by free()); guid: instantiate with
+    another GUID than the model description's (a conformance test's wrong one); instantiate:
+    False loads the binary only (fmi2Instantiate is then the caller's, with fmu.callbacks)."""
     path = Path(path)
     try:
         st = path.stat()
@@ -161,15 +173,21 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
         check_fmu_file(path)  # raises the clear error
         raise
     md = _checked_description(str(path.resolve()), st.st_size, st.st_mtime_ns)
-    unzip_dir = Path(extract(str(path)))
+    owned = unzip_dir is None
+    where = Path(extract(str(path))) if owned else Path(unzip_dir)
+
+    def discard() -> None:
+        if owned:
+            shutil.rmtree(where, ignore_errors=True)
+
     try:
-        slave = FMU2Slave(guid=md.guid, unzipDirectory=str(unzip_dir),
+        slave = FMU2Slave(guid=guid or md.guid, unzipDirectory=str(where),
                           modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
     except Exception as exc:
-        shutil.rmtree(unzip_dir, ignore_errors=True)
+        discard()
         raise FmuFileError(f"{path}: cannot load the binary ({exc})") from exc
     fmu = Fmu(path=path, instance_name=instance_name, model_description=md, slave=slave,
-              vr={v.name: v.valueReference for v in md.modelVariables}, unzip_dir=unzip_dir)
+              vr={v.name: v.valueReference for v in md.modelVariables}, unzip_dir=where, owns_unzip_dir=owned)
 
     def logger(env, name, status, category, message):  # noqa: ANN001 (ctypes callback)
         rec = LogRecord(instance=(name or b"").decode(errors="replace"), status=int(status),
@@ -183,13 +201,16 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
     cb.logger = fmi2CallbackLoggerTYPE(logger)
     cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy_calloc)
     cb.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy_free)
-    fmu._callbacks = cb
-    fmu._keep = [logger]
+    fmu.callbacks = cb
+    fmu.keep_alive = [logger]
+    if not instantiate:
+        return fmu
     try:
         slave.instantiate(callbacks=cb, loggingOn=logging_on)
     except Exception as exc:
         msgs = "; ".join(fmu.messages()) or "no message"
-        shutil.rmtree(unzip_dir, ignore_errors=True)
+        slave.freeLibrary()
+        discard()
         raise FmuFileError(f"{path}: fmi2Instantiate failed ({msgs})") from exc
+    fmu.instantiated = True
     return fmu
-
