@@ -304,3 +304,65 @@ def test_rebuilt_from_sources_equals_shipped(fmu_files: FmuFiles, tmp_path: Path
     assert all(math.isfinite(v) for v in a)
     assert len(set(a)) > 10  # the scenario exercises the model, not constants
     assert [v.hex() for v in a] == [v.hex() for v in b]
+
+
+# ---------------------------------------------------------------- initial dependencies
+
+
+def initial_unknowns(xml: str) -> dict[str, list[str] | None]:
+    """Each initial unknown's declared knowns, by name (None when the attribute is missing)."""
+    root, rows = parse_xml(xml)
+    index = {i + 1: r.name for i, r in enumerate(rows)}
+    out: dict[str, list[str] | None] = {}
+    for u in root.find("ModelStructure").find("InitialUnknowns").findall("Unknown"):
+        deps = u.get("dependencies")
+        out[index[int(u.get("index"))]] = None if deps is None else [index[int(d)] for d in deps.split()]
+    return out
+
+
+def test_initial_dependencies_are_declared(fmu_files: FmuFiles) -> None:
+    """Every initial unknown says what it depends on (no attribute would mean every known, an
+    algebraic loop through the plant at initialisation for OMSimulator), only on knowns; the
+    plant's outputs on no input; the controller's u_P on all of its inputs."""
+    xml = fmu_files.read("modelDescription.xml")
+    _, rows = parse_xml(xml)
+    caus = {r.name: r.causality for r in rows}
+    unknowns = initial_unknowns(xml)
+    assert unknowns
+    for name, deps in unknowns.items():
+        assert deps is not None, f"{name}: no dependencies attribute"
+        assert all(caus[d] in ("input", "parameter") for d in deps), (name, deps)
+    inputs = {n for n, c in caus.items() if c == "input"}
+    if fmu_files.ident == "rled_plant":
+        for name in ("q[1]", "q[2]", "q_dot[1]", "I_P[2]", "u_hold[1]", "h_substep"):
+            assert not inputs & set(unknowns[name]), name
+        assert unknowns["q[1]"] == ["q0[1]", "q0[2]"] and unknowns["q_dot[2]"] == []
+    else:
+        assert inputs <= set(unknowns["u_P[1]"])
+        assert unknowns["int_s_hat[1]"] == []
+
+
+def test_initial_dependencies_are_true(fmu_files: FmuFiles, make_fmu) -> None:  # noqa: ANN001
+    """In initialisation mode, changing an input an initial unknown is declared independent of
+    leaves it bitwise unchanged (and some declared dependency does change it: the check can see)."""
+    kind = "plant" if fmu_files.ident == "rled_plant" else "controller"
+    unknowns = initial_unknowns(fmu_files.read("modelDescription.xml"))
+    f = make_fmu(kind)
+    f.slave.setupExperiment(startTime=0.0)
+    f.slave.enterInitializationMode()
+    names = sorted(unknowns)
+    _, rows = parse_xml(fmu_files.read("modelDescription.xml"))
+    inputs = [r.name for r in rows if r.causality == "input"]
+    changed_some = False
+    for x in inputs:
+        before = f.get(names)
+        x0 = f.get([x])[0]
+        f.set({x: x0 + 0.25})
+        after = f.get(names)
+        f.set({x: x0})
+        for n, b, a in zip(names, before, after):
+            if x not in unknowns[n]:
+                assert a == b, f"{n} changed with {x}, which it is declared independent of"
+            elif a != b:
+                changed_some = True
+    assert changed_some or kind == "plant"

@@ -59,6 +59,7 @@ class Var:
     max: float | None = None
     positive: bool = False
     dependencies: list[str] | None = None
+    initial_dependencies: list[str] | None = None  # as written in the spec (names, base names, "$parameters")
     c_name: str = field(default="")
 
 
@@ -113,6 +114,7 @@ def load_spec(path: Path) -> Spec:
                 max=entry.get("max"),
                 positive=bool(entry.get("positive", False)),
                 dependencies=entry.get("dependencies"),
+                initial_dependencies=entry.get("initial_dependencies"),
                 c_name=c_identifier(name),
             )
             check_var(path, var)
@@ -120,7 +122,37 @@ def load_spec(path: Path) -> Spec:
     names = [v.name for v in variables]
     if len(set(names)) != len(names):
         raise SpecError(f"{path}: duplicate variable names")
-    return Spec(fmu=fmu, variables=variables)
+    spec = Spec(fmu=fmu, variables=variables)
+    for v in variables:
+        if initial_of(v) == "calculated":
+            initial_knowns(spec, v)  # raises SpecError for a name that is not a known
+        elif v.initial_dependencies is not None:
+            raise SpecError(f"{path}: {v.name}: initial_dependencies on a variable that is not an initial unknown")
+    return spec
+
+
+def initial_knowns(spec: Spec, v: Var) -> list[Var]:
+    """The knowns an initial unknown depends on in initialisation mode, in value-reference order.
+
+    `initial_dependencies` in the spec lists variable names, base names of arrays ("q0" for
+    q0[1], q0[2]) and "$parameters" (every parameter). Without it: the output's `dependencies`
+    (inputs) and every parameter. A known is an input or a parameter (initial="exact")."""
+    spec_deps = v.initial_dependencies
+    if spec_deps is None:
+        spec_deps = list(v.dependencies or []) + ["$parameters"]
+    chosen: set[int] = set()
+    for d in spec_deps:
+        if d == "$parameters":
+            hits = [w for w in spec.variables if w.causality == "parameter"]
+        else:
+            hits = [w for w in spec.variables if w.name == d or w.name.startswith(d + "[")]
+            if not hits:
+                raise SpecError(f"{v.name}: initial dependency {d!r} is no variable")
+        for w in hits:
+            if w.causality not in ("input", "parameter"):
+                raise SpecError(f"{v.name}: initial dependency {w.name} is not an input or a parameter")
+            chosen.add(w.vr)
+    return [w for w in spec.variables if w.vr in chosen]
 
 
 def check_var(path: Path, v: Var) -> None:
@@ -244,8 +276,10 @@ def render_xml(spec: Spec) -> str:
     if initial:
         out.append("    <InitialUnknowns>")
         for v in initial:
-            # no dependencies attribute: an initial unknown may depend on every known
-            out.append(f'      <Unknown index="{spec.variables.index(v) + 1}"/>')
+            # the true dependencies: without the attribute FMI 2.0 means "every known", which makes
+            # an importer see an algebraic loop through the plant at initialisation
+            deps = " ".join(str(w.vr + 1) for w in initial_knowns(spec, v))
+            out.append(f'      <Unknown index="{spec.variables.index(v) + 1}" dependencies="{deps}"/>')
         out.append("    </InitialUnknowns>")
     out.append("  </ModelStructure>")
     out.append("</fmiModelDescription>")
