@@ -21,7 +21,9 @@ command -v "$PY" >/dev/null || die "$PY not found"
 VENV=.venv
 if [ ! -x "$VENV/bin/python" ] || ! cmp -s requirements.txt "$VENV/.requirements.installed"; then
   echo "build.sh: installing pinned requirements into $VENV/"
-  "$PY" -m venv "$VENV" || die "could not create a virtual environment (Debian: apt-get install python3-venv)"
+  if [ ! -x "$VENV/bin/python" ]; then
+    "$PY" -m venv "$VENV" || die "could not create a virtual environment (Debian: apt-get install python3-venv)"
+  fi
   "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r requirements.txt
   cp requirements.txt "$VENV/.requirements.installed"
 fi

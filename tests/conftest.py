@@ -16,6 +16,8 @@ from harness.system.fmu import Fmu, load  # noqa: E402
 DIST = ROOT / "dist"
 PLANT_FMU = DIST / "rled_plant.fmu"
 CONTROLLER_FMU = DIST / "oya_controller.fmu"
+PLANT3_FMU = DIST / "rled_plant_fmi3.fmu"          # the FMI 3.0 FMUs
+CONTROLLER3_FMU = DIST / "oya_controller_fmi3.fmu"
 
 
 def _require(path: Path) -> Path:
@@ -32,6 +34,16 @@ def plant_path() -> Path:
 @pytest.fixture(scope="session")
 def controller_path() -> Path:
     return _require(CONTROLLER_FMU)
+
+
+@pytest.fixture(scope="session")
+def plant3_path() -> Path:
+    return _require(PLANT3_FMU)
+
+
+@pytest.fixture(scope="session")
+def controller3_path() -> Path:
+    return _require(CONTROLLER3_FMU)
 
 
 @pytest.fixture

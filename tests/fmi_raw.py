@@ -91,8 +91,15 @@ def raw_instances(fmu_path: Path, md, unzip_dir: Path) -> Iterator[Callable[...,
 # ---------------------------------------------------------------- error assertions
 
 
+def fmi_word(f, word: str) -> str:  # noqa: ANN001
+    """An FMI 2.0 function name as the FMU of f's version calls it (fmi3_adapter.FMI3_NAMES)."""
+    from fmi3_adapter import rename
+    return rename(word, getattr(f, "fmi", 2))
+
+
 def assert_logged(f: FmuLike, *words: str) -> None:
-    """Some error line (so far) contains every word."""
+    """Some error line (so far) contains every word (FMI 2.0 function names: in f's version)."""
+    words = tuple(fmi_word(f, w) for w in words)
     errors = f.messages(min_status=3)
     assert any(all(w in m for w in words) for m in errors), f"no error message with {words}: {errors}"
 
@@ -103,7 +110,9 @@ def mentions(message: str, name: str) -> bool:
 
 
 def expect_error(f, call: Callable[[], object], *words: str) -> None:  # noqa: ANN001 (harness.system.fmu.Fmu)
-    """call must return fmi2Error, with a new error log line that contains every word."""
+    """call must return fmi2Error (fmi3Error), with a new error log line that contains every word
+    (FMI 2.0 function names: in f's version)."""
+    words = tuple(fmi_word(f, w) for w in words)
     n = len(f.log)
     with pytest.raises(FMICallException) as exc:
         call()

@@ -1,4 +1,4 @@
-"""FMI 2.0 behaviour every FMU of the project must show, checked for each of them.
+"""FMI behaviour every FMU of the project must show, checked for each of them, FMI 2.0 and 3.0.
 
 One suite over both FMUs (like the Reference FMUs' tests/test_targets.py loops over every model):
 validation by two independent tools, the shared library's exports and dependencies, instantiation
@@ -9,6 +9,12 @@ interleaved instances of one loaded library. A small per-model table (MODELS) su
 differs: the inputs that initialise it, random inputs and step sizes, another legal parameter set,
 names of outputs and fixed parameters. The equations and physics of each model are tested in
 test_plant_fmu.py and test_controller_fmu.py.
+
+Every model runs twice: as the FMI 2.0 FMU and as the FMI 3.0 FMU (keys plant_fmi3,
+controller_fmi3), the latter through fmi3_adapter (fmpy's FMU3Slave under FMU2Slave's method
+names; log lines are looked for under the FMI 3.0 function names). Where the two versions differ
+(instantiation arguments, configuration mode, null instances, the exported function set), a test
+of each version's own.
 """
 from __future__ import annotations
 
@@ -20,7 +26,7 @@ import struct
 import subprocess
 import sys
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
@@ -30,7 +36,9 @@ from fmpy import read_model_description
 from fmpy.fmi2 import fmi2CoSimulation, fmi2ModelExchange
 from fmpy.validation import validate_fmu
 
-from fmi_raw import FmuLike, Raw, assert_logged, expect_error, mentions, raw_instances
+from fmi3_adapter import load3, raw3_instances
+from fmi_exports import required_functions
+from fmi_raw import FmuLike, Raw, assert_logged, expect_error, fmi_word, mentions, raw_instances
 from harness.system.fmu import Fmu
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,6 +109,11 @@ class Model:
     forge_nan: tuple[str, float]                # a parameter value to find and replace in a serialised state
     forge_negative: tuple[str, float]           # a positive parameter's value, idem
     n_settable: int                             # parameters and inputs
+    fmi: int = 2                                # FMI version of the FMU
+
+    @property
+    def key(self) -> str:
+        return self.kind if self.fmi == 2 else f"{self.kind}_fmi3"
 
 
 PLANT = Model(
@@ -133,8 +146,13 @@ CONTROLLER = Model(
     n_settable=8 + 39,
 )
 
-MODELS = {m.kind: m for m in (PLANT, CONTROLLER)}
-OTHER = {"plant": CONTROLLER, "controller": PLANT}
+# the FMI 3.0 FMUs: the same interface, plus the controller's 12 derivative inputs (der_k_q[i], der_k_q_d[i])
+PLANT3 = replace(PLANT, fmi=3)
+CONTROLLER3 = replace(CONTROLLER, fmi=3, n_settable=8 + 39 + 12)
+
+MODELS = {m.key: m for m in (PLANT, CONTROLLER, PLANT3, CONTROLLER3)}
+OTHER = {"plant": CONTROLLER, "controller": PLANT, "plant_fmi3": CONTROLLER3, "controller_fmi3": PLANT3}
+LIB_FOLDER = {2: "linux64", 3: "x86_64-linux"}
 
 
 @pytest.fixture(params=sorted(MODELS))
@@ -142,9 +160,41 @@ def model(request: pytest.FixtureRequest) -> Model:
     return MODELS[request.param]
 
 
+# tests of one version's own functions: the `model` fixture over that version's models only
+FMI2_ONLY = pytest.mark.parametrize("model", ["controller", "plant"], indirect=True)
+FMI3_ONLY = pytest.mark.parametrize("model", ["controller_fmi3", "plant_fmi3"], indirect=True)
+
+
+def fmu_path_of(m: Model) -> Path:
+    name = f"{m.ident}.fmu" if m.fmi == 2 else f"{m.ident}_fmi3.fmu"
+    path = ROOT / "dist" / name
+    if not path.is_file():
+        pytest.fail(f"{path} is missing: run ./build.sh first")
+    return path
+
+
 @pytest.fixture
-def model_path(model: Model, plant_path: Path, controller_path: Path) -> Path:
-    return {"plant": plant_path, "controller": controller_path}[model.kind]
+def model_path(model: Model) -> Path:
+    return fmu_path_of(model)
+
+
+@pytest.fixture
+def make_fmu(model: Model, make_fmu: MakeFmu) -> Iterator[MakeFmu]:
+    """conftest's make_fmu for the FMI 2.0 models; for the FMI 3.0 ones the same through fmi3_adapter
+    (make_fmu(kind, ...) loads the FMU of that kind in the test's FMI version)."""
+    if model.fmi == 2:
+        yield make_fmu
+        return
+    made = []
+
+    def factory(kind: str, name: str | None = None, logging_on: bool = False):  # noqa: ANN202
+        f = load3(fmu_path_of(MODELS[f"{kind}_fmi3"]), name or f"{kind}{len(made)}", logging_on=logging_on)
+        made.append(f)
+        return f
+
+    yield factory
+    for f in made:
+        f.free()
 
 
 @pytest.fixture
@@ -153,9 +203,12 @@ def model_md(model_path: Path):  # noqa: ANN201 (fmpy ModelDescription)
 
 
 @pytest.fixture
-def raw_factory(model_path: Path, model_md, tmp_path: Path) -> Iterator[Callable[..., Raw]]:  # noqa: ANN001
-    """raw_factory(name, guid=None, instantiate=True) -> Raw of the model, all on one library."""
-    yield from raw_instances(model_path, model_md, tmp_path / "unzipped")
+def raw_factory(model: Model, model_path: Path, model_md, tmp_path: Path) -> Iterator[Callable[..., Raw]]:  # noqa: ANN001
+    """raw_factory(name, guid=None, instantiate=True) -> Raw (FMI 3.0: Fmu3) of the model, all on one library."""
+    if model.fmi == 3:
+        yield from raw3_instances(model_path, tmp_path / "unzipped")
+    else:
+        yield from raw_instances(model_path, model_md, tmp_path / "unzipped")
 
 
 # ================================================================ driving helpers
@@ -209,10 +262,11 @@ def serialized_state(f: FmuLike) -> bytes:
         f.slave.freeFMUstate(state)
 
 
-def shipped_library(fmu_path: Path, ident: str, dest: Path) -> Path:
+def shipped_library(fmu_path: Path, ident: str, dest: Path, fmi: int = 2) -> Path:
+    folder = LIB_FOLDER[fmi]
     with zipfile.ZipFile(fmu_path) as z:
-        z.extract(f"binaries/linux64/{ident}.so", dest)
-    return dest / "binaries" / "linux64" / f"{ident}.so"
+        z.extract(f"binaries/{folder}/{ident}.so", dest)
+    return dest / "binaries" / folder / f"{ident}.so"
 
 
 # ================================================================ (1) validation by other tools
@@ -227,11 +281,11 @@ def run_fmutool_check(fmu: Path) -> subprocess.CompletedProcess[str]:
                           timeout=120)
 
 
-def test_fmutool_check_passes(model_path: Path) -> None:
+def test_fmutool_check_passes(model: Model, model_path: Path) -> None:
     res = run_fmutool_check(model_path)
     out = res.stdout + res.stderr
     assert res.returncode == 0, out
-    assert "compliant with FMI-2.0" in out, out
+    assert f"compliant with FMI-{model.fmi}.0" in out, out
     assert "No semantic error" in out, out
     assert "ERROR" not in out and "FATAL" not in out, out
     assert not re.search(r"^\s*(ERROR|WARNING)\b", out, re.M), out
@@ -250,18 +304,25 @@ def copy_with_xml(src: Path, dst: Path, edit: Callable[[str], str]) -> Path:
 
 
 XML_MUTATIONS = {
-    # a start value on the first calculated output
-    "start_on_calculated_output": lambda s: re.sub(r'(causality="output"[^>]*initial="calculated">\s*<Real)',
-                                                   r'\1 start="0.0"', s, count=1),
-    # the first output left out of <ModelStructure><Outputs>
-    "output_missing_in_structure": lambda s: re.sub(r"(<Outputs>\s*)<Unknown [^>]*/>", r"\1", s, count=1),
+    2: {
+        # a start value on the first calculated output
+        "start_on_calculated_output": lambda s: re.sub(r'(causality="output"[^>]*initial="calculated">\s*<Real)',
+                                                       r'\1 start="0.0"', s, count=1),
+        # the first output left out of <ModelStructure><Outputs>
+        "output_missing_in_structure": lambda s: re.sub(r"(<Outputs>\s*)<Unknown [^>]*/>", r"\1", s, count=1),
+    },
+    3: {
+        "start_on_calculated_output": lambda s: re.sub(r'(<Float64 [^>]*causality="output"[^>]*initial="calculated")',
+                                                       r'\1 start="0.0"', s, count=1),
+        "output_missing_in_structure": lambda s: re.sub(r'<Output valueReference="\d+"[^>]*/>', "", s, count=1),
+    },
 }
 
 
-@pytest.mark.parametrize("mutation", sorted(XML_MUTATIONS))
-def test_validators_reject_a_broken_copy(model_path: Path, tmp_path: Path, mutation: str) -> None:
+@pytest.mark.parametrize("mutation", sorted(XML_MUTATIONS[2]))
+def test_validators_reject_a_broken_copy(model: Model, model_path: Path, tmp_path: Path, mutation: str) -> None:
     """Negative control: both validators do fail on an FMU with one FMI rule broken."""
-    broken = copy_with_xml(model_path, tmp_path / "broken.fmu", XML_MUTATIONS[mutation])
+    broken = copy_with_xml(model_path, tmp_path / "broken.fmu", XML_MUTATIONS[model.fmi][mutation])
     assert validate_fmu(str(broken)) != []
     res = run_fmutool_check(broken)
     assert res.returncode != 0, res.stdout + res.stderr
@@ -271,7 +332,7 @@ def test_validators_reject_a_broken_copy(model_path: Path, tmp_path: Path, mutat
 
 
 def test_library_depends_on_libc_and_libm_only(model: Model, model_path: Path, tmp_path: Path) -> None:
-    so = shipped_library(model_path, model.ident, tmp_path)
+    so = shipped_library(model_path, model.ident, tmp_path, model.fmi)
     out = subprocess.run(["ldd", str(so)], capture_output=True, text=True, check=True).stdout
     libs = {line.split()[0] for line in out.splitlines() if line.strip()}
     assert libs, out
@@ -281,20 +342,18 @@ def test_library_depends_on_libc_and_libm_only(model: Model, model_path: Path, t
     assert any(lib.startswith("libm.so") for lib in libs)  # ldd did list real dependencies
 
 
-def test_library_exports_only_fmi2_symbols(model: Model, model_path: Path, tmp_path: Path) -> None:
-    so = shipped_library(model_path, model.ident, tmp_path)
+def test_library_exports_only_fmi_symbols(model: Model, model_path: Path, tmp_path: Path) -> None:
+    so = shipped_library(model_path, model.ident, tmp_path, model.fmi)
     out = subprocess.run(["nm", "-D", "--defined-only", str(so)], capture_output=True, text=True,
                          check=True).stdout
     names = [line.split()[-1] for line in out.splitlines() if line.strip()]
-    assert [n for n in names if not n.startswith("fmi2")] == [], out
-    required = {"fmi2Instantiate", "fmi2DoStep", "fmi2GetReal", "fmi2SetReal", "fmi2GetFMUstate",
-                "fmi2SerializeFMUstate", "fmi2DeSerializeFMUstate", "fmi2Reset", "fmi2FreeInstance"}
-    assert required <= set(names)
+    assert [n for n in names if not n.startswith(f"fmi{model.fmi}")] == [], out
+    assert set(names) == required_functions(model.fmi)
 
 
 def test_library_has_no_mutable_static_data(model: Model, model_path: Path, tmp_path: Path) -> None:
     """No writable global/static objects of ours (.data/.bss); only the C runtime's own."""
-    so = shipped_library(model_path, model.ident, tmp_path)
+    so = shipped_library(model_path, model.ident, tmp_path, model.fmi)
     table = subprocess.run(["objdump", "-t", str(so)], capture_output=True, text=True, check=True).stdout
     crt = {"completed.0", "__dso_handle", "__TMC_END__"}
     mutable = []
@@ -308,7 +367,8 @@ def test_library_has_no_mutable_static_data(model: Model, model_path: Path, tmp_
 # ================================================================ (3) instantiation
 
 
-def test_wrong_guid_fails_to_instantiate(raw_factory: Callable[..., Raw]) -> None:
+@FMI2_ONLY
+def test_wrong_guid_fails_to_instantiate(raw_factory: Callable[..., Raw], model: Model) -> None:
     raw = raw_factory("wrong_guid", guid="{00000000-0000-0000-0000-000000000000}", instantiate=False)
     with pytest.raises(Exception, match="instantiate"):
         raw.slave.instantiate(callbacks=raw.callbacks)
@@ -316,7 +376,8 @@ def test_wrong_guid_fails_to_instantiate(raw_factory: Callable[..., Raw]) -> Non
     assert any("GUID" in m for m in raw.messages(min_status=3)), raw.log
 
 
-def test_model_exchange_refused(raw_factory: Callable[..., Raw], model_md) -> None:  # noqa: ANN001
+@FMI2_ONLY
+def test_model_exchange_refused(raw_factory: Callable[..., Raw], model_md, model: Model) -> None:  # noqa: ANN001
     raw = raw_factory("me", instantiate=False)
     resource = (Path(raw.slave.unzipDirectory) / "resources").as_uri()
     comp = raw.slave.fmi2Instantiate(b"me", fmi2ModelExchange, model_md.guid.encode(), resource.encode(),
@@ -333,6 +394,7 @@ def test_model_exchange_refused(raw_factory: Callable[..., Raw], model_md) -> No
 # ================================================================ (4) call sequence
 
 
+@FMI2_ONLY
 def test_illegal_call_sequences_are_errors_and_harmless(make_fmu: MakeFmu, model: Model) -> None:
     f = make_fmu(model.kind)
     s = f.slave
@@ -385,6 +447,7 @@ def test_illegal_call_sequences_are_errors_and_harmless(make_fmu: MakeFmu, model
     assert f.get(model.outputs) == g.get(model.outputs)  # fmi2GetReal is still allowed
 
 
+@FMI2_ONLY
 def test_null_instance_returns_error(make_fmu: MakeFmu, model: Model) -> None:
     s = make_fmu(model.kind).slave
     for call in (lambda: s.fmi2DoStep(None, 0.0, 1e-3, 1), lambda: s.fmi2EnterInitializationMode(None),
@@ -522,7 +585,7 @@ def test_log_categories_and_call_trace(make_fmu: MakeFmu, model: Model) -> None:
     f.slave.doStep(0.0, 1e-3)
     calls = [r.message for r in f.log if r.category == "logCalls"]
     for fn in ("fmi2SetupExperiment", "fmi2EnterInitializationMode", "fmi2ExitInitializationMode", "fmi2DoStep"):
-        assert any(fn in m for m in calls), f"{fn} not traced: {calls}"
+        assert any(fmi_word(f, fn) in m for m in calls), f"{fn} not traced: {calls}"
     f.slave.setDebugLogging(False, ["logCalls"])
     n = len(f.log)
     f.slave.doStep(1e-3, 1e-3)
@@ -561,7 +624,13 @@ import json, sys
 sys.path.insert(0, sys.argv[1])
 from harness.system.fmu import load
 job = json.loads(sys.stdin.read())
-f = load(job["fmu"], "fresh_process")
+if job["fmi"] == 3:
+    sys.path.insert(0, sys.argv[1] + "/tests")
+    from pathlib import Path
+    from fmi3_adapter import load3
+    f = load3(Path(job["fmu"]), "fresh_process")
+else:
+    f = load(job["fmu"], "fresh_process")
 state = f.slave.deSerializeFMUstate(bytes.fromhex(job["bytes"]))
 f.slave.setFMUstate(state)
 res = {"restored": [v.hex() for v in f.get(job["outputs"])], "traj": []}
@@ -589,7 +658,7 @@ def test_serialized_state_restores_bitwise_in_a_fresh_process(make_fmu: MakeFmu,
     here = play(f, model, t_saved, seq)
     params = [*model.params_b, *model.calculated]
     payload = json.dumps({"fmu": str(model_path), "bytes": blob.hex(), "t": t_saved, "seq": seq,
-                          "outputs": model.outputs, "params": params})
+                          "outputs": model.outputs, "params": params, "fmi": model.fmi})
     res = subprocess.run([sys.executable, "-c", CHILD, str(ROOT)], input=payload, capture_output=True,
                          text=True, timeout=120)
     assert res.returncode == 0, res.stderr
@@ -707,3 +776,119 @@ def test_two_instances_interleaved_equal_each_alone(raw_factory: Callable[..., R
     rows_b.append([v.hex() for v in b.get(model.outputs)])
     assert rows_a == a_ref
     assert rows_b == b_ref
+
+
+# ================================================================ (9) FMI 3.0's own
+
+
+@FMI3_ONLY
+def test_fmi3_instantiation_refusals(raw_factory: Callable[..., Raw], model: Model, model_md) -> None:  # noqa: ANN001
+    """A wrong token, event mode, intermediate variables, model exchange: NULL and a reason."""
+    cases = {
+        "wrong_token": ({"guid": "{00000000-0000-0000-0000-000000000000}"}, {}, "GUID"),
+        "event_mode": ({}, {"eventModeUsed": True}, "eventModeUsed"),
+        "intermediate": ({}, {"requiredIntermediateVariables": [0]}, "intermediate"),
+    }
+    for name, (load_kw, inst_kw, word) in cases.items():
+        f = raw_factory(name, instantiate=False, **load_kw)
+        with pytest.raises(Exception, match="instantiate"):
+            f.instantiate(**inst_kw)
+        f.instantiated = False
+        assert any(word in m for m in f.messages(min_status=3)), (name, f.log)
+    f = raw_factory("me", instantiate=False)
+    s = f.slave.s
+    from fmpy.fmi3 import fmi3LogMessageCallback
+    keep = fmi3LogMessageCallback(f.logger())
+    comp = s.fmi3InstantiateModelExchange(b"me", model_md.guid.encode(), b"", False, False, None, keep)
+    assert not comp
+    assert any("co-simulation" in m for m in f.messages(min_status=3)), f.log
+    f.instantiate()  # and co-simulation works
+
+
+@FMI3_ONLY
+def test_fmi3_call_sequence(make_fmu: MakeFmu, model: Model) -> None:
+    """Configuration mode (no structural parameters: nothing settable there), initialisation with
+    the experiment's times, step mode with fmi3DoStep's out-arguments, the independent variable,
+    and the event-mode functions refused (hasEventMode="false")."""
+    f = make_fmu(model.kind)
+    s = f.slave.s
+    param = next(iter(model.params_b))
+    expect_error(f, lambda: f.get([model.outputs[0]]), "fmi3GetFloat64")
+    expect_error(f, lambda: s.doStep(0.0, 1e-3), "fmi3DoStep")
+    s.fmi3EnterConfigurationMode(s.component)
+    expect_error(f, lambda: f.set({param: model.params_b[param]}), "fmi3SetFloat64", "configurationMode")
+    expect_error(f, lambda: s.enterInitializationMode(startTime=0.0), "fmi3EnterInitializationMode")
+    s.fmi3ExitConfigurationMode(s.component)
+    expect_error(f, lambda: s.fmi3ExitConfigurationMode(s.component), "fmi3ExitConfigurationMode")
+    expect_error(f, lambda: s.enterInitializationMode(startTime=1.0, stopTime=0.5), "fmi3EnterInitializationMode")
+    s.enterInitializationMode(startTime=0.25, stopTime=1.0)  # the refused call changed nothing
+    f.set(model.init_inputs(f))
+    s.exitInitializationMode()
+    assert f.get(["time"]) == [0.25]
+    expect_error(f, lambda: f.set({"time": 0.5}), "time", "cannot be set")
+    expect_error(f, lambda: s.fmi3EnterConfigurationMode(s.component), "fmi3EnterConfigurationMode")
+    expect_error(f, s.enterStepMode, "fmi3EnterStepMode")
+    expect_error(f, s.enterEventMode, "fmi3EnterEventMode")
+    assert s.doStep(0.25, 1e-3) == (False, False, False, 0.25 + 1e-3)
+    assert f.get(["time"]) == [0.25 + 1e-3]
+    with pytest.raises(Exception):
+        s.doStep(0.25 + 1e-3, -1.0)
+    assert_logged(f, "fmi3DoStep", "communicationStepSize")
+    for call in (lambda: s.fmi3DoStep(None, 0.0, 1e-3, True, None, None, None, None),
+                 lambda: s.fmi3EnterInitializationMode(None, False, 0.0, 0.0, False, 0.0),
+                 lambda: s.fmi3Reset(None)):
+        with pytest.raises(Exception):
+            call()
+
+
+def run_both_versions(model2_: Model, seed: int, derivatives: bool) -> tuple[list, list]:
+    """One random sequence through the FMI 2.0 and the FMI 3.0 FMU of a model: the readings (hex).
+    With derivatives (controller): random orders 1-3 on q[i], q_d[i] before each step, through
+    fmi2SetRealInputDerivatives in 2.0 and the der_k_* inputs in 3.0."""
+    from harness.system.fmu import load
+    m3 = MODELS[f"{model2_.kind}_fmi3"]
+    f2 = load(fmu_path_of(model2_), "v2")
+    f3 = load3(fmu_path_of(m3), "v3")
+    try:
+        rng = np.random.default_rng(seed + 1000)
+        seq = random_sequence(model2_, seed, 40)
+        out = []
+        for f, m in ((f2, model2_), (f3, m3)):
+            initialize(f, m)
+            rows, t = [], 0.0
+            rng = np.random.default_rng(seed + 1000)
+            for inputs, h in seq:
+                f.set(inputs)
+                if derivatives:
+                    ders = {(base, i, k): float(rng.normal(0.0, 10.0 ** (1 - k)))
+                            for base in ("q", "q_d") for i in (1, 2) for k in (1, 2, 3)}
+                    if m.fmi == 2:
+                        f.slave.setRealInputDerivatives([f.vr[f"{b}[{i}]"] for b, i, _ in ders],
+                                                        [k for _, _, k in ders], list(ders.values()))
+                    else:
+                        f.set({f"der_{k}_{b}[{i}]": v for (b, i, k), v in ders.items()})
+                rows.append([v.hex() for v in f.get(m.outputs)])
+                f.slave.doStep(t, h)
+                t += h
+            rows.append([v.hex() for v in f.get(m.outputs)])
+            out.append(rows)
+        return out[0], out[1]
+    finally:
+        f2.free()
+        f3.free()
+
+
+@pytest.mark.parametrize("kind", ["plant", "controller"])
+def test_fmi3_fmu_steps_bitwise_like_the_fmi2_fmu(kind: str) -> None:
+    a, b = run_both_versions(MODELS[kind], 11, derivatives=False)
+    assert a == b
+    assert a[0] != a[-1]
+
+
+def test_fmi3_derivative_inputs_act_like_fmi2_input_derivatives() -> None:
+    """FMI 3.0 co-simulation has no input derivatives: the controller's der_k_q[i], der_k_q_d[i]
+    inputs carry them, bitwise what fmi2SetRealInputDerivatives gives; and they do change the step."""
+    a, b = run_both_versions(MODELS["controller"], 12, derivatives=True)
+    assert a == b
+    held, _ = run_both_versions(MODELS["controller"], 12, derivatives=False)
+    assert held != a

@@ -7,7 +7,9 @@
 
 #include <stdlib.h>
 
-#if defined(__GNUC__)
+#if defined(_WIN32)
+#define FMU_EXPORT __declspec(dllexport)
+#elif defined(__GNUC__)
 #define FMU_EXPORT __attribute__((visibility("default")))
 #else
 #define FMU_EXPORT

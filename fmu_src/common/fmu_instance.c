@@ -16,7 +16,7 @@ static const char *const LOG_NAMES[FMU_N_LOG_CATEGORIES] = FMU_LOG_CATEGORY_NAME
 
 #define ANY_MODE                                                                       \
     (FMU_MODE_INSTANTIATED | FMU_MODE_INIT | FMU_MODE_STEP_COMPLETE |                  \
-     FMU_MODE_STEP_FAILED | FMU_MODE_TERMINATED | FMU_MODE_ERROR)
+     FMU_MODE_STEP_FAILED | FMU_MODE_TERMINATED | FMU_MODE_ERROR | FMU_MODE_CONFIGURATION)
 #define MASK_GET                                                                       \
     (FMU_MODE_INIT | FMU_MODE_STEP_COMPLETE | FMU_MODE_STEP_FAILED | FMU_MODE_TERMINATED | \
      FMU_MODE_ERROR)
@@ -41,7 +41,7 @@ static const fmu_transition TRANSITIONS[FMU_N_OPS] = {
     [FMU_OP_RESET] = {ANY_MODE, FMU_MODE_INSTANTIATED, 0},
     [FMU_OP_GET_VALUES] = {MASK_GET, 0, 0},
     [FMU_OP_SET_VALUES] = {MASK_SET, 0, 0},
-    [FMU_OP_GET_FMU_STATE] = {ANY_MODE & ~FMU_MODE_ERROR, 0, 0},
+    [FMU_OP_GET_FMU_STATE] = {ANY_MODE & ~(FMU_MODE_ERROR | FMU_MODE_CONFIGURATION), 0, 0},
     [FMU_OP_SET_FMU_STATE] = {ANY_MODE, 0, 0}, /* leads to the mode saved in the state */
     [FMU_OP_FREE_FMU_STATE] = {ANY_MODE, 0, 0},
     [FMU_OP_SERIALIZE_FMU_STATE] = {ANY_MODE, 0, 0},
@@ -51,6 +51,8 @@ static const fmu_transition TRANSITIONS[FMU_N_OPS] = {
     [FMU_OP_DO_STEP] = {FMU_MODE_STEP_COMPLETE, FMU_MODE_STEP_COMPLETE, FMU_MODE_ERROR},
     [FMU_OP_CANCEL_STEP] = {ANY_MODE, 0, 0},
     [FMU_OP_GET_STATUS] = {MASK_STATUS, 0, 0},
+    [FMU_OP_ENTER_CONFIGURATION] = {FMU_MODE_INSTANTIATED, FMU_MODE_CONFIGURATION, 0},
+    [FMU_OP_EXIT_CONFIGURATION] = {FMU_MODE_CONFIGURATION, FMU_MODE_INSTANTIATED, 0},
 };
 
 static void succeed(fmu_instance *inst, fmu_op op) {
@@ -127,6 +129,7 @@ static const char *mode_name(fmu_mode m) {
     case FMU_MODE_STEP_FAILED: return "stepFailed";
     case FMU_MODE_TERMINATED: return "terminated";
     case FMU_MODE_ERROR: return "error";
+    case FMU_MODE_CONFIGURATION: return "configurationMode";
     }
     return "?";
 }
@@ -213,7 +216,7 @@ fmu_instance *fmu_instantiate(const fmu_model_t *m, const fmu_callbacks *cb, siz
     }
     if (token == NULL || strcmp(token, m->guid) != 0) {
         fmu_log_callbacks(cb, instance_name, FMU_LOGSTATUSERROR, FMU_ERROR,
-                          "%s: GUID \"%s\" does not match this binary's \"%s\"", fn, token ? token : "(null)",
+                          "%s: instantiation token (GUID) \"%s\" does not match this binary's \"%s\"", fn, token ? token : "(null)",
                           m->guid);
         return NULL;
     }
@@ -291,6 +294,18 @@ fmu_status fmu_exit_initialization(fmu_instance *inst, const char *fn) {
     return FMU_OK;
 }
 
+fmu_status fmu_enter_configuration(fmu_instance *inst, const char *fn) {
+    if (!fmu_begin(inst, FMU_OP_ENTER_CONFIGURATION, fn)) return FMU_ERROR;
+    succeed(inst, FMU_OP_ENTER_CONFIGURATION);
+    return FMU_OK;
+}
+
+fmu_status fmu_exit_configuration(fmu_instance *inst, const char *fn) {
+    if (!fmu_begin(inst, FMU_OP_EXIT_CONFIGURATION, fn)) return FMU_ERROR;
+    succeed(inst, FMU_OP_EXIT_CONFIGURATION);
+    return FMU_OK;
+}
+
 fmu_status fmu_terminate(fmu_instance *inst, const char *fn) {
     if (!fmu_begin(inst, FMU_OP_TERMINATE, fn)) return FMU_ERROR;
     succeed(inst, FMU_OP_TERMINATE);
@@ -335,7 +350,8 @@ fmu_status fmu_get_real(fmu_instance *inst, const char *fn, const fmu_vr vr[], s
     } else if (!refresh(inst)) {
         return FMU_ERROR;
     }
-    for (size_t i = 0; i < nvr; i++) value[i] = inst->r[vr[i]];
+    for (size_t i = 0; i < nvr; i++)
+        value[i] = inst->model->vars[vr[i]].causality == FMU_INDEPENDENT ? inst->time : inst->r[vr[i]];
     return FMU_OK;
 }
 
@@ -348,7 +364,7 @@ static int settable(fmu_instance *inst, const char *fn, fmu_vr vr, double v) {
     }
     if (d->causality == FMU_PARAMETER && d->variability == FMU_FIXED &&
         inst->mode != FMU_MODE_INSTANTIATED && inst->mode != FMU_MODE_INIT) {
-        LOG_ERROR(inst, "%s: %s is a fixed parameter: set it before fmi2ExitInitializationMode", fn, d->name);
+        LOG_ERROR(inst, "%s: %s is a fixed parameter: set it before initialisation mode is left", fn, d->name);
         return 0;
     }
     if (!isfinite(v)) {
@@ -675,6 +691,10 @@ fmu_status fmu_do_step(fmu_instance *inst, const char *fn, double t, double h) {
     if (!isfinite(h) || !(h > 0.0) || !isfinite(t + h)) {
         LOG_ERROR(inst, "%s: communicationStepSize %g must be finite and > 0, and t + h finite", fn, h);
         return FMU_ERROR;
+    }
+    for (size_t k = 0; k < inst->model->n_derivative_inputs; k++) {
+        const fmu_derivative_input *d = &inst->model->derivative_inputs[k];
+        if (inst->model->set_input_derivative(inst, d->of, d->order, inst->r[d->vr], 1) != 0) return FMU_ERROR;
     }
     {
         const int rc = inst->model->do_step(inst, t, h);

@@ -36,7 +36,8 @@ typedef enum {
     FMU_CALCULATEDPARAMETER,
     FMU_INPUT,
     FMU_OUTPUT,
-    FMU_LOCAL
+    FMU_LOCAL,
+    FMU_INDEPENDENT /* the model's time (FMI 3.0's required independent variable): reads give the FMU's time */
 } fmu_causality;
 
 typedef enum { FMU_FIXED, FMU_TUNABLE, FMU_CONTINUOUS } fmu_variability;
@@ -53,14 +54,16 @@ typedef struct {
 } fmu_var_t;
 
 /* Instance modes of the co-simulation state machine (FMI 2.0 section 4.2.4; FMI 3.0's
- * co-simulation modes without events map onto the same set). */
+ * co-simulation modes without events map onto the same set: step mode is STEP_COMPLETE, and
+ * configuration mode, entered from and left to INSTANTIATED, is CONFIGURATION). */
 typedef enum {
     FMU_MODE_INSTANTIATED = 1 << 0,
     FMU_MODE_INIT = 1 << 1,
     FMU_MODE_STEP_COMPLETE = 1 << 2,
     FMU_MODE_STEP_FAILED = 1 << 3,
     FMU_MODE_TERMINATED = 1 << 4,
-    FMU_MODE_ERROR = 1 << 5
+    FMU_MODE_ERROR = 1 << 5,
+    FMU_MODE_CONFIGURATION = 1 << 6 /* only structural parameters could be set: these models have none */
 } fmu_mode;
 
 /* The operations the state machine knows; fmu_instance.c has, for each, the modes in which it
@@ -85,10 +88,21 @@ typedef enum {
     FMU_OP_DO_STEP,
     FMU_OP_CANCEL_STEP,
     FMU_OP_GET_STATUS,
+    FMU_OP_ENTER_CONFIGURATION,
+    FMU_OP_EXIT_CONFIGURATION,
     FMU_N_OPS
 } fmu_op;
 
 typedef struct fmu_instance fmu_instance;
+
+/* An input that carries the order-th time derivative of another input over the next step (for an
+ * API without input derivatives, FMI 3.0): before each step the core passes its value to the
+ * model's set_input_derivative hook, as fmi2SetRealInputDerivatives would. */
+typedef struct {
+    fmu_vr vr;    /* the derivative input */
+    fmu_vr of;    /* the input it is a derivative of */
+    int order;
+} fmu_derivative_input;
 
 #define FMU_STEP_REFUSED 1
 
@@ -118,6 +132,9 @@ typedef struct {
      * next step; NULL when the model cannot interpolate its inputs. Return 0 when accepted,
      * else log why. */
     int (*set_input_derivative)(fmu_instance *inst, unsigned vr, int order, double value, int apply);
+    /* inputs that carry derivatives of other inputs (mdgen's table; none in an FMI 2.0 build) */
+    size_t n_derivative_inputs;
+    const fmu_derivative_input *derivative_inputs;
 } fmu_model_t;
 
 struct fmu_instance {
@@ -189,6 +206,9 @@ fmu_status fmu_setup_experiment(fmu_instance *inst, const char *fn, double start
                                 double stop_time);
 fmu_status fmu_enter_initialization(fmu_instance *inst, const char *fn);
 fmu_status fmu_exit_initialization(fmu_instance *inst, const char *fn);
+/* Configuration mode (FMI 3.0): entered from and left to the instantiated mode. */
+fmu_status fmu_enter_configuration(fmu_instance *inst, const char *fn);
+fmu_status fmu_exit_configuration(fmu_instance *inst, const char *fn);
 fmu_status fmu_terminate(fmu_instance *inst, const char *fn);
 fmu_status fmu_reset(fmu_instance *inst, const char *fn);
 

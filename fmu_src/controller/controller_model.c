@@ -292,4 +292,5 @@ static int do_step(fmu_instance *inst, double t, double h) {
 const fmu_model_t FMU_MODEL = {
     MODEL_IDENTIFIER_STR, MODEL_GUID, N_VARS, MODEL_VARS, N_X,
     alloc_work, free_work, check_parameters, init_state, calc_outputs, do_step, set_input_derivative,
+    N_DERIVATIVE_INPUTS, MODEL_DERIVATIVE_INPUTS,
 };

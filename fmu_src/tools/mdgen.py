@@ -4,7 +4,13 @@ The spec (modelDescription/<model>.toml) is the single source of truth for every
 name, value reference (its position), causality, variability, unit, start, min and max. Both
 outputs are written from the same parsed list, so the XML and the C cannot disagree.
 
-    python fmu_src/tools/mdgen.py modelDescription/plant.toml --xml OUT.xml --header OUT.h
+One spec serves both FMI versions: `load_spec(path, fmi=2 | 3)`. A variable with `fmi = [3]`
+exists in the FMI 3.0 FMU only (the independent variable `time`, the controller's derivative
+inputs); such variables come after every common one, so the common variables keep their value
+references in both versions. The XML is FMI 2.0's (ScalarVariable, indices) or FMI 3.0's
+(Float64, value references); FMI 3.0's sources/buildDescription.xml comes from the same spec.
+
+    python fmu_src/tools/mdgen.py modelDescription/plant.toml [--fmi 3] --xml OUT.xml --header OUT.h
 """
 from __future__ import annotations
 
@@ -20,6 +26,8 @@ from xml.sax.saxutils import quoteattr
 UNITS: dict[str, dict[str, int]] = {
     "rad": {"rad": 1},
     "rad/s": {"rad": 1, "s": -1},
+    "rad/s2": {"rad": 1, "s": -2},
+    "rad/s3": {"rad": 1, "s": -3},
     "s": {"s": 1},
     "1/s": {"s": -1},
     "m": {"m": 1},
@@ -36,11 +44,13 @@ UNITS: dict[str, dict[str, int]] = {
 }
 DISPLAY_UNITS: dict[str, dict[str, float]] = {"rad": {"deg": 180.0 / math.pi}}
 
-CAUSALITIES = ("parameter", "calculatedParameter", "input", "output", "local")
+CAUSALITIES = ("parameter", "calculatedParameter", "input", "output", "local", "independent")
 VARIABILITIES = ("fixed", "tunable", "continuous")
 # FMI 2.0, section 2.2.7: the combinations of causality and variability that are allowed here
 ALLOWED_VARIABILITY = {"parameter": {"fixed", "tunable"}, "calculatedParameter": {"fixed", "tunable"},
-                       "input": {"continuous"}, "output": {"continuous"}, "local": set(VARIABILITIES)}
+                       "input": {"continuous"}, "output": {"continuous"}, "local": set(VARIABILITIES),
+                       "independent": {"continuous"}}
+FMI_VERSIONS = (2, 3)
 NO_MIN = -1.0e300
 NO_MAX = 1.0e300
 
@@ -60,6 +70,8 @@ class Var:
     positive: bool = False
     dependencies: list[str] | None = None
     initial_dependencies: list[str] | None = None  # as written in the spec (names, base names, "$parameters")
+    derivative_of: str | None = None  # an input carrying the order-th derivative of this input over a step
+    order: int = 0
     c_name: str = field(default="")
 
 
@@ -67,6 +79,11 @@ class Var:
 class Spec:
     fmu: dict
     variables: list[Var]
+    fmi: int = 2
+
+    def sources(self) -> list[str]:
+        """The C files in sources/: the spec's model files and this version's API file."""
+        return sorted(list(self.fmu["sources"]) + [f"fmi{self.fmi}_api.c"])
 
     def index_of(self, name: str) -> int:
         """1-based index in ModelVariables, as ModelStructure wants it."""
@@ -84,11 +101,24 @@ def c_identifier(name: str) -> str:
     return name.replace("[", "_").replace("]", "").replace(".", "_")
 
 
-def load_spec(path: Path) -> Spec:
+def load_spec(path: Path, fmi: int = 2) -> Spec:
+    if fmi not in FMI_VERSIONS:
+        raise SpecError(f"FMI version {fmi} (one of {FMI_VERSIONS})")
     raw = tomllib.loads(path.read_text())
     fmu = raw["fmu"]
     variables: list[Var] = []
+    seen_own = None
     for entry in raw["variable"]:
+        versions = tuple(entry.get("fmi", FMI_VERSIONS))
+        if any(v not in FMI_VERSIONS for v in versions) or not versions:
+            raise SpecError(f"{path}: {entry['name']}: fmi = {list(versions)}")
+        if versions != FMI_VERSIONS:
+            seen_own = entry["name"]
+        elif seen_own is not None:
+            raise SpecError(f"{path}: {entry['name']} (in every version) comes after {seen_own} (not): "
+                            "version-specific variables go last, so that value references agree")
+        if fmi not in versions:
+            continue
         size = entry.get("size")
         pattern = "{}{}" if entry.get("flat_index") else "{}[{}]"
         names = [entry["name"]] if size is None else [pattern.format(entry["name"], i) for i in range(1, size + 1)]
@@ -115,6 +145,9 @@ def load_spec(path: Path) -> Spec:
                 positive=bool(entry.get("positive", False)),
                 dependencies=entry.get("dependencies"),
                 initial_dependencies=entry.get("initial_dependencies"),
+                derivative_of=None if entry.get("derivative_of") is None
+                else entry["derivative_of"].replace("{i}", str(k + 1)),
+                order=int(entry.get("order", 0)),
                 c_name=c_identifier(name),
             )
             check_var(path, var)
@@ -122,8 +155,14 @@ def load_spec(path: Path) -> Spec:
     names = [v.name for v in variables]
     if len(set(names)) != len(names):
         raise SpecError(f"{path}: duplicate variable names")
-    spec = Spec(fmu=fmu, variables=variables)
+    spec = Spec(fmu=fmu, variables=variables, fmi=fmi)
+    if fmi == 3 and sum(v.causality == "independent" for v in variables) != 1:
+        raise SpecError(f"{path}: an FMI 3.0 FMU needs exactly one independent variable")
     for v in variables:
+        if v.derivative_of is not None:
+            base = [w for w in variables if w.name == v.derivative_of]
+            if v.causality != "input" or not base or base[0].causality != "input" or v.order < 1:
+                raise SpecError(f"{path}: {v.name}: derivative_of must name an input, from an input, order >= 1")
         if initial_of(v) == "calculated":
             initial_knowns(spec, v)  # raises SpecError for a name that is not a known
         elif v.initial_dependencies is not None:
@@ -165,6 +204,8 @@ def check_var(path: Path, v: Var) -> None:
         raise SpecError(f"{where}: a {v.causality} cannot be {v.variability}")
     if v.unit is not None and v.unit not in UNITS:
         raise SpecError(f"{where}: unit {v.unit!r} has no definition in mdgen.UNITS")
+    if v.causality == "independent" and (v.start is not None or v.unit not in (None, "s")):
+        raise SpecError(f"{where}: the independent variable has no start and its unit is s")
     needs_start = v.causality in ("parameter", "input")
     if needs_start and v.start is None:
         raise SpecError(f"{where}: a {v.causality} needs a start value")
@@ -197,6 +238,8 @@ def initial_of(v: Var) -> str | None:
 
 
 def render_xml(spec: Spec) -> str:
+    if spec.fmi == 3:
+        return render_xml3(spec)
     f = spec.fmu
     used_units = sorted({v.unit for v in spec.variables if v.unit})
     out = ['<?xml version="1.0" encoding="UTF-8"?>']
@@ -218,7 +261,7 @@ def render_xml(spec: Spec) -> str:
         ' providesDirectionalDerivative="false">'
     )
     out.append("    <SourceFiles>")
-    for src in f["sources"]:
+    for src in spec.sources():
         out.append(f"      <File name={quoteattr(src)}/>")
     out.append("    </SourceFiles>")
     out.append("  </CoSimulation>")
@@ -283,6 +326,101 @@ def render_xml(spec: Spec) -> str:
         out.append("    </InitialUnknowns>")
     out.append("  </ModelStructure>")
     out.append("</fmiModelDescription>")
+    return "\n".join(out) + "\n"
+
+
+def render_xml3(spec: Spec) -> str:
+    """FMI 3.0 co-simulation modelDescription.xml: the same variables as FMI 2.0 (same names,
+    value references, units, display units) as scalar Float64, plus the FMI 3.0-only ones."""
+    f = spec.fmu
+    used_units = sorted({v.unit for v in spec.variables if v.unit})
+    out = ['<?xml version="1.0" encoding="UTF-8"?>']
+    out.append(
+        '<fmiModelDescription fmiVersion="3.0"'
+        f' modelName={quoteattr(f["modelName"])} instantiationToken={quoteattr(f["guid"])}'
+        f' description={quoteattr(f["description"])} author={quoteattr(f["author"])}'
+        f' version={quoteattr(f["version"])} generationTool={quoteattr(f["generationTool"])}'
+        ' variableNamingConvention="structured">'
+    )
+    out.append(
+        f'  <CoSimulation modelIdentifier={quoteattr(f["modelIdentifier"])}'
+        ' canHandleVariableCommunicationStepSize="true"'
+        ' canBeInstantiatedOnlyOncePerProcess="false"'
+        ' canGetAndSetFMUState="true" canSerializeFMUState="true"'
+        ' providesDirectionalDerivatives="false" providesAdjointDerivatives="false"'
+        ' providesPerElementDependencies="false"'
+        ' maxOutputDerivativeOrder="0" providesIntermediateUpdate="false"'
+        ' canReturnEarlyAfterIntermediateUpdate="false" hasEventMode="false"'
+        ' providesEvaluateDiscreteStates="false"/>'
+    )
+    out.append("  <UnitDefinitions>")
+    for u in used_units:
+        base = " ".join(f'{k}="{e}"' for k, e in UNITS[u].items())
+        out.append(f"    <Unit name={quoteattr(u)}>")
+        out.append(f"      <BaseUnit {base}/>")
+        for du, factor in DISPLAY_UNITS.get(u, {}).items():
+            out.append(f'      <DisplayUnit name="{du}" factor="{fmt(factor)}"/>')
+        out.append("    </Unit>")
+    out.append("  </UnitDefinitions>")
+    out.append("  <LogCategories>")
+    for name, desc in LOG_CATEGORIES:
+        out.append(f"    <Category name={quoteattr(name)} description={quoteattr(desc)}/>")
+    out.append("  </LogCategories>")
+    out.append(
+        f'  <DefaultExperiment startTime="0.0" stopTime="{fmt(f["stopTime"])}"'
+        f' stepSize="{fmt(f["stepSize"])}"/>'
+    )
+    out.append("  <ModelVariables>")
+    for v in spec.variables:
+        attrs = [f"name={quoteattr(v.name)}", f'valueReference="{v.vr}"']
+        if v.description:
+            attrs.append(f"description={quoteattr(v.description)}")
+        attrs.append(f'causality="{v.causality}"')
+        attrs.append(f'variability="{v.variability}"')
+        init = initial_of(v)
+        if init:
+            attrs.append(f'initial="{init}"')
+        if v.unit:
+            attrs.append(f"unit={quoteattr(v.unit)}")
+        if v.display_unit:
+            attrs.append(f"displayUnit={quoteattr(v.display_unit)}")
+        if v.min is not None:
+            attrs.append(f'min="{fmt(v.min)}"')
+        if v.max is not None:
+            attrs.append(f'max="{fmt(v.max)}"')
+        if v.start is not None:
+            attrs.append(f'start="{fmt(v.start)}"')
+        out.append(f"    <Float64 {' '.join(attrs)}/>")
+    out.append("  </ModelVariables>")
+    out.append("  <ModelStructure>")
+    for v in spec.variables:
+        if v.causality == "output":
+            if v.dependencies is None:
+                out.append(f'    <Output valueReference="{v.vr}"/>')
+                continue
+            deps = [spec.variables[spec.index_of(d) - 1] for d in v.dependencies]
+            if any(d.causality != "input" for d in deps):
+                raise SpecError(f"{v.name}: an output depends on inputs only")
+            kinds = " ".join("dependent" for _ in deps)
+            extra = f' dependenciesKind="{kinds}"' if deps else ""
+            out.append(f'    <Output valueReference="{v.vr}" dependencies="{" ".join(str(d.vr) for d in deps)}"{extra}/>')
+    for v in spec.variables:
+        if initial_of(v) == "calculated":
+            deps = " ".join(str(w.vr) for w in initial_knowns(spec, v))
+            out.append(f'    <InitialUnknown valueReference="{v.vr}" dependencies="{deps}"/>')
+    out.append("  </ModelStructure>")
+    out.append("</fmiModelDescription>")
+    return "\n".join(out) + "\n"
+
+
+def render_build_description(spec: Spec) -> str:
+    """FMI 3.0 sources/buildDescription.xml: every C file of sources/, headers beside them, libm."""
+    out = ['<?xml version="1.0" encoding="UTF-8"?>', '<fmiBuildDescription fmiVersion="3.0">',
+           f'  <BuildConfiguration modelIdentifier={quoteattr(spec.fmu["modelIdentifier"])}>',
+           '    <SourceFileSet language="C11">']
+    out += [f"      <SourceFile name={quoteattr(src)}/>" for src in spec.sources()]
+    out += ["    </SourceFileSet>", '    <Library name="m" external="true" description="the C math library (not on Windows)"/>',
+            "  </BuildConfiguration>", "</fmiBuildDescription>"]
     return "\n".join(out) + "\n"
 
 
@@ -355,6 +493,18 @@ def render_header(spec: Spec) -> str:
         )
     lines.append("};")
     lines.append("")
+    ders = [v for v in spec.variables if v.derivative_of is not None]
+    lines.append(f"/* inputs carrying derivatives of other inputs over the next step (FMI {spec.fmi}.0 build) */")
+    lines.append(f"#define N_DERIVATIVE_INPUTS {len(ders)}")
+    if ders:
+        lines.append(f"static const fmu_derivative_input MODEL_DERIVATIVE_INPUTS[N_DERIVATIVE_INPUTS] = {{")
+        for v in ders:
+            of = next(w for w in spec.variables if w.name == v.derivative_of)
+            lines.append(f"    {{VR_{v.c_name}, VR_{of.c_name}, {v.order}}},")
+        lines.append("};")
+    else:
+        lines.append("#define MODEL_DERIVATIVE_INPUTS NULL")
+    lines.append("")
     lines.append(f"#endif /* {guard} */")
     return "\n".join(lines) + "\n"
 
@@ -362,12 +512,13 @@ def render_header(spec: Spec) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("spec", type=Path, help="modelDescription/<model>.toml")
+    ap.add_argument("--fmi", type=int, default=2, choices=FMI_VERSIONS, help="FMI version")
     ap.add_argument("--xml", type=Path, help="write modelDescription.xml here")
     ap.add_argument("--header", type=Path, help="write the C variable table here")
     ap.add_argument("--log-header", type=Path, help="write the C log-category enum here")
     args = ap.parse_args(argv)
     try:
-        spec = load_spec(args.spec)
+        spec = load_spec(args.spec, args.fmi)
     except (SpecError, KeyError, tomllib.TOMLDecodeError) as exc:
         print(f"mdgen: {args.spec}: {exc}", file=sys.stderr)
         return 2
