@@ -752,8 +752,9 @@ def test_two_instances_interleaved_equal_each_alone(raw_factory: Callable[..., F
     assert a_ref != b_ref
     a, b = raw_factory("a"), raw_factory("b")
     # one library, two instances: the same loaded function
-    assert ctypes.cast(a.slave.dll.fmi2DoStep, ctypes.c_void_p).value == \
-        ctypes.cast(b.slave.dll.fmi2DoStep, ctypes.c_void_p).value
+    do_step = f"fmi{model.fmi}DoStep"
+    assert ctypes.cast(getattr(a.slave.dll, do_step), ctypes.c_void_p).value == \
+        ctypes.cast(getattr(b.slave.dll, do_step), ctypes.c_void_p).value
     # initialise in an interleaved order too: B's parameters must not leak into A
     a.slave.setupExperiment(startTime=0.0)
     b.slave.setupExperiment(startTime=0.0)
