@@ -20,6 +20,7 @@ from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT, ROOT
 from harness.output.results import ResultsError, remove_stale
 from harness.execution.scenario import PAPER_SCENARIO, ScenarioError
 from harness.execution.sweep import Interrupted
+from harness.campaign.spec import CampaignError
 from harness.system.trajectory import TrajectoryError
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -47,6 +48,9 @@ commands:
   bench     the masters compared on the same FMUs (us/step, ratios), the FMUs' compute against
             its floor, and the whole paper end to end, into results/bench.json.
   ssp       one case as an SSP 1.0 archive with both FMUs and every parameter value.
+  campaign  a robustness campaign: the spec's uncertainty set (payload, parameters, initial
+            errors) sampled, every run on Dask (a local cluster or --scheduler), resumable;
+            samples.csv, the worst case, report.md (python -m harness campaign -h).
   design    the smallest gains that satisfy Theorem 2's hypotheses (35)-(38) for a scenario
             under every reading of the text, as a "controller" table (-o gains.json); with
             --run OUT, the scenario run with them and with its own gains, compared.
@@ -180,6 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     ssp.add_parser(sub, _Parser, argparse.SUPPRESS)
     from harness.tools import design
     design.add_parser(sub, argparse.SUPPRESS)
+    from harness.campaign import command as campaign_command
+    campaign_command.add_parser(sub, _Parser)
     return p
 
 
@@ -486,8 +492,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "ssp":
             from harness.tools import ssp
             return ssp.cli_main(args)
+        if args.command == "campaign":
+            from harness.campaign import command as campaign_command
+            return campaign_command.cli_main(args)
         parser.error(f"unknown command {args.command!r}")
-    except (InputError, ScenarioError, ResultsError, TrajectoryError) as exc:
+    except (InputError, ScenarioError, ResultsError, TrajectoryError, CampaignError) as exc:
         if _DEBUG:
             traceback.print_exc()
         sys.stderr.write(f"harness: error: {exc}\n")

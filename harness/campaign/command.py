@@ -1,0 +1,98 @@
+"""The ``campaign`` subcommand's arguments (harness/cli.py adds it and maps its errors)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from harness import coupling
+from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT
+
+HELP = "a robustness campaign: a spec's uncertainty set sampled, run on Dask, resumable"
+EPILOG = """\
+SPEC (TOML or JSON; every key in harness/campaign/spec.py), e.g.:
+  base = "paper"
+  samples = 1000
+  seed = 7
+  method = "sobol"          # sobol | lhs | random
+  betas = [2, 10]
+  [plant]
+  m_e = { uniform = [1.0, 3.0] }
+  "R[1]" = { relative = 0.2 }
+  [case]
+  q_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }
+
+OUT: campaign.json, runs/ (one file per finished run), samples.csv, worst_case.json,
+summary.json, report.md and its figures. Rerunning the same command (or --resume) on the same
+OUT skips the finished runs; another spec on that OUT is refused.
+
+Cluster: by default a local Dask cluster, one worker process per core. On an existing cluster:
+  dask scheduler --host 127.0.0.1 --port 8786        # then, per machine:
+  dask worker tcp://127.0.0.1:8786 --nworkers 1 --nthreads 1   # in this repository's .venv
+  python -m harness campaign spec.toml -o OUT --scheduler tcp://127.0.0.1:8786
+The FMUs travel to the workers as bytes; the workers need this repository's harness
+(the same environment, ./build.sh run once there), no shared filesystem.
+
+exit status: 0 done, 1 a run failed to be collected, 2 bad spec or option, 130 interrupted
+(OUT stays resumable)."""
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"at least 1, got {v}")
+    return v
+
+
+def add_parser(sub: Any, parser_class: type) -> None:
+    sp = sub.add_parser("campaign", help=HELP, description=HELP[0].upper() + HELP[1:] + ".", epilog=EPILOG,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    sp.add_argument("spec", help="campaign spec (.toml or .json)")
+    sp.add_argument("-o", "--out", metavar="OUT", required=True, help="campaign folder (resumed when it exists)")
+    sp.add_argument("--workers", type=_count, metavar="N", help="local Dask worker processes (default: the cores)")
+    sp.add_argument("--scheduler", metavar="ADDRESS",
+                    help="an existing Dask scheduler (tcp://host:port, or its scheduler file .json)")
+    sp.add_argument("--coupling", choices=coupling.NAMES, help="coupling scheme (default: the spec's, newton)")
+    sp.add_argument("--resume", action="store_true", help="resume OUT (the default when OUT holds this campaign)")
+    sp.add_argument("--bound", action=argparse.BooleanOptionalAction, default=None,
+                    help="the bound's delta for every run (analysis.bound; about 1 s per sample)")
+    sp.add_argument("--theorem2", action=argparse.BooleanOptionalAction, default=None,
+                    help="Theorem 2's hypotheses for every run (analysis.theorem2; about 2 s per sample)")
+    sp.add_argument("--no-analysis", action="store_true", help="only the runs and samples.csv")
+    g = sp.add_mutually_exclusive_group()
+    g.add_argument("--progress", dest="progress", action="store_true", default=None,
+                   help="progress on stderr even when it is not a terminal")
+    g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    sp.add_argument("--plant", metavar="PATH", default=str(DEFAULT_PLANT), help="plant FMU")
+    sp.add_argument("--controller", metavar="PATH", default=str(DEFAULT_CONTROLLER), help="controller FMU")
+    sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+
+
+def cli_main(args: argparse.Namespace) -> int:
+    from harness.campaign.run import Options, run
+    from harness.execution.sweep import available_cores
+
+    def log(s: str) -> None:
+        sys.stdout.write(s + "\n")
+        sys.stdout.flush()
+
+    out = Path(args.out)
+    opts = Options(spec=args.spec, out=out, plant=args.plant, controller=args.controller,
+                   workers=args.workers or available_cores(), scheduler=args.scheduler, coupling=args.coupling,
+                   bound=args.bound, theorem2=args.theorem2, progress=args.progress,
+                   analyse=not args.no_analysis, log=log)
+    if args.resume and not (out / "campaign.json").is_file():
+        log(f"--resume: {out} holds no campaign yet; starting it")
+    summary = run(opts)
+    log(f"samples: {out / 'samples.csv'}")
+    if opts.analyse:
+        log(f"report: {out / 'report.md'}")
+    bad = sum(r.get("diverged", 0) + r.get("failed", 0) for r in summary.get("per_beta", []))
+    if bad:
+        log(f"{bad} run(s) diverged or failed (status in samples.csv)")
+    return 0

@@ -1,0 +1,115 @@
+"""The distributed engine: Dask (dask.distributed).
+
+Default: an embedded ``LocalCluster`` on 127.0.0.1 with one single-threaded worker process per
+core (or ``--workers N``), no dashboard. ``--scheduler tcp://host:port`` (or a scheduler file)
+uses an existing cluster whose workers were started with ``dask worker``; they need this
+repository's Python environment (see harness/campaign/worker.py), not a shared filesystem.
+
+Tasks are submitted with ``pure=False`` and a key naming the campaign's digest and the sample;
+a worker that dies mid-task has its task rescheduled by the scheduler on another worker, and the
+client receives each task's result once. The client alone writes OUT.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, TextIO
+
+from harness.campaign.spec import CampaignError
+
+
+@contextmanager
+def client(scheduler: str | None, workers: int) -> Iterator[Any]:
+    """A dask.distributed Client: of a new LocalCluster, or connected to ``scheduler``."""
+    import logging
+    from distributed import Client, LocalCluster
+    for name in ("distributed", "distributed.worker", "distributed.nanny", "distributed.scheduler"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    cluster = None
+    try:
+        if scheduler:
+            try:
+                if scheduler.endswith(".json"):
+                    c = Client(scheduler_file=scheduler, timeout=30)
+                else:
+                    c = Client(scheduler, timeout=30)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise CampaignError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+        else:
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address=None, silence_logs=40, worker_dashboard_address=None)
+            c = Client(cluster)
+        try:
+            yield c
+        finally:
+            c.close(timeout=10)
+    finally:
+        if cluster is not None:
+            cluster.close(timeout=10)
+
+
+class Bar:
+    """Runs done of runs to do, rate and time left, on stderr (redrawn in place on a terminal;
+    one line every 10 s otherwise, with enabled=True)."""
+
+    def __init__(self, total: int, already: int, enabled: bool | None = None, stream: TextIO | None = None) -> None:
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.enabled = self.tty if enabled is None else enabled
+        self.total, self.already, self.done = max(1, total), already, 0
+        self.t0, self.last = time.perf_counter(), 0.0
+
+    def add(self, n: int = 1) -> None:
+        self.done += n
+        self.draw()
+
+    def text(self) -> str:
+        el = time.perf_counter() - self.t0
+        have = self.already + self.done
+        rate = self.done / el if el > 0 else 0.0
+        todo = self.total - have
+        left = f"{todo / rate:6.0f} s" if rate > 0 else "     ?"
+        bar = "#" * int(24 * have / self.total)
+        return f"runs {have}/{self.total} [{bar:<24}] {rate:6.1f} runs/s  elapsed {el:6.0f} s  left {left}"
+
+    def draw(self, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if self.tty and (force or now - self.last >= 0.2):
+            self.stream.write("\r" + self.text())
+            self.stream.flush()
+            self.last = now
+        elif not self.tty and (force or now - self.last >= 10.0):
+            self.stream.write(self.text() + "\n")
+            self.stream.flush()
+            self.last = now
+
+    def close(self) -> None:
+        if self.enabled:
+            self.draw(force=True)
+            if self.tty:
+                self.stream.write("\n")
+                self.stream.flush()
+
+
+def map_tasks(c: Any, fn: Callable[..., Any], tasks: list[Any], shared: tuple[Any, ...], key: Callable[[Any], str],
+              on_result: Callable[[Any, Any], None]) -> None:
+    """fn(task, *shared) for every task on the cluster; on_result(task, result) as they finish
+    (in this process). shared: scattered once to every worker."""
+    from distributed import as_completed
+    if not tasks:
+        return
+    scattered = [c.scatter(x, broadcast=True, hash=False) for x in shared]
+    futures = {}
+    for t in tasks:
+        f = c.submit(fn, t, *scattered, key=key(t), pure=False, retries=2)
+        futures[f] = t
+    try:
+        for f in as_completed(futures):
+            on_result(futures[f], f.result())
+            f.release()
+    except BaseException:
+        c.cancel(list(futures), force=True)
+        raise

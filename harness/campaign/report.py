@@ -1,0 +1,179 @@
+"""A campaign's figures and report.md (matplotlib, Agg, PNG written atomically).
+
+- ``histograms.png``: each metric's distribution over the runs, one colour per beta.
+- ``metric_vs_<param>.png`` in one grid ``metrics_vs_parameters.png``: each metric against each
+  sampled quantity (rows: metrics, columns: parameters), one colour per beta.
+- ``worst_runs.png``: the worst runs (and the worst case found) re-run: ||q_tilde||(t), |u_P|, |I_P|
+  on a log time axis.
+"""
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harness.campaign.spec import METRICS, Spec
+from harness.output.plots import power_label
+from harness.output.results import atomic_write_bytes, atomic_write_text
+from harness.system.layout import COLUMNS
+
+LABELS = {"max_q_tilde_deg": "max ||q_tilde|| [deg]", "q_tilde_T_deg": "||q_tilde(T)|| [deg]",
+          "peak_u_P_V": "peak |u_P| [V]", "peak_I_P_A": "peak |I_P| [A]"}
+LOG = {"peak_u_P_V", "peak_I_P_A", "q_tilde_T_deg"}
+
+
+def _figure(w: float, h: float) -> Any:
+    """Fixed margins, not tight_layout (which measured every label: most of the time)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(w, h), dpi=90)
+    fig.subplots_adjust(left=0.9 / w, right=1 - 0.2 / w, bottom=0.6 / h, top=1 - 0.5 / h, hspace=0.35, wspace=0.3)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Any, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _ok(records: list[dict[str, Any]], beta: float, key: str) -> np.ndarray:
+    return np.array([float(r[key]) for r in records if r["beta"] == beta and r.get("status") == "ok"
+                     and isinstance(r.get(key), (int, float))])
+
+
+def histograms(out: Path, spec: Spec, records: list[dict[str, Any]]) -> str:
+    fig = _figure(10, 6.5)
+    axes = fig.subplots(2, 2).ravel()
+    for a, m in zip(axes, METRICS):
+        for beta in spec.betas:
+            v = _ok(records, beta, m)
+            if not v.size:
+                continue
+            if m in LOG and np.all(v > 0):
+                bins = np.logspace(math.log10(v.min()), math.log10(v.max()) + 1e-12, 30)
+                a.set_xscale("log")
+            else:
+                bins = 30
+            a.hist(v, bins=bins, alpha=0.6, label=f"beta = {beta:g}")
+        a.set_xlabel(LABELS[m])
+        a.set_ylabel("runs")
+        a.legend(fontsize=8)
+    fig.suptitle(f"{spec.samples} samples x {len(spec.betas)} betas: distribution of each metric")
+    _save(fig, out / "histograms.png")
+    return "histograms.png"
+
+
+def scatter(out: Path, spec: Spec, records: list[dict[str, Any]]) -> str | None:
+    cols = spec.columns
+    if not cols:
+        return None
+    fig = _figure(2.6 * len(cols) + 1, 2.3 * len(METRICS) + 0.6)
+    axes = np.atleast_2d(fig.subplots(len(METRICS), len(cols), squeeze=False))
+    for i, m in enumerate(METRICS):
+        for j, col in enumerate(cols):
+            a = axes[i, j]
+            for beta in spec.betas:
+                rs = [r for r in records if r["beta"] == beta and r.get("status") == "ok"]
+                a.scatter([r[col] for r in rs], [r[m] for r in rs], s=4, alpha=0.5, label=f"beta = {beta:g}")
+            if m in LOG:
+                a.set_yscale("log")
+            if i == len(METRICS) - 1:
+                a.set_xlabel(col)
+            if j == 0:
+                a.set_ylabel(LABELS[m], fontsize=8)
+            if i == 0 and j == 0:
+                a.legend(fontsize=7)
+    fig.suptitle("each metric against each sampled quantity")
+    _save(fig, out / "metrics_vs_parameters.png")
+    return "metrics_vs_parameters.png"
+
+
+def worst_figure(out: Path, worst: list[dict[str, Any]]) -> str | None:
+    runs = [w for w in worst if "rows" in w]
+    if not runs:
+        return None
+    col = {c: i for i, c in enumerate(COLUMNS)}
+    fig = _figure(11, 8)
+    axes = fig.subplots(3, 1, sharex=True)
+    for w in runs:
+        r = np.asarray(w["rows"])
+        t = r[:, col["t"]]
+        keep = t > 0
+        axes[0].plot(t[keep], np.degrees(r[keep, col["q_tilde_norm"]]), label=w["label"])
+        axes[1].plot(t[keep], np.max(np.abs(r[keep][:, [col["u_P[1]"], col["u_P[2]"]]]), axis=1))
+        axes[2].plot(t[keep], np.max(np.abs(r[keep][:, [col["I_P[1]"], col["I_P[2]"]]]), axis=1))
+    axes[0].set_ylabel("||q_tilde|| [deg]")
+    axes[1].set_ylabel("max_i |u_P,i| [V]")
+    axes[2].set_ylabel("max_i |I_P,i| [A]")
+    for a in axes:
+        a.set_xscale("log")
+        a.xaxis.set_major_formatter(power_label)
+    axes[1].set_yscale("log")
+    axes[2].set_yscale("log")
+    axes[2].set_xlabel("t [s] (log)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("the worst runs, re-run")
+    _save(fig, out / "worst_runs.png")
+    return "worst_runs.png"
+
+
+def stats(spec: Spec, records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    rows = []
+    for beta in spec.betas:
+        rs = [r for r in records if r["beta"] == beta]
+        row: dict[str, Any] = {"beta": beta, "runs": len(rs)}
+        for s in ("ok", "diverged", "failed"):
+            row[s] = sum(1 for r in rs if r.get("status") == s)
+        for m in METRICS:
+            v = _ok(records, beta, m)
+            row[m] = {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())} if v.size else None
+        if any("bound_ok" in r for r in rs):
+            row["bound_ok"] = sum(1 for r in rs if r.get("bound_ok") is True)
+        if any("thm2_default" in r for r in rs):
+            row["thm2_default"] = sum(1 for r in rs if r.get("thm2_default") is True)
+        rows.append(row)
+    return rows
+
+
+def _g(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
+def write(out: Path, spec: Spec, records: list[dict[str, Any]], worst: list[dict[str, Any]],
+          wc: dict[str, Any] | None) -> dict[str, Any]:
+    """The figures, report.md; the summary's analysis fields."""
+    figs = [f for f in (histograms(out, spec, records), scatter(out, spec, records), worst_figure(out, worst)) if f]
+    st = stats(spec, records)
+    lines = [f"# Robustness campaign {spec.digest()[:12]}", "",
+             f"{spec.samples} samples ({spec.method}, seed {spec.seed}) x betas {spec.betas}, {spec.coupling} coupling, "
+             f"T = {spec.base['T']:g} s, base scenario `{spec.raw['base']}`.", "",
+             "Sampled: " + (", ".join(f"`{d.column}` in [{d.lo:.6g}, {d.hi:.6g}]" for d in spec.dims) or "nothing"), "",
+             "| beta | runs | ok | diverged | failed | " + " | ".join(f"{LABELS[m]} min / median / max" for m in METRICS) + " |",
+             "|" + " --- |" * (5 + len(METRICS))]
+    for r in st:
+        cells = [" / ".join(_g(r[m][k]) for k in ("min", "median", "max")) if r[m] else "-" for m in METRICS]
+        lines.append(f"| {r['beta']:g} | {r['runs']} | {r['ok']} | {r['diverged']} | {r['failed']} | " + " | ".join(cells) + " |")
+    lines += ["", "## The worst runs (re-run)", "",
+              "| run | status | max \\|\\|q_tilde\\|\\| [deg] | \\|\\|q_tilde(T)\\|\\| [deg] | peak \\|u_P\\| [V] | "
+              "peak \\|I_P\\| [A] | delta of (40) | Theorem 2 (default reading) |", "|" + " --- |" * 8]
+    for w in worst:
+        thm = ("holds" if w.get("thm2_default") else f"fails: {w.get('thm2_failing', '')}") if "thm2_default" in w else "-"
+        lines.append(f"| {w['label']} | {w['status']} {w.get('reason', '')} | {_g(w.get('max_q_tilde_deg', '-'))} | "
+                     f"{_g(w.get('q_tilde_T_deg', '-'))} | {_g(w.get('peak_u_P_V', '-'))} | {_g(w.get('peak_I_P_A', '-'))} | "
+                     f"{_g(w.get('delta', '-'))} | {thm} |")
+    if wc and wc.get("best"):
+        b = wc["best"]
+        lines += ["", "## Worst case found", "",
+                  f"Nelder-Mead from the {len(wc['searches'])} worst sample(s), maximising `{wc['metric']}`: "
+                  f"{_g(b['value'])} at beta = {b['beta']:g} (the start had {_g(b['start_value'])}, "
+                  f"{b['evaluations']} co-simulations):", ""]
+        lines += [f"- `{c}` = {v!r}" for c, v in zip(spec.columns, b["values"])]
+    lines += [""] + [f"![{f}]({f})" for f in figs] + [""]
+    atomic_write_text(out / "report.md", "\n".join(lines))
+    return {"per_beta": st, "worst_runs": [{k: v for k, v in w.items() if k != "rows"} for w in worst],
+            "worst_case": wc.get("best") if wc else None, "figures": figs}

@@ -1,0 +1,208 @@
+"""``python -m harness campaign SPEC -o OUT``: the samples on Dask, then the analysis.
+
+1. The spec is read and checked against both FMUs (unknown parameter, a range outside the FMU's
+   allowed range, negative samples: CampaignError, exit 2, before anything runs).
+2. OUT/campaign.json is written (or checked: same digest and FMUs, else refused); the runs on
+   disk are skipped, the others are sent to the cluster one task per sample (every missing beta
+   of that sample; the bound's constants, when asked for, computed once per sample).
+3. Each finished run is written to OUT/runs/ (atomically) before it is counted.
+4. With every run on disk: samples.csv, the worst-case search (worst_case.json, kept on resume),
+   the worst runs re-run with their rows, the figures, summary.json and report.md.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from harness.campaign import engine, store
+from harness.campaign.spec import METRICS, CampaignError, Spec, parse, read
+from harness.campaign.worker import FmuBlob, Task, run_sample, run_with_rows
+from harness.campaign.worst import search
+from harness.output.results import atomic_write_text
+from harness.system.errors import InputError
+from harness.system.pair import open_fmu
+
+
+@dataclass
+class Options:
+    spec: str
+    out: Path
+    plant: str
+    controller: str
+    workers: int
+    scheduler: str | None = None
+    coupling: str | None = None
+    bound: bool | None = None
+    theorem2: bool | None = None
+    progress: bool | None = None
+    analyse: bool = True           # False: only the samples (samples.csv), no search, figures, report
+    log: Callable[[str], None] = print
+
+
+def fmu_parameters(path: str, kind: str) -> dict[str, dict[str, float]]:
+    """{name: {start, min, max}} of the FMU's Real parameters."""
+    fmu = open_fmu(path, kind, f"{kind}_campaign")
+    try:
+        out = {}
+        for v in fmu.variables("parameter"):
+            if v.type != "Real":
+                continue
+            lo = float(v.min) if v.min is not None else -float("inf")
+            hi = float(v.max) if v.max is not None else float("inf")
+            out[v.name] = {"start": float(v.start) if v.start is not None else 0.0, "min": lo, "max": hi}
+        return out
+    finally:
+        fmu.free()
+
+
+def load(opts: Options) -> Spec:
+    raw, base_dir = read(opts.spec)
+    if opts.bound is not None or opts.theorem2 is not None:
+        a = dict(raw.get("analysis", {})) if isinstance(raw.get("analysis", {}), dict) else {}
+        if opts.bound is not None:
+            a["bound"] = opts.bound
+        if opts.theorem2 is not None:
+            a["theorem2"] = opts.theorem2
+        raw = {**raw, "analysis": a}
+    try:
+        params = {"plant": fmu_parameters(opts.plant, "plant"), "controller": fmu_parameters(opts.controller, "controller")}
+    except InputError as exc:
+        raise CampaignError(str(exc)) from None
+    return parse(raw, str(opts.spec), base_dir, params, opts.coupling)
+
+
+def run_samples(opts: Options, spec: Spec, blobs: tuple[FmuBlob, FmuBlob], c: Any) -> tuple[int, int]:
+    """Every missing run of the spec onto disk; (runs skipped, runs done now)."""
+    values = spec.sample_values()
+    have = store.finished(opts.out)
+    tasks = []
+    for i, vals in enumerate(values):
+        missing = tuple(b for k, b in enumerate(spec.betas) if (i, k) not in have)
+        if missing:
+            tasks.append(Task(i, tuple(vals), missing, spec, bool(spec.analysis["bound"]), bool(spec.analysis["theorem2"])))
+    total = len(values) * len(spec.betas)
+    skipped = sum(1 for i in range(len(values)) for k in range(len(spec.betas)) if (i, k) in have)
+    bar = engine.Bar(total, skipped, opts.progress)
+    k_of = {b: k for k, b in enumerate(spec.betas)}
+
+    def on_result(task: Task, records: list[dict[str, Any]]) -> None:
+        for r in records:
+            store.write_run(opts.out, k_of[r["beta"]], r)
+            bar.add(1)
+
+    digest = spec.digest()[:12]
+    try:
+        engine.map_tasks(c, run_sample, tasks, blobs, lambda t: f"campaign-{digest}-sample-{t.sample}", on_result)
+    finally:
+        bar.close()
+    return skipped, total - skipped
+
+
+def metric_of(r: dict[str, Any], metric: str) -> float:
+    v = r.get(metric)
+    return float(v) if r.get("status") == "ok" and isinstance(v, (int, float)) else -float("inf")
+
+
+def worst_runs(records: list[dict[str, Any]], metric: str, n: int) -> list[dict[str, Any]]:
+    """The n runs with the largest metric (diverged and failed runs first: they are the worst)."""
+    bad = [r for r in records if r.get("status") != "ok"]
+    ok = sorted((r for r in records if r.get("status") == "ok"), key=lambda r: (-metric_of(r, metric), r["sample"], r["beta"]))
+    return (bad + ok)[:n]
+
+
+def worst_case(opts: Options, spec: Spec, records: list[dict[str, Any]], blobs: tuple[FmuBlob, FmuBlob],
+               c: Any) -> dict[str, Any] | None:
+    """The search of the box from the worst samples (kept in worst_case.json for a resume)."""
+    wc = spec.worst_case
+    if not spec.dims or wc["starts"] == 0 or wc["max_evals"] == 0:
+        return None
+    path = opts.out / "worst_case.json"
+    if path.is_file():
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+            if doc.get("digest") == spec.digest():
+                return doc
+        except (OSError, ValueError):
+            pass
+    units = spec.unit_points()
+    ok = [r for r in records if r.get("status") == "ok"]
+    starts = [{"sample": r["sample"], "beta": r["beta"], "u": units[r["sample"]].tolist(),
+               "value": metric_of(r, wc["metric"])} for r in worst_runs(ok, wc["metric"], wc["starts"])]
+    found: list[dict[str, Any]] = []
+    engine.map_tasks(c, _search_task, [(spec, s, wc["metric"], wc["max_evals"]) for s in starts], blobs,
+                     lambda t: f"campaign-{spec.digest()[:12]}-search-{t[1]['sample']}-{t[1]['beta']!r}",
+                     lambda t, res: found.append(res))
+    found.sort(key=lambda x: (-x["value"], x["start_sample"]))
+    doc = {"digest": spec.digest(), "metric": wc["metric"], "searches": found, "best": found[0] if found else None}
+    atomic_write_text(path, json.dumps(store.clean(doc), indent=1) + "\n")
+    return doc
+
+
+def _search_task(t: tuple[Any, ...], plant: FmuBlob, controller: FmuBlob) -> dict[str, Any]:
+    spec, start, metric, max_evals = t
+    return search(spec, start, metric, max_evals, plant, controller)
+
+
+def _rows_task(t: tuple[Any, ...], plant: FmuBlob, controller: FmuBlob) -> dict[str, Any]:
+    spec, label, values, beta = t
+    return {"label": label, **run_with_rows(spec, values, beta, plant, controller)}
+
+
+def rerun_worst(spec: Spec, records: list[dict[str, Any]], wc: dict[str, Any] | None, values: list[list[float]],
+                blobs: tuple[FmuBlob, FmuBlob], c: Any) -> list[dict[str, Any]]:
+    """The worst runs (and the search's best) again, with rows, bound terms and hypotheses."""
+    metric = spec.worst_case["metric"]
+    todo = [(spec, f"sample {r['sample']}, beta = {r['beta']:g}", tuple(values[r["sample"]]), r["beta"])
+            for r in worst_runs(records, metric, int(spec.analysis["worst"]))]
+    if wc and wc.get("best"):
+        b = wc["best"]
+        todo.append((spec, f"worst case found (from sample {b['start_sample']}), beta = {b['beta']:g}",
+                     tuple(b["values"]), b["beta"]))
+    got: dict[str, dict[str, Any]] = {}
+    engine.map_tasks(c, _rows_task, todo, blobs, lambda t: f"campaign-{spec.digest()[:12]}-rows-{t[1]}",
+                     lambda t, res: got.__setitem__(t[1], res))
+    return [got[t[1]] for t in todo]
+
+
+def run(opts: Options) -> dict[str, Any]:
+    """The whole campaign; its summary (also in OUT/summary.json)."""
+    t0 = time.perf_counter()
+    spec = load(opts)
+    blobs = (FmuBlob.of(opts.plant), FmuBlob.of(opts.controller))
+    meta = {"digest": spec.digest(), "spec": spec.raw, "coupling": spec.coupling, "samples": spec.samples,
+            "betas": spec.betas, "columns": spec.columns, "fmus": {"plant": blobs[0].sha256, "controller": blobs[1].sha256}}
+    store.prepare(opts.out, meta)
+    n_runs = spec.samples * len(spec.betas)
+    where = opts.scheduler or f"a local Dask cluster of {opts.workers} worker(s)"
+    opts.log(f"campaign {spec.digest()[:12]}: {spec.samples} sample(s) x {len(spec.betas)} beta(s) = {n_runs} runs, "
+             f"{spec.coupling} coupling, on {where} -> {opts.out}")
+    with engine.client(opts.scheduler, opts.workers) as c:
+        skipped, ran = run_samples(opts, spec, blobs, c)
+        t_runs = time.perf_counter() - t0
+        opts.log(f"runs: {ran} run now, {skipped} already on disk ({t_runs:.1f} s)")
+        values = spec.sample_values()
+        records = store.write_samples(opts.out, spec.columns, values, spec.betas)
+        summary: dict[str, Any] = {"digest": spec.digest(), "spec": spec.raw, "coupling": spec.coupling,
+                                   "runs": n_runs, "ran_now": ran, "skipped": skipped, "samples_wall_s": t_runs,
+                                   "engine": opts.scheduler or f"LocalCluster({opts.workers})"}
+        if opts.analyse:
+            t1 = time.perf_counter()
+            wc = worst_case(opts, spec, records, blobs, c)
+            t2 = time.perf_counter()
+            worst = rerun_worst(spec, records, wc, values, blobs, c)
+            t3 = time.perf_counter()
+            from harness.campaign import report
+            summary.update(report.write(opts.out, spec, records, worst, wc))
+            summary["analysis_wall_s"] = {"worst_case_search": t2 - t1, "worst_runs": t3 - t2,
+                                          "report": time.perf_counter() - t3}
+            opts.log("analysis: worst-case search {:.1f} s, worst runs re-run {:.1f} s, figures and report {:.1f} s"
+                     .format(*summary["analysis_wall_s"].values()))
+    summary["wall_s"] = time.perf_counter() - t0
+    atomic_write_text(opts.out / "summary.json", json.dumps(store.clean(summary), indent=1) + "\n")
+    return summary
+
+
+__all__ = ["METRICS", "Options", "run"]
