@@ -13,7 +13,6 @@ run becomes its status ("diverged" or "failed") with a one-line reason; the task
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -27,9 +26,6 @@ from harness.execution.case import Simulated, simulate
 from harness.execution.scenario import ScenarioError, from_dict
 from harness.output.results import atomic_write_bytes
 from harness.system.errors import DivergenceError, MasterError
-
-DEG = 180.0 / math.pi
-
 
 @dataclass(frozen=True)
 class FmuBlob:
@@ -76,9 +72,9 @@ def metrics(sim: Simulated) -> dict[str, Any]:
     s = sim.summary
     ex = s["extrema"]
     out: dict[str, Any] = {
-        "max_q_tilde_deg": float(ex["max_q_tilde_norm"]) * DEG,
+        "max_q_tilde_deg": float(ex["max_q_tilde_norm_deg"]),
         "t_max_q_tilde_s": float(ex["t_max_q_tilde_norm"]),
-        "q_tilde_T_deg": float(ex["q_tilde_norm_T"]) * DEG,
+        "q_tilde_T_deg": float(ex["q_tilde_norm_T_deg"]),
         "peak_u_P_V": float(max(ex["peak_abs_u_P"])),
         "peak_I_P_A": float(max(ex["peak_abs_I_P"])),
     }
