@@ -514,12 +514,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition")
     p.add_argument("--reps", type=int, default=5, help="repetitions per master (at least 5 for the issue)")
     p.add_argument("--beta", type=float, default=2.0)
-    p.add_argument("--only", help=f"comma-separated subset of {', '.join(MASTERS + tuple(END_TO_END))}")
+    p.add_argument("--only", help=f"comma-separated subset of {', '.join(MASTERS + tuple(END_TO_END))}, campaign "
+                                  "(the campaign engine: harness/tools/campaign_bench.py; not in the default run)")
     p.add_argument("--paper-runs", type=int, default=3, help="runs of each end-to-end paper (0: none)")
     p.add_argument("--dostep-calls", type=int, default=1_000_000)
+    p.add_argument("--campaign-samples", type=int, default=100,
+                   help="samples (x 2 betas) of the campaign engine's scaling and overhead runs (--only campaign)")
+    p.add_argument("--campaign-full", type=int, default=1000,
+                   help="samples of the campaign acceptance run (0: none)")
     a = p.parse_args(argv)
-    res = run_bench(a.steps, a.reps, a.beta, [x for x in a.only.split(",") if x] if a.only else None,
-                    a.dostep_calls, paper_runs=a.paper_runs)
+    only = [x for x in a.only.split(",") if x] if a.only else None
+    res: dict[str, Any] = {}
+    if only and "campaign" in only:
+        from harness.tools.campaign_bench import run_campaign_bench
+        res["campaign"] = run_campaign_bench(a.campaign_samples, a.campaign_full, lambda s: print(s, flush=True))
+        only = [x for x in only if x != "campaign"]
+    if only is None or only:
+        res.update(run_bench(a.steps, a.reps, a.beta, only, a.dostep_calls, paper_runs=a.paper_runs))
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")
