@@ -146,7 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--coupling", choices=coupling.NAMES,
                         help="coupling scheme (default: the scenario's, gauss-seidel): explicit Gauss-Seidel "
                              "below h_lim; Jacobi (libcosim's) below about h_lim/2; newton: strong coupling "
-                             "with rollback, macro steps up to min(step.newton_max_factor h_lim, step.newton_max_h)")
+                             "with rollback, error-controlled macro steps (--rtol, --atol)")
+        sp.add_argument("--rtol", type=_positive("--rtol"), metavar="R",
+                        help="with --coupling newton: the relative tolerance of the error-controlled macro "
+                             "steps (default: the scenario's step.rtol, 1e-2)")
+        sp.add_argument("--atol", type=_positive("--atol"), metavar="A",
+                        help="with --coupling newton: the absolute tolerance, times each signal's scale "
+                             "(default: the scenario's step.atol, 1e-6)")
         sp.add_argument("--loop", choices=coupling.LOOPS,
                         help="the compiled stepping loop (default) or the pure Python "
                              "reference loop (bitwise the same results)")
@@ -398,7 +404,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
                                cases=[c for c in args.cases.split(",") if c] if args.cases else None,
                                h=args.h, h_fraction=args.h_fraction,
                                allow_unstable=True if args.allow_unstable_step else None,
-                               coupling=args.coupling)
+                               coupling=args.coupling, rtol=args.rtol, atol=args.atol)
     out = Path(args.out) if args.out else DEFAULT_RESULTS / (default_name or scen.name)
     fmus = pair.check_fmus(args.plant, args.controller)
     prepare_out(out)

@@ -51,6 +51,9 @@ def case(name: str, group: str, beta: float, qt: np.ndarray, ctrl: dict[str, flo
     t = np.linspace(0.0, T, N)
     qd, qdd = TRAJ.evaluate(t)
     data = {c: np.zeros(N) for c in COLUMNS}
+    decay = np.exp(-t / 0.01)   # an electrical transient: u_P, I_P
+    data.update({"u_P[1]": 100.0 * decay + 10.0, "u_P[2]": -50.0 * decay + 5.0, "I_P[1]": 3.0 * decay + 1.0,
+                 "I_P[2]": 2.0 - decay})
     data.update({"t": t, "q_d[1]": qd[:, 0], "q_d[2]": qd[:, 1], "q_d_dot[1]": qdd[:, 0], "q_d_dot[2]": qdd[:, 1],
                  "q[1]": qd[:, 0] + qt[:, 0], "q[2]": qd[:, 1] + qt[:, 1], "q_tilde_norm": np.linalg.norm(qt, axis=1)})
     n = data["q_tilde_norm"]
@@ -94,14 +97,31 @@ def make(betas: tuple[float, ...] = (2.0, 4.0), *, gamma_0: float | None = None,
 
 @pytest.fixture
 def mono(monkeypatch: pytest.MonkeyPatch) -> dict[str, float]:
-    """The monolithic reference: q_tilde / (1 + r[case]) (r = 0.5 % unless set)."""
+    """The monolithic reference: q_tilde / (1 + r[case]) (r = 0.5 % unless set); u_P, I_P
+    divided by 1 + r[(case, signal)] on the window (r[(case, signal, "from")], 10 times later)
+    or everywhere (2 % unless set); r[(case, "abs")]: the reference's u_P[1] on [0.5, 0.6] s is
+    |u_P[1]| of the co-simulation."""
     from harness.paper import monolithic
-    r: dict[str, float] = {}
+    r: dict[Any, Any] = {}
 
     def fake(c: Any, t: np.ndarray) -> dict[str, np.ndarray]:
         d = c.data
         qt = np.column_stack([d["q[1]"] - d["q_d[1]"], d["q[2]"] - d["q_d[2]"]])
-        return {"q_tilde": qt / (1 + r.get(c.name, 0.005))}
+        out = {"q_tilde": qt / (1 + r.get(c.name, 0.005))}
+        for base in ("u_P", "I_P"):
+            cols = []
+            for i in (1, 2):
+                name = f"{base}[{i}]"
+                x = np.asarray(d[name], dtype=float).copy()
+                a = r.get((c.name, name, "from"))
+                w = np.ones(t.size, dtype=bool) if a is None else (t >= a) & (t <= 10 * a)
+                x[w] = x[w] / (1 + r.get((c.name, name), 0.02))
+                cols.append(x)
+            out[base] = np.column_stack(cols)
+        if r.get((c.name, "abs")):
+            w = (t >= 0.5) & (t <= 0.6)
+            out["u_P"][w, 0] = np.abs(out["u_P"][w, 0])
+        return out
 
     monkeypatch.setattr(monolithic, "simulate_case", fake)
     return r
@@ -158,6 +178,37 @@ def test_corollary_1_still_decreasing(mono: dict[str, float], bump: float, fails
 def test_monolithic_agreement_one_percent(mono: dict[str, float], r: float, fails: bool) -> None:
     mono["zero_beta4"] = r
     assert failing(make()) == (["monolithic agreement"] if fails else [])
+
+
+@pytest.mark.parametrize("signal", ["u_P[2]", "I_P[1]"])
+@pytest.mark.parametrize("window", [1e-4, 1e-2, 1.0])
+@pytest.mark.parametrize("r, fails", [(0.0495, False), (0.0505, True)])
+def test_monolithic_agreement_electrical_five_percent_per_window(mono: dict, signal: str, window: float,
+                                                                  r: float, fails: bool) -> None:
+    """A deviation r of one signal in one decade window only (the last one ends at T = 2 s):
+    the electrical check alone rejects it above 5 % of the window's largest |value|."""
+    mono[("caption_beta4", signal, "from")] = window
+    mono[("caption_beta4", signal)] = r
+    # err / max|x_mono| on the window = r (x_mono = x / (1 + r)); at the window's edges both apply
+    assert failing(make()) == (["monolithic agreement, electrical"] if fails else [])
+
+
+@pytest.mark.parametrize("reference_alternates, fails", [(False, True), (True, False)])
+def test_monolithic_agreement_electrical_sign_alternation(mono: dict, reference_alternates: bool,
+                                                         fails: bool) -> None:
+    """u_P[1] of the co-simulation alternates in sign from row to row over [0.5, 0.6] s at 1 % of
+    the window's largest |value| (so inside 5 % of the monolithic solution): rejected when the
+    monolithic u_P[1] does not alternate there (it is |u_P[1]|), accepted when it does too."""
+    c = make()
+    d = next(x for x in c.cases if x.name == "caption_beta4").data
+    t = d["t"]
+    w = np.flatnonzero((t >= 0.5) & (t <= 0.6))
+    u = np.asarray(d["u_P[1]"], dtype=float).copy()
+    u[w] = 0.1 * (-1.0) ** np.arange(w.size)   # u_P[1] is about 10 V on [0.1, 1] s
+    d["u_P[1]"] = u
+    mono[("caption_beta4", "u_P[1]")] = 0.0
+    mono[("caption_beta4", "abs")] = not reference_alternates
+    assert failing(c) == (["monolithic agreement, electrical"] if fails else [])
 
 
 def _default_required(ctrl: dict[str, float], gain: str) -> float:

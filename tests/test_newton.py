@@ -23,6 +23,7 @@ from harness.execution.scenario import load_scenario
 MULT = 300.0  # macro step / h_lim
 from harness.coupling.kernels import build as kernel_build
 from harness.observe import observers
+from harness.system import layout
 
 
 def simulate(plan, h_first: float, h_max: float, record_every_step: bool = False) -> case_run.Simulated:  # noqa: ANN001
@@ -32,8 +33,11 @@ def simulate(plan, h_first: float, h_max: float, record_every_step: bool = False
     return case_run.simulate(plan, record_every_step=record_every_step)
 
 
-def plans(tmp: Path, T: float, betas: list[float], cases: list[str], loop: str = "c") -> list[CasePlan]:
+def plans(tmp: Path, T: float, betas: list[float], cases: list[str], loop: str = "c",
+          coupling: str | None = None) -> list[CasePlan]:
     sc = load_scenario(None)
+    if coupling:
+        sc.data["step"]["coupling"] = coupling
     sc.data["T"] = T
     sc.data["betas"] = betas
     sc.data["cases"] = [c for c in sc.data["cases"] if c["name"] in cases]
@@ -64,8 +68,10 @@ def test_the_newton_master_matches_the_monolithic_solution(tmp_path: Path) -> No
         err = np.max(np.linalg.norm(qt - mono["q_tilde"], axis=1))
         assert err <= 0.01 * np.max(np.linalg.norm(mono["q_tilde"], axis=1)), plan.name
         c = sim.summary["counts"]
-        # far fewer plant steps than the explicit master at its default step
-        assert c["plant_steps"] * 50 < plan.n_steps, c
+        # fewer plant steps than the explicit master at its default step, even over the first 0.6 s
+        # (the electrical transient, where the error control keeps the macro steps short; over the
+        # paper's 5 s the ratio is above 100: the bench)
+        assert c["plant_steps"] * 5 < plan.n_steps, c
 
 
 def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) -> None:
@@ -170,13 +176,15 @@ def test_the_c_kernel_equals_the_python_reference_bitwise(tmp_path: Path) -> Non
     for plan in plans(tmp_path, 0.05, [2.0, 10.0], ["zero", "caption"]):
         out = both(plan)
         assert_same(out)
-        assert out["c"].summary["counts"]["macro_steps"] == out["c"].rows.shape[0] - 1
+        c = out["c"].summary["counts"]
+        assert c["macro_steps"] >= out["c"].rows.shape[0] - 1 and c["rejections"] > 0
 
 
 def test_the_c_kernel_equals_the_python_reference_with_halvings(tmp_path: Path,
                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(newton, "MAX_ITER", 2)  # too few iterations for the long steps: they are halved
     plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
+    plan.options = {"fixed": True}   # fixed macro steps of MULT h_lim (both(): h_first, h_max)
     out = both(plan)
     assert_same(out)
     assert out["c"].summary["counts"]["halvings"] >= 5
@@ -349,8 +357,15 @@ def test_the_csv_rows_are_a_subset_of_every_macro_step(tmp_path: Path) -> None:
     plan.max_rows, plan.max_dt, plan.log_per_decade = 5, 0.01, 1  # rows 10 ms or a factor 10 apart
     full = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim, record_every_step=True)
     rec = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
-    k = observers.time_rule(full.rows[:, 0], plan.T, plan.max_rows, plan.max_dt, plan.log_per_decade)
+    x = full.rows[:, [layout.COL[c] for c in observers.MOVING]]
+    k = observers.time_rule(full.rows[:, 0], plan.T, plan.max_rows, plan.max_dt, plan.log_per_decade, x)
     assert np.array_equal(rec.rows, full.rows[k]) and rec.rows.shape[0] < full.rows.shape[0]
+    # every kept row: by time, or an electrical signal moved by more than MOVE since the last kept one
+    kept = full.rows[k]
+    for j in range(1, len(k) - 1):
+        by_time = kept[j, 0] - kept[j - 1, 0] >= plan.T / plan.max_rows or kept[j, 0] >= 10 * kept[j - 1, 0]
+        a, b = x[k[j]], x[k[j - 1]]
+        assert by_time or np.any(np.abs(a - b) > observers.MOVE * np.maximum(np.abs(a), np.abs(b)))
     assert rec.summary["extrema"] == full.summary["extrema"]  # over every step either way
     assert rec.summary["h"] == full.summary["h"]
 
@@ -369,3 +384,135 @@ def test_a_fixed_macro_step_from_the_first_step_on(tmp_path: Path) -> None:
     assert np.diff(grow.rows[:, 0])[0] < 1e-4  # the other policy starts at h_lim
     qt = lambda s: np.hypot(*(s.rows[-1, 5:7] - s.rows[-1, 1:3]))  # noqa: E731
     assert abs(qt(sim) - qt(grow)) <= 0.01 * np.max(sim.rows[:, 15])
+
+
+# ------------------------------------------------------------------ error control (step doubling)
+
+def controlled(plan: CasePlan, h_first: float | None = None, **run_options) -> case_run.Simulated:  # noqa: ANN003
+    """One Newton case with the default error control (h_first: the first attempt's step)."""
+    plan.coupling = "newton"
+    if h_first is not None:
+        plan.options = {**plan.options, "h_first": h_first}
+    return case_run.simulate(plan, record_every_step=True, **run_options)
+
+
+@pytest.mark.parametrize("loop", ["c", "python"])
+def test_a_step_with_a_large_error_estimate_is_rejected_and_redone_smaller(tmp_path: Path, loop: str) -> None:
+    """The first attempt's error estimate forced to infinity: it is rejected, both FMUs are
+    rolled back to t = 0 and the step is redone FAC_MIN times shorter; what follows is bitwise
+    what a fresh run does from the initial state with that first step (the redone attempt has
+    the same error estimate in both, so both accept or both reject it alike): the same first
+    accepted macro steps."""
+    def new_plan() -> CasePlan:
+        return plans(tmp_path, 0.002, [2.0], ["zero"], loop=loop, coupling="newton")[0]
+
+    base = controlled(new_plan())
+    h0 = new_plan().options["h_first"]
+    forced = controlled(new_plan(), force_reject=0)
+    H = newton.FAC_MIN * h0
+    assert forced.summary["counts"]["rejections"] >= 1
+    assert forced.rows[1, 0] == H / 2.0 and forced.rows[2, 0] == H   # redone and accepted: its two halves
+    assert base.rows[2, 0] > H                                         # unforced, the first step is longer
+    fresh = controlled(new_plan(), h_first=H)
+    assert np.array_equal(forced.rows[:3], fresh.rows[:3])
+
+
+def test_a_forced_rejection_later_in_the_run_is_the_same_in_both_loops(tmp_path: Path) -> None:
+    out = {}
+    for loop in ("c", "python"):
+        plan = plans(tmp_path, 0.003, [10.0], ["caption"], loop=loop, coupling="newton")[0]
+        out[loop] = controlled(plan, force_reject=40)
+        base = controlled(plans(tmp_path, 0.003, [10.0], ["caption"], loop=loop, coupling="newton")[0])
+        assert not np.array_equal(out[loop].rows[-1], base.rows[-1])  # the rejection changed the run
+    assert_same(out)
+
+
+def test_the_rollback_of_an_attempt_restores_both_fmus_bitwise(tmp_path: Path) -> None:
+    """attempt, restore_attempt, attempt again with a shorter step: the same results as that
+    shorter attempt from the initial state of a fresh pair (and the FMUs' outputs after it)."""
+    def start(plan: CasePlan, suffix: str):  # noqa: ANN202
+        cp = pair.initialise(plan, suffix)
+        nm = newton.NewtonMaster(cp, plan.make_trajectory())
+        y = nm.plant_outputs()
+        ref = newton.point_reference(nm.traj, 0.0)
+        nm.C.slave.setReal(nm.c_in, [*y[2:4], *y[4:6], *ref])
+        out = list(nm.C.slave.getReal(nm.c_out))
+        return cp, nm, y, out, ref
+
+    plan = plans(tmp_path, 0.05, [10.0], ["caption"])[0]
+    tol = newton.Tolerance.of(newton.RTOL, newton.ATOL)
+    H = 200 * plan.h_lim
+    cp, nm, y, out, ref = start(plan, "_a")
+    cp2, nm2, y2, out2, ref2 = start(plan, "_b")
+    try:
+        M = newton.magnitudes(y, out, ref)
+        first = nm.attempt(0.0, H, out[:2], y, M, ref, tol)
+        assert first is not None and first[0] > 1.0    # 200 h_lim at beta = 10: far above the tolerance
+        nm.restore_attempt()
+        redo = nm.attempt(0.0, H / 8, out[:2], y, M, ref, tol)
+        again = nm2.attempt(0.0, H / 8, out2[:2], y2, newton.magnitudes(y2, out2, ref2), ref2, tol)
+        assert redo is not None and redo == again
+        assert nm.plant_outputs() == nm2.plant_outputs()
+        assert list(nm.C.slave.getReal(nm.c_out)) == list(nm2.C.slave.getReal(nm2.c_out))
+    finally:
+        for m, c in ((nm, cp), (nm2, cp2)):
+            m.free()
+            c.free()
+
+
+def _stiff_run(rtol: float, lam: float = 1e4, T: float = 1.0):  # noqa: ANN202
+    """y' = -lam (y - cos t) - sin t, y(0) = 2: y = cos t + e^(-lam t), by implicit Euler with
+    step doubling and newton.StepControl (the controller of the Python loop, which the kernel's
+    control() mirrors). Returns (t, y, worst error relative to rtol (1 + |y|), steps, rejections, H)."""
+    def be(t0: float, y0: float, h: float) -> float:
+        t1 = t0 + h
+        return (y0 + h * (lam * math.cos(t1) - math.sin(t1))) / (1.0 + h * lam)
+
+    ctl = newton.StepControl(h_max=0.1)
+    t, y, H = 0.0, 2.0, 1e-7
+    ts, ys, hs, rejections = [t], [y], [], 0
+    while t < T * (1 - 1e-14):
+        Hs = min(H, T - t)
+        big = be(t, y, Hs)
+        mid = be(t, y, Hs / 2.0)
+        end = be(t + Hs / 2.0, mid, Hs / 2.0)
+        err = abs(end - big) / (rtol * max(abs(end), abs(y)) + rtol * 1e-3)
+        ok, H = ctl.propose(Hs, err)
+        if not ok:
+            rejections += 1
+            continue
+        t, y = t + Hs, end
+        ts.append(t)
+        ys.append(y)
+        hs.append(Hs)
+    ts, ys = np.array(ts), np.array(ys)
+    exact = np.cos(ts) + np.exp(-lam * ts)
+    return ts, ys, float(np.max(np.abs(ys - exact) / (1 + np.abs(exact)))), len(hs), rejections, np.array(hs)
+
+
+import math  # noqa: E402
+
+
+def test_the_step_controller_on_a_stiff_scalar_problem() -> None:
+    """The controller follows the fast transient (steps of about 1/lam and shorter), then grows
+    the step by orders of magnitude once it has decayed; the error against the exact solution
+    shrinks with the tolerance. Implicit Euler's local error is O(H^2) and the controller holds
+    it at rtol per step, so H ~ sqrt(rtol) and the global error O(H) ~ sqrt(rtol) (measured:
+    0.11-0.12 sqrt(rtol), 3x per decade)."""
+    res = {r: _stiff_run(r) for r in (1e-2, 1e-3, 1e-4)}
+    for rtol, (t, y, err, n, rej, hs) in res.items():
+        assert err <= 0.2 * math.sqrt(rtol), (rtol, err)
+        assert hs[: max(1, np.searchsorted(t, 1e-4))].min() < 1e-4   # inside the transient (1/lam = 1e-4 s)
+        assert hs.max() > 100 * (1 / 1e4)                            # after it: far longer steps
+        assert np.all(hs <= 0.1)
+    errs = [res[r][2] for r in (1e-2, 1e-3, 1e-4)]
+    assert errs[0] > 2.5 * errs[1] > 6.25 * errs[2], errs
+    steps = [res[r][3] for r in (1e-2, 1e-3, 1e-4)]
+    assert steps[0] < steps[1] < steps[2]
+    # a rejected step is followed by no growth, a rejection shrinks by at least FAC_MIN
+    ctl = newton.StepControl(h_max=1.0)
+    assert ctl.propose(1.0, 4.0) == (False, pytest.approx(newton.SAFETY / 2.0))
+    assert ctl.propose(0.45, 1e-6) == (True, 0.45)
+    assert ctl.propose(0.45, 1e-6) == (True, 0.9)
+    assert ctl.propose(0.9, math.inf) == (False, 0.9 * newton.FAC_MIN)
+    assert ctl.propose(0.18, math.nan) == (False, 0.18 * newton.FAC_MIN)

@@ -58,8 +58,21 @@ NEWTON_TOL = 1e-5
 MAX_ITER = 8
 MAX_HALVINGS = 12
 FD_REL = 1e-3
-REF_CAP = 4096      # entries of the reference table (times predicted at a time)
+REF_CAP = 4         # entries of the reference table (the ends of one attempt: at most 2 are used)
 ROWS_BLOCK = 4096   # macro steps per call of the C kernel (rows buffer, progress)
+
+# Error control (step doubling): the signals whose local error is estimated, in this order
+SIGNALS = ("q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]", "u_P[1]", "u_P[2]")
+RTOL = 1e-3           # default relative tolerance (step.rtol, --rtol)
+ATOL = 1e-6           # default absolute tolerance (step.atol, --atol), times ATOL_SCALE per signal
+# per-signal absolute scales: rad for q (weighted by |q_tilde|, not |q|), rad/s, A, V
+ATOL_SCALE = (1e-2, 1e-2, 1e-1, 1e-1, 1.0, 1.0, 10.0, 10.0)
+SAFETY = 0.9          # the controller's safety factor
+FAC_MIN = 0.2         # the step shrinks at most by this factor at a time
+FAC_MAX = 2.0         # and grows at most by this one (1 right after a rejection)
+MAX_REJECTIONS = 40   # error-test failures in a row before the run stops
+MAX_FACTOR = 1e6      # default safety caps of the macro step (step.newton_max_factor h_lim,
+MAX_H = 0.05          # step.newton_max_h s): no accuracy depends on them
 INTERIOR = tuple(k / 9.0 for k in range(1, 9))  # where the peak of ||q_tilde|| is also looked for
 
 Ref = tuple[float, float, float, float]  # q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]
@@ -73,6 +86,7 @@ class Counts:
     newton_iterations: int = 0
     macro_steps: int = 0
     halvings: int = 0
+    rejections: int = 0   # attempts rolled back because their error estimate was above the tolerance
 
 
 def hermite(y0: float, v0: float, y1: float, v1: float, H: float) -> tuple[float, float, float]:
@@ -99,31 +113,15 @@ def point_reference(traj, t: float) -> Ref:  # noqa: ANN001
 
 
 class Reference:
-    """q_d, q_d_dot at the macro-step ends, from the trajectory's evaluate() in batches: on a miss
-    (an attempted step (t, H) whose end t + H is not in the table) the times the step policy
-    will ask for from there if no step fails are predicted (times()), then evaluated (evaluate()).
-    The C kernel does the same lookup and prediction on the same table and calls evaluate()."""
+    """q_d, q_d_dot at the ends of an attempted step, from the trajectory's evaluate(): the step
+    sizes come from the error controller, so the times are not known in advance; each attempt
+    writes its 1 (fixed steps: t + H) or 2 (error control: t + H/2, t + H) times into the table
+    and evaluates them in one call. The C kernel writes the same times into the same table and
+    calls evaluate() through a callback: the same values, bitwise."""
 
-    def __init__(self, traj, T: float, h_max: float, cap: int | None = None) -> None:  # noqa: ANN001
-        self.traj, self.T, self.h_max = traj, T, h_max
-        self.table = np.zeros((cap or REF_CAP, 5))   # t, q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]
-        self.n = self.cur = 0
-
-    def times(self, t: float, H: float) -> int:
-        """Fill the time column from an attempted step (t, H) (the kernel's ref_fill())."""
-        tab, cap, T, h_max = self.table, self.table.shape[0], self.T, self.h_max
-        t_stop = T * (1.0 - 1e-14)
-        t1 = t + H
-        Hn = min(2.0 * H, h_max)
-        tab[0, 0] = t1
-        n = 1
-        while n < cap and t1 < t_stop:
-            Hs = min(Hn, T - t1)
-            t1 = t1 + Hs
-            tab[n, 0] = t1
-            n += 1
-            Hn = min(2.0 * Hs, h_max)
-        return n
+    def __init__(self, traj, cap: int | None = None) -> None:  # noqa: ANN001
+        self.traj = traj
+        self.table = np.zeros((max(2, cap or REF_CAP), 5))   # t, q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]
 
     def evaluate(self, n: int) -> None:
         """q_d, q_d_dot at the first n times of the table."""
@@ -131,19 +129,22 @@ class Reference:
         self.table[:n, 1:3] = qd
         self.table[:n, 3:5] = qdd
 
-    def at(self, t: float, H: float) -> Ref:
-        """q_d, q_d_dot at t + H (the kernel's ref_at())."""
-        t1 = t + H
-        tab = self.table
-        while self.cur < self.n and tab[self.cur, 0] < t1:
-            self.cur += 1
-        if not (self.cur < self.n and tab[self.cur, 0] == t1):
-            self.n, self.cur = 0, 0
-            n = self.times(t, H)
-            self.evaluate(n)
-            self.n = n
-        e = tab[self.cur]
+    def entry(self, i: int) -> Ref:
+        e = self.table[i]
         return float(e[1]), float(e[2]), float(e[3]), float(e[4])
+
+    def at(self, t1: float) -> Ref:
+        """q_d, q_d_dot at t1 (the kernel's ref_at())."""
+        self.table[0, 0] = t1
+        self.evaluate(1)
+        return self.entry(0)
+
+    def at2(self, t_mid: float, t1: float) -> tuple[Ref, Ref]:
+        """q_d, q_d_dot at t_mid and t1 (the kernel's ref_at2())."""
+        self.table[0, 0] = t_mid
+        self.table[1, 0] = t1
+        self.evaluate(2)
+        return self.entry(0), self.entry(1)
 
 
 class FmuState:
@@ -168,13 +169,13 @@ class FmuState:
 class NewtonMaster:
     """The Python reference loop's pieces (run() strings them together)."""
 
-    def __init__(self, cp: Coupled, traj, T: float = 0.0, h_max: float = 0.0) -> None:  # noqa: ANN001
-        """T, h_max: for the reference table's predicted times (0: only the times asked for)."""
+    def __init__(self, cp: Coupled, traj) -> None:  # noqa: ANN001
         self.P, self.C = cp.plant, cp.controller
         self.traj = traj
-        self.ref = Reference(traj, T, h_max)
+        self.ref = Reference(traj)
         self.counts = Counts()
-        self.sP, self.sC = FmuState(self.P), FmuState(self.C)
+        self.sP, self.sC = FmuState(self.P), FmuState(self.C)     # at the start of a macro step
+        self.oP, self.oC = FmuState(self.P), FmuState(self.C)     # at the start of an attempt
         self.p_out = self.P.vrs(PLANT_OUT)            # q_dot, q, I_P
         self.p_u = self.P.vrs(PLANT_IN)
         self.c_in = self.C.vrs(CTRL_IN)        # q, I_P, q_d, q_d_dot
@@ -207,12 +208,15 @@ class NewtonMaster:
         out = list(self.C.slave.getReal(self.c_out))
         return out[:2], out, y1
 
-    def macro_step(self, t: float, H: float, u, y0, ref0: Ref | None = None):  # noqa: ANN001, ANN201
-        """Newton on r(u) = u - C(u) from u; returns (u, controller outputs, y(t+H)) or None
-        (ref0: q_d, q_d_dot at t; default: from the trajectory)."""
+    def macro_step(self, t: float, H: float, u, y0, ref0: Ref | None = None,  # noqa: ANN001, ANN201
+                   ref1: Ref | None = None):
+        """Newton on r(u) = u - C(u) from u; returns (u, controller outputs, y(t+H)) or None, and
+        then both FMUs are back at t (ref0, ref1: q_d, q_d_dot at t and t + H; default: from the
+        trajectory)."""
         if ref0 is None:
             ref0 = point_reference(self.traj, t)
-        ref1 = self.ref.at(t, H)
+        if ref1 is None:
+            ref1 = point_reference(self.traj, t + H)
         self.sP.save()
         self.sC.save()
         u0, u1 = float(u[0]), float(u[1])
@@ -250,9 +254,125 @@ class NewtonMaster:
         self.counts.rollbacks += 1
         return None
 
+    def attempt(self, t: float, H: float, u, y0, M: tuple[float, ...], ref0: Ref,  # noqa: ANN001, ANN201
+                tol: Tolerance):
+        """One error-controlled attempt over [t, t + H] (step doubling): the macro step H from t,
+        then, from the state at t again, two macro steps H/2; the error estimate is the
+        difference of the two results at t + H (error_norm, with the signals' scales M at t).
+        Returns None when a Newton
+        iteration did not converge (both FMUs back at t), else (err, half1, half2), each half
+        (t_end, u, controller outputs, y, ref at t_end), both FMUs at t + H (the two halves'
+        state; reject() goes back to t)."""
+        t1 = t + H
+        t_mid = t + H / 2.0
+        ref_mid, ref1 = self.ref.at2(t_mid, t1)
+        self.oP.save()
+        self.oC.save()
+        big = self.macro_step(t, H, u, y0, ref0, ref1)
+        if big is None:
+            return None
+        self.restore_attempt()
+        a = self.macro_step(t, H / 2.0, u, y0, ref0, ref_mid)
+        if a is None:
+            return None
+        b = self.macro_step(t_mid, t1 - t_mid, a[0], a[2], ref_mid, ref1)
+        if b is None:
+            self.restore_attempt()
+            return None
+        err = error_norm(big[2], big[1], b[2], b[1], ref1, M, tol)
+        return err, (t_mid, a[0], a[1], a[2], ref_mid), (t1, b[0], b[1], b[2], ref1)
+
+    def restore_attempt(self) -> None:
+        """Both FMUs back to the start of the last attempt."""
+        self.oP.restore()
+        self.oC.restore()
+        self.counts.rollbacks += 1
+
     def free(self) -> None:
-        self.sP.free()
-        self.sC.free()
+        for s in (self.sP, self.sC, self.oP, self.oC):
+            s.free()
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """rtol and the absolute tolerance of each of SIGNALS (atol times ATOL_SCALE)."""
+    rtol: float
+    atol: tuple[float, ...]
+
+    @staticmethod
+    def of(rtol: float, atol: float) -> "Tolerance":
+        return Tolerance(float(rtol), tuple(float(atol) * s for s in ATOL_SCALE))
+
+
+def magnitudes(y, out, ref: Ref) -> tuple[float, ...]:  # noqa: ANN001
+    """|x| of each of SIGNALS (q as |q_tilde|: the error of q is that of q_tilde, and its scale is
+    the tracking error, not the angle)."""
+    return (abs(y[2] - ref[0]), abs(y[3] - ref[1]), abs(y[0]), abs(y[1]), abs(y[4]), abs(y[5]),
+            abs(out[0]), abs(out[1]))
+
+
+def fade(M: tuple[float, ...], y1, out1, ref1: Ref, t0: float, t1: float) -> tuple[float, ...]:  # noqa: ANN001
+    """The signals' scales after an accepted step [t0, t1] (the kernel's fade()): the larger of
+    |x(t1)| and the scale at t0 times (t0/t1)^3. So the scale is the largest |x(s)| (s/t)^3 of
+    the past: a peak fades by 1000 per decade of time. A signal passing through zero is held to
+    rtol of its size on that time scale (about a tenth of its slope times t), not to rtol of its
+    instantaneous value (which would ask for ever shorter steps towards the crossing); a
+    signal that decays faster than t^-3 after a transient still gets its own size within a
+    decade."""
+    f = t0 / t1
+    f = f * f
+    m = magnitudes(y1, out1, ref1)
+    out = []
+    for i in range(8):
+        d = M[i] * f
+        out.append(d if d > m[i] else m[i])
+    return tuple(out)
+
+
+def error_norm(y_big, out_big, y1, out1, ref1: Ref, M: tuple[float, ...], tol: Tolerance) -> float:  # noqa: ANN001
+    """The weighted max norm of the difference of two results at the end of a step (the kernel's
+    error_norm(), operation for operation): max over SIGNALS of |x1 - x_big| / (rtol m + atol_x),
+    m the larger of |x1| and the signal's scale M at the start of the step (fade()). NaN when a
+    value is not finite."""
+    big = (y_big[2], y_big[3], y_big[0], y_big[1], y_big[4], y_big[5], out_big[0], out_big[1])
+    end = (y1[2], y1[3], y1[0], y1[1], y1[4], y1[5], out1[0], out1[1])
+    m1 = magnitudes(y1, out1, ref1)
+    e = 0.0
+    for i in range(8):
+        m = M[i] if M[i] > m1[i] else m1[i]
+        r = abs(end[i] - big[i]) / (tol.rtol * m + tol.atol[i])
+        if not (r <= e):   # NaN propagates
+            e = r
+    return e
+
+
+class StepControl:
+    """The step-size controller of the error-controlled loop (the kernel's control(), operation
+    for operation): an attempt is accepted when err <= 1; the next step is H times
+    SAFETY / sqrt(err) (the local error of the scheme grows like H^2), clipped to
+    [FAC_MIN, FAC_MAX] (at most 1 right after a rejection), and to h_max."""
+
+    def __init__(self, h_max: float) -> None:
+        self.h_max = h_max
+        self.rejected_last = False
+        self.rejections_in_a_row = 0
+
+    def propose(self, H: float, err: float) -> tuple[bool, float]:
+        """(accepted, the next step) after an attempt of H with error estimate err."""
+        f = FAC_MAX if err == 0.0 else SAFETY / math.sqrt(err)
+        if not (f >= FAC_MIN):    # NaN too
+            f = FAC_MIN
+        accepted = err <= 1.0
+        if f > FAC_MAX:
+            f = FAC_MAX
+        if accepted and self.rejected_last and f > 1.0:
+            f = 1.0
+        H_next = H * f
+        if H_next > self.h_max:
+            H_next = self.h_max
+        self.rejected_last = not accepted
+        self.rejections_in_a_row = 0 if accepted else self.rejections_in_a_row + 1
+        return accepted, H_next
 
 
 def interior_peak(y0, y1, ref0: Ref, ref1: Ref, t: float, H: float) -> tuple[float, float]:  # noqa: ANN001
@@ -288,19 +408,47 @@ def _non_finite(t: float) -> RunError:
     return RunError(f"Newton master: non-finite values at t = {t:.9g} s")
 
 
+def _too_many_rejections(t: float, Hs: float) -> RunError:
+    return RunError(f"Newton master: the error test failed {MAX_REJECTIONS} times in a row at t = {t:.9g} s "
+                    f"(last macro step {Hs:.3g} s): the tolerance cannot be met")
+
+
 def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[float], out: list[float],
-                ref: Ref, feed: _Feed) -> tuple[tuple[float, float], Counts]:
+                ref: Ref, feed: _Feed, tol: Tolerance | None,
+                force_reject: int = -1) -> tuple[tuple[float, float], Counts]:
+    """tol None: fixed steps (no error control); force_reject: the attempt (0, 1, ...) whose
+    error estimate is taken as infinite (a test's seam; the kernel's force_reject)."""
     pending: list[list[float]] = []
     peak = (0.0, 0.0)
     u = (out[0], out[1])
     t, H, halvings = 0.0, h_first, 0
+    ctl = StepControl(h_max)
+    attempts = 0
+    M = magnitudes(y, out, ref)
     t_stop = T * (1.0 - 1e-14)
+
+    def accept(t0: float, Hs: float, y0, ref0: Ref, t1: float, u1, out1, y1, ref1: Ref) -> None:  # noqa: ANN001
+        nonlocal peak
+        n, tn = interior_peak(y0, y1, ref0, ref1, t0, Hs)
+        if n > peak[0] or (n == peak[0] and tn > peak[1]):
+            peak = (n, tn)
+        nm.counts.macro_steps += 1
+        row = _row(t1, ref1, y1, out1)
+        pending.append(row)
+        if not all(math.isfinite(v) for v in row):
+            feed.failed(np.array(pending))
+            raise _non_finite(t1)
+
     while t < t_stop:
         if len(pending) >= ROWS_BLOCK:
             feed.rows(np.array(pending), final=False)
             pending = []
         Hs = min(H, T - t)
-        res = nm.macro_step(t, Hs, u, y, ref)
+        if tol is None:
+            ref1 = nm.ref.at(t + Hs)
+            res = nm.macro_step(t, Hs, u, y, ref, ref1)
+        else:
+            res = nm.attempt(t, Hs, u, y, M, ref, tol)
         if res is None:
             halvings += 1
             nm.counts.halvings += 1
@@ -309,26 +457,37 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
             H = Hs / 2.0
             continue
         halvings = 0
-        ref1 = nm.ref.at(t, Hs)  # the entry macro_step used
-        u, out, y1 = res
-        n, tn = interior_peak(y, y1, ref, ref1, t, Hs)
-        if n > peak[0] or (n == peak[0] and tn > peak[1]):
-            peak = (n, tn)
-        t = t + Hs
-        nm.counts.macro_steps += 1
-        y, ref = y1, ref1
-        row = _row(t, ref, y, out)
-        pending.append(row)
-        if not all(math.isfinite(v) for v in row):
-            feed.failed(np.array(pending))
-            raise _non_finite(t)
-        H = min(2.0 * Hs, h_max)
+        if tol is None:
+            u1, out1, y1 = res
+            accept(t, Hs, y, ref, t + Hs, u1, out1, y1, ref1)
+            t, u, out, y, ref = t + Hs, u1, out1, y1, ref1
+            H = min(2.0 * Hs, h_max)
+            continue
+        err, a, b = res
+        if attempts == force_reject:
+            err = math.inf
+        attempts += 1
+        ok, H = ctl.propose(Hs, err)
+        if not ok:
+            nm.restore_attempt()
+            nm.counts.rejections += 1
+            if ctl.rejections_in_a_row >= MAX_REJECTIONS:
+                raise _too_many_rejections(t, Hs)
+            continue
+        t_mid, u_mid, out_mid, y_mid, ref_mid = a
+        accept(t, t_mid - t, y, ref, t_mid, u_mid, out_mid, y_mid, ref_mid)
+        M = fade(M, y_mid, out_mid, ref_mid, t, t_mid)
+        t1, u1, out1, y1, ref1 = b
+        accept(t_mid, t1 - t_mid, y_mid, ref_mid, t1, u1, out1, y1, ref1)
+        M = fade(M, y1, out1, ref1, t_mid, t1)
+        t, u, out, y, ref = t1, u1, out1, y1, ref1
     feed.rows(np.array(pending).reshape(-1, nk.COLS), final=True)
     return peak, nm.counts
 
 
 def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[float], out: list[float],
-           ref: Ref, feed: _Feed) -> tuple[tuple[float, float], Counts]:
+           ref: Ref, feed: _Feed, tol: Tolerance | None,
+           force_reject: int = -1) -> tuple[tuple[float, float], Counts]:
     failures: list[BaseException] = []
 
     def ref_eval(n: int) -> int:
@@ -342,13 +501,18 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
     cb = nk.REF_EVAL(ref_eval)
     vrs = {"vr_pout": nm.p_out, "vr_pu": nm.p_u, "vr_cin": nm.c_in, "vr_cout": nm.c_out,
            "vr_cder": nm.c_der_vr, "der_order": nm.c_der_order}
-    k = nk.Kernel(nm.P, nm.C, vrs, T, h_max, NEWTON_TOL, FD_REL, MAX_ITER, MAX_HALVINGS, nm.ref.table, cb)
+    control = None if tol is None else {
+        "rtol": tol.rtol, "atol": list(tol.atol), "safety": SAFETY, "fac_min": FAC_MIN, "fac_max": FAC_MAX,
+        "max_rejections": MAX_REJECTIONS, "force_reject": force_reject}
+    k = nk.Kernel(nm.P, nm.C, vrs, T, h_max, NEWTON_TOL, FD_REL, MAX_ITER, MAX_HALVINGS, nm.ref.table, cb,
+                  control)
     st = k.st
     st.t, st.H = 0.0, h_first
     st.u[:] = out[:2]
     st.y[:] = y
     st.out[:] = out
     st.ref[:] = ref
+    st.scale[:] = magnitudes(y, out, ref)
     buf = np.empty((ROWS_BLOCK, nk.COLS))
     pending = np.empty((0, nk.COLS))   # held back one call, so that the last non-empty one is final
     try:
@@ -363,6 +527,8 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
                 break
             if status == nk.NW_NO_CONVERGENCE:
                 raise _no_convergence(st.err_t, st.err_H)
+            if status == nk.NW_TOO_MANY_REJECTIONS:
+                raise _too_many_rejections(st.err_t, st.err_H)
             if status == nk.NW_NON_FINITE:
                 feed.rows(pending, final=False)
                 feed.failed(buf[:n].copy())
@@ -379,7 +545,7 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
     feed.rows(pending, final=True)
     counts = Counts(plant_steps=st.plant_steps, controller_steps=st.controller_steps, rollbacks=st.rollbacks,
                     newton_iterations=st.newton_iterations, macro_steps=st.macro_steps,
-                    halvings=st.halvings_total)
+                    halvings=st.halvings_total, rejections=st.rejections)
     return (st.peak, st.t_peak), counts
 
 
@@ -403,31 +569,37 @@ class Newton(Scheme):
 
     def plan(self, plan: CasePlan, cp: Coupled) -> None:
         plan.h_lim = self.limit(cp)
-        max_factor = float(plan.step.get("newton_max_factor", 1000.0))
-        max_h = plan.step.get("newton_max_h", 3e-3)
+        max_factor = float(plan.step.get("newton_max_factor", MAX_FACTOR))
+        max_h = plan.step.get("newton_max_h", MAX_H)
+        rtol = float(plan.step.get("rtol") or RTOL)
+        atol = float(plan.step.get("atol") or ATOL)
         if plan.h_requested is not None:
             # a fixed macro step: the first step too (halved on non-convergence, then doubled back)
             plan.h = min(plan.h_requested, plan.T)
             plan.options = {"fixed": True, "h_first": plan.h}
             plan.n_steps = max(1, math.ceil(plan.T / plan.h))
             plan.step_note = (f"Newton, fixed macro step h = {plan.h:.6g} s = {plan.h / plan.h_lim:.4g} h_lim "
-                              f"(halved where Newton does not converge)")
-        else:  # macro steps grow from h_lim to max_factor h_lim (<= max_h)
+                              f"(halved where Newton does not converge; no error control)")
+        else:  # error-controlled macro steps from h_lim, at most the safety cap
             cap = math.inf if max_h is None else float(max_h)
             plan.h = min(max_factor * plan.h_lim, cap, plan.T)
-            plan.options = {"fixed": False, "h_first": min(plan.h_lim, plan.h)}
+            plan.options = {"fixed": False, "h_first": min(plan.h_lim, plan.h), "rtol": rtol, "atol": atol}
             plan.n_steps = max(1, math.ceil(plan.T / plan.h))  # at least: the policy starts small
-            plan.step_note = (f"Newton, macro steps from h_lim up to {plan.h / plan.h_lim:.4g} h_lim "
-                              f"(min({max_factor:g} h_lim, {cap:g} s))")
+            plan.step_note = (f"Newton, error-controlled macro steps (rtol = {rtol:g}, atol = {atol:g}; "
+                              f"step doubling), from h_lim, capped at {plan.h:.3g} s "
+                              f"(min({max_factor:g} h_lim, {cap:g} s), a safety limit)")
         plan.stride = 1
 
-    def run(self, cp: Coupled, plan: CasePlan, observers: Observer) -> dict[str, Any]:
-        """Run [0, T]: the rows (one per macro step) through the observers, block by block."""
+    def run(self, cp: Coupled, plan: CasePlan, observers: Observer, force_reject: int = -1) -> dict[str, Any]:
+        """Run [0, T]: the rows (one per macro step) through the observers, block by block.
+        force_reject: the attempt (0, 1, ...) whose error estimate is taken as infinite (tests)."""
         self.check_loop(plan)
         T, h_max = plan.T, plan.h
         h_first = plan.options.get("h_first", min(plan.h_lim, plan.h))
+        fixed = plan.options.get("fixed", False)
+        tol = None if fixed else Tolerance.of(plan.options.get("rtol", RTOL), plan.options.get("atol", ATOL))
         traj = plan.make_trajectory()
-        nm = NewtonMaster(cp, traj, T, h_max)
+        nm = NewtonMaster(cp, traj)
         feed = _Feed(observers)
         try:
             y = nm.plant_outputs()
@@ -436,12 +608,14 @@ class Newton(Scheme):
             out = list(nm.C.slave.getReal(nm.c_out))
             feed.rows(np.array([_row(0.0, ref, y, out)]), final=T <= 0.0)
             run = _run_python if plan.loop == "python" else _run_c
-            peak, counts = run(nm, T, h_first, h_max, y, out, ref, feed)
+            peak, counts = run(nm, T, h_first, h_max, y, out, ref, feed, tol, force_reject)
         finally:
             nm.free()
         observers.peak_inside(*peak)
+        tolerance = None if tol is None else {"rtol": tol.rtol, "atol": plan.options.get("atol", ATOL),
+                                              "atol_signals": dict(zip(SIGNALS, tol.atol))}
         return {"h": feed.h_longest, "h_first": h_first, "h_max": h_max, "t_end": feed.t_end,
-                "n_steps": counts.macro_steps, "counts": counts.__dict__}
+                "n_steps": counts.macro_steps, "counts": counts.__dict__, "tolerance": tolerance}
 
 
 class _Feed:

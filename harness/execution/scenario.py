@@ -26,16 +26,17 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
                  comes from "betas" and u_bar[i] from the plant's u_hold[i]: not settable here.
     tau_dist     [0, 0]  constant disturbance torque on the plant (N m, Remark 3).
     step         {"h": null, "h_fraction": 0.5, "allow_unstable": false, "coupling": "gauss-seidel",
-                  "newton_max_factor": 1000, "newton_max_h": 3e-3}
+                  "newton_max_factor": 1e6, "newton_max_h": 0.05, "rtol": 1e-2, "atol": 1e-6}
                  coupling: "gauss-seidel" (explicit, the default), "jacobi" (libcosim's scheme) or
-                 "newton" (strong coupling, harness/coupling/newton.py: macro steps up to
-                 min(newton_max_factor h_lim, newton_max_h s); newton_max_h null: no cap.
-                 The cap is what keeps beta = 2 within 1 % of the monolithic solution: its error
-                 grows like the step squared, 0.19 % at 3 ms, 0.7 % at 6 ms, 1.8 % at 10 ms);
+                 "newton" (strong coupling, harness/coupling/newton.py: error-controlled macro
+                 steps, the local error of q, q_dot, I_P, u_P estimated by step doubling and kept
+                 below rtol |x| + atol scale_x (rtol, atol in (0, 1); scale_x per signal, see
+                 newton.ATOL_SCALE); the macro step is capped at min(newton_max_factor h_lim,
+                 newton_max_h s), a safety limit no accuracy depends on; newton_max_h null: no cap);
                  communication step: h in s, or null for h_fraction * h_lim (rounded down so that
                  T/h is an integer); an h above h_lim is refused unless allow_unstable. With
                  "newton", h (any size) is a fixed macro step from the first step on (halved
-                 where Newton does not converge, then doubled back), instead of the growth.
+                 where Newton does not converge, then doubled back), without error control.
     recording    {"max_rows": 10000, "max_dt": 1e-3, "log_per_decade": 100}
                  the CSV keeps every stride-th step, stride = max(1, floor(min(max_dt,
                  T / max_rows) / h)), plus about log_per_decade steps per decade of the step
@@ -63,6 +64,7 @@ from pathlib import Path
 from typing import Any
 
 from harness import coupling
+from harness.coupling import newton
 from harness.system.trajectory import DEFAULT_EXPONENTIAL, SPLINE_BCS
 
 PAPER_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper.json"
@@ -83,7 +85,8 @@ DEFAULTS: dict[str, Any] = {
     "controller": {},
     "tau_dist": [0.0, 0.0],
     "step": {"h": None, "h_fraction": 0.5, "allow_unstable": False, "coupling": "gauss-seidel",
-             "newton_max_factor": 1000.0, "newton_max_h": 3e-3},
+             "newton_max_factor": newton.MAX_FACTOR, "newton_max_h": newton.MAX_H,
+             "rtol": newton.RTOL, "atol": newton.ATOL},
     "recording": {"max_rows": 10000, "max_dt": 1e-3, "log_per_decade": 100},
     "divergence": {"max_abs_I_P": 1e5, "max_abs_u_P": 1e10, "max_abs_q": 100.0, "scale_factor": 100.0},
 }
@@ -264,6 +267,9 @@ def normalise(raw: Any, src: str = "scenario", base_dir: Path | None = None) -> 
         if "newton_max_h" in st:
             out["step"]["newton_max_h"] = None if st["newton_max_h"] is None else \
                 _number(st["newton_max_h"], src, "step.newton_max_h", positive=True)
+        for k in ("rtol", "atol"):
+            if k in st:
+                out["step"][k] = _tolerance(st[k], src, f"step.{k}")
     if "recording" in raw:
         rc = _mapping(raw["recording"], src, "recording", set(DEFAULTS["recording"]))
         if "max_rows" in rc:
@@ -282,6 +288,13 @@ def normalise(raw: Any, src: str = "scenario", base_dir: Path | None = None) -> 
             out["divergence"][k] = _number(v, src, f"divergence.{k}", positive=True)
     check_step(out, src)
     return out
+
+
+def _tolerance(v: Any, src: str, what: str) -> float:
+    x = _number(v, src, what, positive=True)
+    if x >= 1.0:
+        raise ScenarioError(f"{src}: {what}: expected a tolerance below 1, got {v!r}")
+    return x
 
 
 def _coupling(v: Any, src: str, what: str) -> str:
@@ -329,7 +342,8 @@ class Scenario:
     def with_overrides(self, *, T: float | None = None, betas: list[float] | None = None,
                        cases: list[str] | None = None, h: float | None = None,
                        h_fraction: float | None = None, allow_unstable: bool | None = None,
-                       coupling: str | None = None) -> "Scenario":
+                       coupling: str | None = None, rtol: float | None = None,
+                       atol: float | None = None) -> "Scenario":
         """The scenario with command-line overrides applied (validated like the file)."""
         d = copy.deepcopy(self.data)
         src = "command line"
@@ -360,6 +374,10 @@ class Scenario:
             d["step"]["h"] = None if h is None else d["step"]["h"]
         if allow_unstable is not None:
             d["step"]["allow_unstable"] = bool(allow_unstable)
+        if rtol is not None:
+            d["step"]["rtol"] = _tolerance(rtol, src, "--rtol")
+        if atol is not None:
+            d["step"]["atol"] = _tolerance(atol, src, "--atol")
         check_step(d, src)
         return Scenario(d, self.source, self.base_dir)
 

@@ -188,10 +188,16 @@ class StepRecorder(Recorder):
         return {"stride": self.stride}
 
 
+MOVE = 0.01  # TimeRecorder: a row is also kept when an electrical signal moved by this (relative)
+
+
 class TimeRecorder(Recorder):
     """Variable steps (the explicit rule in time): the first and the last row, and each one at
     least min(max_dt, T/max_rows) after the last kept one, or at least the factor
-    10^(1/log_per_decade) later (so the short first steps, log-spaced in time, are all there).
+    10^(1/log_per_decade) later (so the short first steps, log-spaced in time, are all there),
+    or where the signals move fast: u_P[i] or I_P[i] differs from its value in the last kept row
+    by more than MOVE times the larger |value| of the two (so a transient is drawn, not
+    skipped: an error-controlled scheme takes short steps there, and each is kept).
     every_step: every row."""
 
     def __init__(self, T: float, max_rows: int, max_dt: float, log_per_decade: int, every_step: bool = False) -> None:
@@ -200,33 +206,53 @@ class TimeRecorder(Recorder):
         self.grow = 10.0 ** (1.0 / log_per_decade)
         self.every_step = every_step
         self.last: float | None = None
+        self.last_x: list[float] | None = None
 
     def block(self, b: Block) -> None:
-        self.keep(b, np.arange(len(b.rows)) if self.every_step else self.select(b.t, b.final))
+        if self.every_step:
+            self.keep(b, np.arange(len(b.rows)))
+            return
+        cols = [b.index[c] for c in MOVING]
+        self.keep(b, self.select(b.t, b.final, b.rows[:, cols]))
 
-    def select(self, t: np.ndarray, final: bool) -> np.ndarray:
-        """The indices of the rows at times t to keep (final: t ends the run)."""
+    def select(self, t: np.ndarray, final: bool, x: np.ndarray | None = None) -> np.ndarray:
+        """The indices of the rows at times t to keep (final: t ends the run; x: the electrical
+        signals of the rows, one row each, or None: by time only)."""
         m = len(t)
         sel = []
+        xs = x.tolist() if x is not None else None
+        prev = self.last_x
         for j in range(m):
             tk = float(t[j])
             if self.last is None:       # the first row of the run
-                sel.append(j)
-                self.last = tk
+                keep = True
             elif final and j == m - 1:
-                sel.append(j)
+                keep = True
             elif tk - self.last >= self.dt or tk >= self.grow * self.last:
+                keep = True
+            else:
+                keep = xs is not None and prev is not None and any(
+                    abs(a - b) > MOVE * max(abs(a), abs(b)) for a, b in zip(xs[j], prev))
+            if keep:
                 sel.append(j)
                 self.last = tk
+                if xs is not None:
+                    prev = xs[j]
+        self.last_x = prev
         return np.asarray(sel, dtype=np.int64)
 
     def summary(self) -> dict[str, Any]:
         return {"stride": 1}
 
 
-def time_rule(t: np.ndarray, T: float, max_rows: int, max_dt: float, log_per_decade: int) -> np.ndarray:
-    """The rows of a whole variable-step run at times t that TimeRecorder keeps."""
-    return TimeRecorder(T, max_rows, max_dt, log_per_decade).select(t, True)
+MOVING = ("u_P[1]", "u_P[2]", "I_P[1]", "I_P[2]")   # the signals of TimeRecorder's MOVE rule
+
+
+def time_rule(t: np.ndarray, T: float, max_rows: int, max_dt: float, log_per_decade: int,
+              x: np.ndarray | None = None) -> np.ndarray:
+    """The rows of a whole variable-step run at times t that TimeRecorder keeps (x: the rows'
+    MOVING signals, one row each; None: by time only)."""
+    return TimeRecorder(T, max_rows, max_dt, log_per_decade).select(t, True, x)
 
 
 class ProgressReporter(Observer):

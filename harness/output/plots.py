@@ -246,13 +246,22 @@ def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)
         fig.suptitle(f"Armature voltages and currents, case {g}: q_tilde(0) = {_qt0(cases[0])}\n"
-                     f"(log time, symmetric-log values; u_P(0) is in the cases table)", fontsize=10)
+                     f"(log time, symmetric-log values; u_P(0) is in the cases table){tolerance_text(cases[0])}",
+                     fontsize=10)
         f = f"inputs_{g}.png"
         _save(fig, out / f)
         plots.append(Plot(f, f"u_P and I_P, case {g}", "log time axis from the first step, symmetric-log "
                                                           "values; the peaks over every step are in the cases table",
                           "inputs"))
     return plots
+
+
+def tolerance_text(case) -> str:  # noqa: ANN001
+    """'; rtol = .., atol = ..' for an error-controlled run (the tolerance it ran with), else ''."""
+    tol = case.extra.get("tolerance") if hasattr(case, "extra") else None
+    if not tol:
+        return ""
+    return f"; {case.extra.get('coupling', 'newton')}, rtol = {tol['rtol']:g}, atol = {tol['atol']:g}"
 
 
 _DRAW = {"trajectory": _trajectory, "q_tilde": _q_tilde, "bound": _bound, "inputs": _inputs}

@@ -83,6 +83,19 @@ def guarantee_note(checks: list) -> list[str]:
             "inequality under every reading.", ""]
 
 
+def tolerance_lines(results: Results) -> list[str]:
+    """The tolerance an error-controlled run ran with (one line per distinct tolerance)."""
+    seen = []
+    for c in results.cases:
+        tol = c.extra.get("tolerance")
+        if tol and tol not in seen:
+            seen.append(tol)
+    return [f"- Error control (Newton macro steps, step doubling): rtol = {t['rtol']:g}, atol = {t['atol']:g} "
+            f"(absolute tolerance per signal: " + ", ".join(f"{k} {v:.3g}" for k, v in t["atol_signals"].items())
+            + "); each macro step's local error on q, q_dot, I_P, u_P kept below rtol x scale + atol "
+              "(harness/coupling/newton.py)." for t in seen]
+
+
 def cases_rows(results: Results) -> list[dict[str, Any]]:
     rows = []
     for c in results.cases:
@@ -99,7 +112,11 @@ def cases_rows(results: Results) -> list[dict[str, Any]]:
         counts = c.extra.get("counts")
         if counts:  # the Newton master's work
             rows[-1].update({"plant steps": counts["plant_steps"], "rollbacks": counts["rollbacks"],
-                             "Newton iterations": counts["newton_iterations"], "halvings": counts["halvings"]})
+                             "Newton iterations": counts["newton_iterations"], "halvings": counts["halvings"],
+                             "rejections": counts.get("rejections", 0)})
+        tol = c.extra.get("tolerance")
+        if tol:  # an error-controlled run
+            rows[-1].update({"rtol": tol["rtol"], "atol": tol["atol"]})
     return rows
 
 
@@ -154,6 +171,7 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
     c0 = results.cases[0] if results.cases else None
     L += ["## How the numbers were made", "",
           f"- Coupling scheme of this run: {results.summary.get('coupling', 'gauss-seidel')}.",
+          *tolerance_lines(results),
           "- The default master `harness/coupling/explicit.py` (fmpy, FMU2Slave level): Gauss-Seidel coupling ordered by "
           "the declared dependencies. At each t_k = k h: read the plant's q, I_P; set them and the reference "
           "q_d(t_k), q_d_dot(t_k) on the controller; read its u_P(t_k) (direct feedthrough); set it on the "

@@ -23,6 +23,11 @@ Each check returns a `Check`; `run_checks` runs them all. Criteria (stated once,
 - monolithic agreement: an independent stiff solution (harness.monolithic: CVODES, or Radau for
   a CSV trajectory, on one ODE of the symbolic plant and a separate Python transcription of the
   controller) matches the co-simulation: max_t |q_tilde_cosim(t) - q_tilde_mono(t)| <= MONO_TOL * max_t |q_tilde_mono|.
+- monolithic agreement, electrical: the same solution's u_P[i] and I_P[i], window by window, the
+  windows the decades [1e-4, 1e-3], [1e-3, 1e-2], ... up to T (the last one ends at T): in each,
+  max |x_cosim - x_mono| <= ELEC_TOL * max |x_mono| (over the recorded rows in the window); and no
+  sign alternation of u_P[i] over three consecutive recorded rows (+ - + or - + -) where the
+  monolithic u_P[i] does not alternate there too.
 """
 from __future__ import annotations
 
@@ -40,6 +45,9 @@ DELTA_GROWTH_TOL = 0.05
 Q_RES = math.radians(1e-3)
 COROLLARY_FRACTION = 0.1
 MONO_TOL = 0.01
+ELEC_TOL = 0.05
+ELEC_FROM = 1e-4       # the first window's start (s)
+ELECTRICAL = ("u_P[1]", "u_P[2]", "I_P[1]", "I_P[2]")
 
 
 @dataclass
@@ -160,6 +168,49 @@ def check_corollary1(results) -> Check:  # noqa: ANN001
                  f"||q_tilde(T)|| <= {COROLLARY_FRACTION} max ||q_tilde|| and still decreasing", rows)
 
 
+def decade_windows(T: float, start: float = ELEC_FROM) -> list[tuple[float, float]]:
+    """[start, 10 start], [10 start, 100 start], ... the last one ending at T."""
+    edges = [start]
+    while edges[-1] * 10.0 < T * (1.0 - 1e-9):
+        edges.append(edges[-1] * 10.0)
+    edges.append(T)
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def alternations(x: np.ndarray) -> np.ndarray:
+    """The rows j where x changes sign from j - 1 to j and again from j to j + 1."""
+    x = np.asarray(x, dtype=float)
+    if x.size < 3:
+        return np.zeros(x.size, dtype=bool)
+    flip = x[1:] * x[:-1] < 0.0
+    out = np.zeros(x.size, dtype=bool)
+    out[1:-1] = flip[:-1] & flip[1:]
+    return out
+
+
+def electrical_rows(case, t: np.ndarray, sol: dict[str, np.ndarray]) -> list[dict[str, Any]]:  # noqa: ANN001
+    """Per signal of ELECTRICAL and decade window: the largest error as a share of the window's
+    largest |monolithic value|, and the sign alternations not in the monolithic solution."""
+    rows = []
+    T = float(case.T)
+    for name in ELECTRICAL:
+        base, i = name.split("[")
+        ref = np.asarray(sol[base])[:, int(i[:-1]) - 1]
+        got = np.asarray(case.data[name], dtype=float)
+        alt = int(np.sum(alternations(got) & ~alternations(ref))) if base == "u_P" else 0
+        for a, b in decade_windows(T):
+            w = (t >= a) & (t <= b)
+            if not w.any():
+                continue
+            scale = float(np.max(np.abs(ref[w])))
+            err = float(np.max(np.abs(got[w] - ref[w])))
+            rel = err / scale if scale > 0 else (0.0 if err == 0 else math.inf)
+            rows.append({"case": case.name, "beta": case.beta, "signal": name, "from_s": a, "to_s": b,
+                         "max_error": err, "max_abs_mono": scale, "relative": rel,
+                         "alternations": alt, "agrees": rel <= ELEC_TOL and alt == 0})
+    return rows
+
+
 def _mono_case(case) -> dict[str, Any]:  # noqa: ANN001
     from harness.paper import monolithic
     t = np.asarray(case.data["t"])
@@ -169,7 +220,7 @@ def _mono_case(case) -> dict[str, Any]:  # noqa: ANN001
     scale = float(np.max(np.linalg.norm(sol["q_tilde"], axis=1)))
     return {"case": case.name, "beta": case.beta, "max_error_deg": math.degrees(err),
             "max_q_tilde_deg": math.degrees(scale), "relative": err / scale if scale > 0 else math.inf,
-            "agrees": err <= MONO_TOL * scale}
+            "agrees": err <= MONO_TOL * scale, "electrical": electrical_rows(case, t, sol)}
 
 
 def check_monolithic(results, workers: int = 1, rows: list | None = None) -> Check:  # noqa: ANN001
@@ -181,7 +232,24 @@ def check_monolithic(results, workers: int = 1, rows: list | None = None) -> Che
         rows = [_mono_case(c) for c in results.cases]
     ok = all(r["agrees"] for r in rows)
     return Check("monolithic agreement", ok,
-                 f"max |q_tilde_cosim - q_tilde_mono| <= {MONO_TOL:g} max |q_tilde_mono| in every case", rows)
+                 f"max |q_tilde_cosim - q_tilde_mono| <= {MONO_TOL:g} max |q_tilde_mono| in every case",
+                 [{k: v for k, v in r.items() if k != "electrical"} for r in rows])
+
+
+def check_electrical(mono_rows: list[dict[str, Any]]) -> Check:
+    """u_P, I_P against the monolithic solution, window by window (the rows of check_monolithic)."""
+    rows = [e for r in mono_rows for e in r.get("electrical", [])]
+    if not rows:
+        return Check("monolithic agreement, electrical", True, "not applicable: no recorded row after "
+                     f"{ELEC_FROM:g} s", applicable=False)
+    ok = all(r["agrees"] for r in rows)
+    worst = max(rows, key=lambda r: r["relative"])
+    n_alt = sum(r["alternations"] for r in rows if r["from_s"] == ELEC_FROM)
+    return Check("monolithic agreement, electrical", ok,
+                 f"u_P[i], I_P[i]: max |x_cosim - x_mono| <= {ELEC_TOL:g} max |x_mono| in every decade window "
+                 f"from {ELEC_FROM:g} s to T, and no sign alternation of u_P over consecutive rows that the "
+                 f"monolithic u_P does not have; worst {100 * worst['relative']:.3g} % ({worst['signal']}, "
+                 f"{worst['case']}, [{worst['from_s']:g}, {worst['to_s']:g}] s), {n_alt} alternation(s)", rows)
 
 
 HYPOTHESES = "Theorem 2 hypotheses (35)-(38)"
@@ -213,13 +281,21 @@ def run_checks(results, workers: int = 1, executor=None) -> list[Check]:  # noqa
     mono = [executor.submit(_mono_case, c) for c in results.cases] if executor is not None else None
     table = bound_table(results)
     hyp = check_hypotheses(results)
+    if mono is not None:
+        mono_rows = [f.result() for f in mono]
+    elif workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            mono_rows = list(ex.map(_mono_case, results.cases))
+    else:
+        mono_rows = [_mono_case(c) for c in results.cases]
     out = [
         check_preconditions(results),
         check_bound(results, table),
         hyp,
         check_remark2(results),
         check_corollary1(results),
-        check_monolithic(results, workers, None if mono is None else [f.result() for f in mono]),
+        check_monolithic(results, workers, mono_rows),
+        check_electrical(mono_rows),
     ]
     qualify(out, hyp)
     return out

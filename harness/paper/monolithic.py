@@ -57,6 +57,18 @@ def initial_state(plant: dict[str, float], controller: dict[str, float], q0: np.
     return ctrl, p, z0
 
 
+def control_output(ctrl: OyaReference) -> ca.Function:
+    """u_P(z, q_d, q_d_dot): the controller's output (30) on a state z = [q, q_dot, I_P, s_hat, Z]
+    of the closed loop (s_e from s_hat by (15), as closed_loop does)."""
+    n = model.N_Q
+    z, q_d, q_d_dot = ca.SX.sym("z", model.N_X + 2 * n), ca.SX.sym("q_d", n), ca.SX.sym("q_d_dot", n)
+    q, I_P = z[:n], z[2 * n:3 * n]
+    zeta, Z = z[model.N_X:model.N_X + n], z[model.N_X + n:]
+    s_e = zeta - ctrl.s_hat(ca.vertcat(ca.DM.zeros(n), Z), q, q_d)
+    u_P, _ = ctrl.output(ca.vertcat(s_e, Z), q, I_P, q_d, q_d_dot)
+    return ca.Function("u_P", [z, q_d, q_d_dot], [u_P])
+
+
 def closed_loop(ctrl: OyaReference, p: list[float], tau: list[float]) -> ca.Function:
     """z' = f(z, q_d, q_d_dot) of the closed loop in z = [q, q_dot, I_P, s_hat, Z]."""
     n = model.N_Q
@@ -103,14 +115,21 @@ def radau(f: ca.Function, z0: np.ndarray, ref: Reference, t_eval: np.ndarray) ->
 def simulate(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray, ref: Reference,
              t_eval: np.ndarray, tau_dist: tuple[float, float] = (0.0, 0.0)) -> dict[str, np.ndarray]:
     """Closed loop from rest at q0 (held by u_hold) over t_eval[0] = 0 .. t_eval[-1], with the
-    constant disturbance torque tau_dist (Remark 3)."""
+    constant disturbance torque tau_dist (Remark 3): q, q_tilde, q_dot, I_P and the controller's
+    u_P (30) at t_eval."""
     q0 = np.asarray(q0, dtype=float)
     t_eval = np.asarray(t_eval, dtype=float)
     ctrl, p, z0 = initial_state(plant, controller, q0, ref)
     f = closed_loop(ctrl, p, [float(v) for v in tau_dist])
     Z = cvodes(f, z0, ref, t_eval) if hasattr(ref, "symbolic") else radau(f, z0, ref, t_eval)
-    q_d = np.asarray(ref.evaluate(t_eval)[0]) if hasattr(ref, "evaluate") else np.array([ref(s)[0] for s in t_eval])
-    return {"t": t_eval, "q": Z[:, :2], "q_tilde": Z[:, :2] - q_d, "q_dot": Z[:, 2:4], "I_P": Z[:, 4:6]}
+    if hasattr(ref, "evaluate"):
+        q_d, q_d_dot = (np.asarray(a) for a in ref.evaluate(t_eval))
+    else:
+        q_d = np.array([ref(s)[0] for s in t_eval])
+        q_d_dot = np.array([ref(s)[1] for s in t_eval])
+    u_P = np.array(control_output(ctrl).map(t_eval.size)(Z.T, q_d.T, q_d_dot.T)).T
+    return {"t": t_eval, "q": Z[:, :2], "q_tilde": Z[:, :2] - q_d, "q_dot": Z[:, 2:4], "I_P": Z[:, 4:6],
+            "u_P": u_P}
 
 
 def simulate_case(case, t_eval: np.ndarray) -> dict[str, np.ndarray]:  # noqa: ANN001 (results.Case)

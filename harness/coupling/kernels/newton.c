@@ -45,80 +45,77 @@ static double pmin(double a, double b)
     return b < a ? b : a;
 }
 
-static int state_save(const nw_config *c, nw_state *s)
+static int states_save(const nw_config *c, nw_state *s, void **plant, void **ctrl)
 {
-    if (c->plant.get_state(c->plant.comp, &s->state_plant) != 0) {
+    if (c->plant.get_state(c->plant.comp, plant) != 0) {
         s->err_fmu = 0;
         s->err_call = 0;
         return 1;
     }
-    if (c->ctrl.get_state(c->ctrl.comp, &s->state_ctrl) != 0) {
+    if (c->ctrl.get_state(c->ctrl.comp, ctrl) != 0) {
         s->err_fmu = 1;
         s->err_call = 0;
         return 1;
     }
     return 0;
+}
+
+static int states_restore(const nw_config *c, nw_state *s, void *plant, void *ctrl)
+{
+    if (c->plant.set_state(c->plant.comp, plant) != 0) {
+        s->err_fmu = 0;
+        s->err_call = 1;
+        return 1;
+    }
+    if (c->ctrl.set_state(c->ctrl.comp, ctrl) != 0) {
+        s->err_fmu = 1;
+        s->err_call = 1;
+        return 1;
+    }
+    return 0;
+}
+
+static int state_save(const nw_config *c, nw_state *s)
+{
+    return states_save(c, s, &s->state_plant, &s->state_ctrl);
 }
 
 static int state_restore(const nw_config *c, nw_state *s)
 {
-    if (c->plant.set_state(c->plant.comp, s->state_plant) != 0) {
-        s->err_fmu = 0;
-        s->err_call = 1;
+    return states_restore(c, s, s->state_plant, s->state_ctrl);
+}
+
+/* the entry i of the reference table: q_d, q_d_dot */
+static void ref_entry(const nw_config *c, int i, double ref[4])
+{
+    int k;
+    for (k = 0; k < 4; k++)
+        ref[k] = c->ref[5 * i + k + 1];
+}
+
+/* q_d, q_d_dot at t1 (Reference.at) */
+static int ref_at(const nw_config *c, double t1, double ref1[4])
+{
+    if (c->ref_cap < 2)
         return 1;
-    }
-    if (c->ctrl.set_state(c->ctrl.comp, s->state_ctrl) != 0) {
-        s->err_fmu = 1;
-        s->err_call = 1;
+    c->ref[0] = t1;
+    if (c->ref_eval(1) != 0)
         return 1;
-    }
+    ref_entry(c, 0, ref1);
     return 0;
 }
 
-/* the times the step policy asks for after an attempted step (t, H) if no step fails, then
- * their references (ref_eval); the number of entries, or -1 when ref_eval failed */
-static long long ref_fill(const nw_config *c, double t, double H)
+/* q_d, q_d_dot at t_mid and t1 (Reference.at2) */
+static int ref_at2(const nw_config *c, double t_mid, double t1, double ref_mid[4], double ref1[4])
 {
-    double *tab = c->ref;
-    const double t_stop = c->T * (1.0 - 1e-14);
-    double t1 = t + H, Hn = pmin(2.0 * H, c->h_max);
-    long long n = 1;
-    if (c->ref_cap < 1)
-        return -1;
-    tab[0] = t1;
-    while (n < c->ref_cap && t1 < t_stop) {
-        const double Hs = pmin(Hn, c->T - t1);
-        t1 = t1 + Hs;
-        tab[5 * n] = t1;
-        n++;
-        Hn = pmin(2.0 * Hs, c->h_max);
-    }
-    if (c->ref_eval(n) != 0)
-        return -1;
-    return n;
-}
-
-/* q_d, q_d_dot at t + H (an attempted step (t, H)) from the table, refilled on a miss */
-static int ref_at(const nw_config *c, nw_state *s, double t, double H, double ref[4])
-{
-    const double t1 = t + H;
-    const double *e;
-    int i;
-    while (s->ref_cur < s->ref_n && c->ref[5 * s->ref_cur] < t1)
-        s->ref_cur++;
-    if (!(s->ref_cur < s->ref_n && c->ref[5 * s->ref_cur] == t1)) {
-        const long long n = ref_fill(c, t, H);
-        if (n < 0) {
-            s->ref_n = 0;
-            s->ref_cur = 0;
-            return 1;
-        }
-        s->ref_n = n;
-        s->ref_cur = 0;
-    }
-    e = c->ref + 5 * s->ref_cur;
-    for (i = 0; i < 4; i++)
-        ref[i] = e[i + 1];
+    if (c->ref_cap < 2)
+        return 1;
+    c->ref[0] = t_mid;
+    c->ref[5] = t1;
+    if (c->ref_eval(2) != 0)
+        return 1;
+    ref_entry(c, 0, ref_mid);
+    ref_entry(c, 1, ref1);
     return 0;
 }
 
@@ -126,9 +123,9 @@ enum { EV_OK = 0, EV_FMU = 1, EV_STATE = 2 };
 
 /* one evaluation of C(u): uc = the controller's u_P, out its outputs, y1 the plant's at t + H */
 static int evaluate(const nw_config *c, nw_state *s, double t, double H, const double u[2],
-                    const double ref1[4], int rollback, double out[4], double y1[6])
+                    const double y0[6], const double ref0[4], const double ref1[4], int rollback,
+                    double out[4], double y1[6])
 {
-    const double *y0 = s->y, *ref0 = s->ref;
     double der[12], cin[8];
     if (rollback) {
         if (state_restore(c, s))
@@ -168,21 +165,24 @@ static int evaluate(const nw_config *c, nw_state *s, double t, double H, const d
 
 enum { MS_REJECTED = 0, MS_ACCEPTED = 1, MS_STATE = 2 };
 
-/* Newton on r(u) = u - C(u) over [t, t + H] from s->u; accepted: u, out, y1 of the converged u */
-static int macro_step(const nw_config *c, nw_state *s, double t, double H, const double ref1[4],
+/* Newton on r(u) = u - C(u) over [t, t + H] from u_start, the plant's outputs y0 and the
+ * reference ref0 at t; accepted: u, out, y1 of the converged u (both FMUs at t + H); rejected:
+ * both FMUs back at t */
+static int macro_step(const nw_config *c, nw_state *s, double t, double H, const double u_start[2],
+                      const double y0[6], const double ref0[4], const double ref1[4],
                       double u[2], double out[4], double y1[6])
 {
     int rollback = 0, it, j, ev;
     double scratch_out[4], scratch_y[6];
-    u[0] = s->u[0];
-    u[1] = s->u[1];
+    u[0] = u_start[0];
+    u[1] = u_start[1];
     if (state_save(c, s))
         return MS_STATE;
     for (it = 0; it < c->max_iter; it++) {
         double r[2], J[2][2], det, st0, st1;
         int failed = 0;
         s->newton_iterations++;
-        ev = evaluate(c, s, t, H, u, ref1, rollback, out, y1);
+        ev = evaluate(c, s, t, H, u, y0, ref0, ref1, rollback, out, y1);
         if (ev == EV_STATE)
             return MS_STATE;
         if (ev == EV_FMU)
@@ -200,7 +200,7 @@ static int macro_step(const nw_config *c, nw_state *s, double t, double H, const
             up[0] = u[0];
             up[1] = u[1];
             up[j] = up[j] + du;
-            ev = evaluate(c, s, t, H, up, ref1, 1, scratch_out, scratch_y);
+            ev = evaluate(c, s, t, H, up, y0, ref0, ref1, 1, scratch_out, scratch_y);
             if (ev == EV_STATE)
                 return MS_STATE;
             if (ev == EV_FMU) {
@@ -261,39 +261,190 @@ static void interior_peak(nw_state *s, const double y0[6], const double y1[6], c
     }
 }
 
+/* |x| of each signal (newton.py's magnitudes) */
+static void magnitudes(const double y[6], const double out[4], const double ref[4], double m[8])
+{
+    m[0] = fabs(y[2] - ref[0]);
+    m[1] = fabs(y[3] - ref[1]);
+    m[2] = fabs(y[0]);
+    m[3] = fabs(y[1]);
+    m[4] = fabs(y[4]);
+    m[5] = fabs(y[5]);
+    m[6] = fabs(out[0]);
+    m[7] = fabs(out[1]);
+}
+
+/* the signals' scales after an accepted step [t0, t1] (newton.py's fade) */
+static void fade(nw_state *s, const double y1[6], const double out1[4], const double ref1[4], double t0,
+                 double t1)
+{
+    const double f1 = t0 / t1;
+    const double f = f1 * f1;
+    double m[8];
+    int i;
+    magnitudes(y1, out1, ref1, m);
+    for (i = 0; i < 8; i++) {
+        const double d = s->scale[i] * f;
+        s->scale[i] = d > m[i] ? d : m[i];
+    }
+}
+
+/* the weighted max norm of the difference of two results at t + H (newton.py's error_norm) */
+static double error_norm(const nw_config *c, const nw_state *s, const double y_big[6],
+                         const double out_big[4], const double y1[6], const double out1[4],
+                         const double ref1[4])
+{
+    const double big[8] = {y_big[2], y_big[3], y_big[0], y_big[1], y_big[4], y_big[5], out_big[0], out_big[1]};
+    const double end[8] = {y1[2], y1[3], y1[0], y1[1], y1[4], y1[5], out1[0], out1[1]};
+    double m1[8], e = 0.0;
+    int i;
+    magnitudes(y1, out1, ref1, m1);
+    for (i = 0; i < 8; i++) {
+        const double m = s->scale[i] > m1[i] ? s->scale[i] : m1[i];
+        const double r = fabs(end[i] - big[i]) / (c->rtol * m + c->atol[i]);
+        if (!(r <= e))
+            e = r;
+    }
+    return e;
+}
+
+/* the step-size controller (newton.py's StepControl.propose): 1 when accepted; *H_next */
+static int control(const nw_config *c, nw_state *s, double H, double err, double *H_next)
+{
+    double f = err == 0.0 ? c->fac_max : c->safety / sqrt(err);
+    const int accepted = err <= 1.0;
+    double Hn;
+    if (!(f >= c->fac_min))
+        f = c->fac_min;
+    if (f > c->fac_max)
+        f = c->fac_max;
+    if (accepted && s->rejected_last && f > 1.0)
+        f = 1.0;
+    Hn = H * f;
+    if (Hn > c->h_max)
+        Hn = c->h_max;
+    *H_next = Hn;
+    s->rejected_last = !accepted;
+    s->rejections_in_a_row = accepted ? 0 : s->rejections_in_a_row + 1;
+    return accepted;
+}
+
+enum { AT_FAILED = 0, AT_DONE = 1, AT_STATE = 2, AT_REF = 3 };
+
+/* one error-controlled attempt over [t, t + H] (NewtonMaster.attempt): *err, the halves' ends
+ * (u, out, y, ref) in um/om/ym/rm (t + H/2) and u1/o1/y1/r1 (t + H), both FMUs at t + H */
+static int attempt(const nw_config *c, nw_state *s, double t, double H, double *err,
+                   double um[2], double om[4], double ym[6], double rm[4],
+                   double u1[2], double o1[4], double y1[6], double r1[4])
+{
+    const double t1 = t + H;
+    const double t_mid = t + H / 2.0;
+    double ub[2], ob[4], yb[6];
+    int rc;
+    if (ref_at2(c, t_mid, t1, rm, r1))
+        return AT_REF;
+    if (states_save(c, s, &s->attempt_plant, &s->attempt_ctrl))
+        return AT_STATE;
+    rc = macro_step(c, s, t, H, s->u, s->y, s->ref, r1, ub, ob, yb);
+    if (rc == MS_STATE)
+        return AT_STATE;
+    if (rc == MS_REJECTED)
+        return AT_FAILED;
+    if (states_restore(c, s, s->attempt_plant, s->attempt_ctrl))
+        return AT_STATE;
+    s->rollbacks++;
+    rc = macro_step(c, s, t, H / 2.0, s->u, s->y, s->ref, rm, um, om, ym);
+    if (rc == MS_STATE)
+        return AT_STATE;
+    if (rc == MS_REJECTED)
+        return AT_FAILED;
+    rc = macro_step(c, s, t_mid, t1 - t_mid, um, ym, rm, r1, u1, o1, y1);
+    if (rc == MS_STATE)
+        return AT_STATE;
+    if (rc == MS_REJECTED) {
+        if (states_restore(c, s, s->attempt_plant, s->attempt_ctrl))
+            return AT_STATE;
+        s->rollbacks++;
+        return AT_FAILED;
+    }
+    *err = error_norm(c, s, yb, ob, y1, o1, r1);
+    return AT_DONE;
+}
+
+/* an accepted macro step [t0, t0 + H] ending at t1: its interior peak, the new state, its row;
+ * 1 when the row holds a non-finite value */
+static int accept(nw_state *s, double t0, double H, double t1, const double u[2], const double out[4],
+                  const double y1[6], const double ref1[4], double *row)
+{
+    int i;
+    interior_peak(s, s->y, y1, s->ref, ref1, t0, H);
+    s->macro_steps++;
+    s->t = t1;
+    for (i = 0; i < 2; i++)
+        s->u[i] = u[i];
+    for (i = 0; i < 6; i++)
+        s->y[i] = y1[i];
+    for (i = 0; i < 4; i++) {
+        s->out[i] = out[i];
+        s->ref[i] = ref1[i];
+    }
+    row[COL_T] = t1;
+    row[COL_Q_D_1] = ref1[0];
+    row[COL_Q_D_2] = ref1[1];
+    row[COL_Q_D_DOT_1] = ref1[2];
+    row[COL_Q_D_DOT_2] = ref1[3];
+    row[COL_Q_1] = y1[2];
+    row[COL_Q_2] = y1[3];
+    row[COL_Q_DOT_1] = y1[0];
+    row[COL_Q_DOT_2] = y1[1];
+    row[COL_I_P_1] = y1[4];
+    row[COL_I_P_2] = y1[5];
+    row[COL_U_P_1] = out[0];
+    row[COL_U_P_2] = out[1];
+    row[COL_S_HAT_1] = out[2];
+    row[COL_S_HAT_2] = out[3];
+    row[COL_Q_TILDE_NORM] = norm2(y1[2] - ref1[0], y1[3] - ref1[1]);
+    for (i = 0; i < NW_COLS; i++)
+        if (!isfinite(row[i]))
+            return 1;
+    return 0;
+}
+
 int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long long max_steps,
            long long *n_rows)
 {
     const double t_stop = c->T * (1.0 - 1e-14);
     long long n = 0;
     *n_rows = 0;
-    if (cap < 1 || max_steps < 1) {  /* no progress possible: a caller's error, not an endless NW_MORE */
+    if (cap < 2 || max_steps < 1) {  /* no progress possible: a caller's error, not an endless NW_MORE */
         *n_rows = 0;
         return s->error = NW_REF_FAILED;
     }
     while (s->t < t_stop) {
         const double t = s->t;
         const double Hs = pmin(s->H, c->T - t);
-        double ref1[4], u[2], out[4], y1[6], *row;
-        int rc, i;
-        if (n >= cap || n >= max_steps) {
+        double err = 0.0, um[2], om[4], ym[6], rm[4], u1[2], o1[4], y1[6], r1[4], H_next;
+        int rc;
+        if (n + 2 > cap || n >= max_steps) {
             *n_rows = n;
             return NW_MORE;
         }
-        if (ref_at(c, s, t, Hs, ref1)) {
+        if (!c->controlled) {
+            if (ref_at(c, t + Hs, r1))
+                rc = AT_REF;
+            else {
+                rc = macro_step(c, s, t, Hs, s->u, s->y, s->ref, r1, u1, o1, y1);
+                rc = rc == MS_STATE ? AT_STATE : rc == MS_REJECTED ? AT_FAILED : AT_DONE;
+            }
+        } else
+            rc = attempt(c, s, t, Hs, &err, um, om, ym, rm, u1, o1, y1, r1);
+        if (rc == AT_REF || rc == AT_STATE) {
             s->err_t = t;
             s->err_H = Hs;
             *n_rows = n;
-            return s->error = NW_REF_FAILED;
+            return s->error = rc == AT_REF ? NW_REF_FAILED : NW_STATE_FAILED;
         }
-        rc = macro_step(c, s, t, Hs, ref1, u, out, y1);
-        if (rc == MS_STATE) {
-            s->err_t = t;
-            s->err_H = Hs;
-            *n_rows = n;
-            return s->error = NW_STATE_FAILED;
-        }
-        if (rc == MS_REJECTED) {
+        if (rc == AT_FAILED) {
             s->halvings++;
             s->halvings_total++;
             if (s->halvings > c->max_halvings) {
@@ -306,44 +457,61 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             continue;
         }
         s->halvings = 0;
-        interior_peak(s, s->y, y1, s->ref, ref1, t, Hs);
-        s->t = t + Hs;
-        s->macro_steps++;
-        for (i = 0; i < 2; i++)
-            s->u[i] = u[i];
-        for (i = 0; i < 6; i++)
-            s->y[i] = y1[i];
-        for (i = 0; i < 4; i++) {
-            s->out[i] = out[i];
-            s->ref[i] = ref1[i];
-        }
-        row = rows + (size_t)n * NW_COLS;
-        row[COL_T] = s->t;
-        row[COL_Q_D_1] = ref1[0];
-        row[COL_Q_D_2] = ref1[1];
-        row[COL_Q_D_DOT_1] = ref1[2];
-        row[COL_Q_D_DOT_2] = ref1[3];
-        row[COL_Q_1] = y1[2];
-        row[COL_Q_2] = y1[3];
-        row[COL_Q_DOT_1] = y1[0];
-        row[COL_Q_DOT_2] = y1[1];
-        row[COL_I_P_1] = y1[4];
-        row[COL_I_P_2] = y1[5];
-        row[COL_U_P_1] = out[0];
-        row[COL_U_P_2] = out[1];
-        row[COL_S_HAT_1] = out[2];
-        row[COL_S_HAT_2] = out[3];
-        row[COL_Q_TILDE_NORM] = norm2(y1[2] - ref1[0], y1[3] - ref1[1]);
-        n++;
-        for (i = 0; i < NW_COLS; i++) {
-            if (!isfinite(row[i])) {
+        if (!c->controlled) {
+            if (accept(s, t, Hs, t + Hs, u1, o1, y1, r1, rows + (size_t)n * NW_COLS)) {
+                n++;
                 s->err_t = s->t;
                 s->err_H = Hs;
                 *n_rows = n;
                 return s->error = NW_NON_FINITE;
             }
+            n++;
+            s->H = pmin(2.0 * Hs, c->h_max);
+            continue;
         }
-        s->H = pmin(2.0 * Hs, c->h_max);
+        if (s->attempts == c->force_reject)
+            err = INFINITY;
+        s->attempts++;
+        if (!control(c, s, Hs, err, &H_next)) {
+            s->H = H_next;
+            if (states_restore(c, s, s->attempt_plant, s->attempt_ctrl)) {
+                s->err_t = t;
+                s->err_H = Hs;
+                *n_rows = n;
+                return s->error = NW_STATE_FAILED;
+            }
+            s->rollbacks++;
+            s->rejections++;
+            if (s->rejections_in_a_row >= c->max_rejections) {
+                s->err_t = t;
+                s->err_H = Hs;
+                *n_rows = n;
+                return s->error = NW_TOO_MANY_REJECTIONS;
+            }
+            continue;
+        }
+        s->H = H_next;
+        {
+            const double t_mid = t + Hs / 2.0, t1 = t + Hs;
+            if (accept(s, t, t_mid - t, t_mid, um, om, ym, rm, rows + (size_t)n * NW_COLS)) {
+                n++;
+                s->err_t = s->t;
+                s->err_H = Hs;
+                *n_rows = n;
+                return s->error = NW_NON_FINITE;
+            }
+            n++;
+            fade(s, ym, om, rm, t, t_mid);
+            if (accept(s, t_mid, t1 - t_mid, t1, u1, o1, y1, r1, rows + (size_t)n * NW_COLS)) {
+                n++;
+                s->err_t = s->t;
+                s->err_H = Hs;
+                *n_rows = n;
+                return s->error = NW_NON_FINITE;
+            }
+            n++;
+            fade(s, y1, o1, r1, t_mid, t1);
+        }
     }
     *n_rows = n;
     return NW_DONE;
@@ -363,6 +531,18 @@ int nw_release(const nw_config *c, nw_state *s)
         if (r != 0 && st == 0)
             st = r;
         s->state_ctrl = NULL;
+    }
+    if (s->attempt_plant != NULL) {
+        r = c->plant.free_state(c->plant.comp, &s->attempt_plant);
+        if (r != 0 && st == 0)
+            st = r;
+        s->attempt_plant = NULL;
+    }
+    if (s->attempt_ctrl != NULL) {
+        r = c->ctrl.free_state(c->ctrl.comp, &s->attempt_ctrl);
+        if (r != 0 && st == 0)
+            st = r;
+        s->attempt_ctrl = NULL;
     }
     return st;
 }

@@ -4,8 +4,10 @@
  * All macro steps of a run: per macro step [t, t + H], the implicit-Euler coupling r(u) = u - C(u)
  * solved by Newton with a finite-difference Jacobian and rollback through fmi2GetFMUstate /
  * fmi2SetFMUstate, the controller's inputs q and q_d given as cubic Hermite curves through
- * fmi2SetRealInputDerivatives (orders 1-3); the step policy (doubling up to h_max, halving on a
- * non-convergence, at most max_halvings in a row); one row (harness.results.COLUMNS) per accepted
+ * fmi2SetRealInputDerivatives (orders 1-3); the step policy (error control by step doubling:
+ * each attempt is the macro step H and two of H/2 from the same state, accepted when the weighted
+ * difference at t + H is <= 1, resized by the controller; or fixed steps: doubling up to h_max;
+ * halving on a non-convergence, at most max_halvings in a row); one row (harness.results.COLUMNS) per accepted
  * macro step; the interior peak of ||q_tilde|| and the counts. The FMUs are called through their
  * own FMI functions (the pointers of the libraries fmpy loaded), in exactly the order of the
  * Python reference, with the same scalar arithmetic (compiled without floating-point
@@ -50,10 +52,17 @@ typedef struct {
     double fd_rel;             /* Jacobian perturbation fd_rel (1 + |u_j|) */
     int max_iter, max_halvings;
     /* the reference table, rows of 5: t, q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]; the kernel writes
-     * the times (those the step policy will ask for if no step fails), ref_eval the values */
+     * the times of an attempt (t + H; with error control t + H/2, t + H), ref_eval the values */
     double *ref;
     long long ref_cap;
     nw_ref_eval ref_eval;
+    /* error control (step doubling; controlled 0: fixed steps, doubled after each step) */
+    int controlled;
+    double rtol;
+    double atol[8];            /* q[1..2], q_dot[1..2], I_P[1..2], u_P[1..2] */
+    double safety, fac_min, fac_max;
+    int max_rejections;
+    long long force_reject;    /* the attempt whose error estimate is taken as infinite (-1: none) */
 } nw_config;
 
 /* nw_run's status (and nw_state.error) */
@@ -63,22 +72,28 @@ enum {
     NW_NO_CONVERGENCE = 2,/* more than max_halvings halvings in a row at err_t (last step err_H) */
     NW_NON_FINITE = 3,    /* a non-finite value in the row at err_t */
     NW_STATE_FAILED = 4,  /* fmi2GetFMUstate (err_call 0) / fmi2SetFMUstate (1) of err_fmu failed */
-    NW_REF_FAILED = 5     /* ref_eval returned non-zero */
+    NW_REF_FAILED = 5,    /* ref_eval returned non-zero */
+    NW_TOO_MANY_REJECTIONS = 6 /* max_rejections error-test failures in a row at err_t */
 };
 
 typedef struct {
     /* the run so far; set by the caller before the first nw_run: t = 0, H = h_first, u, y, out
-     * and ref at t = 0, everything else 0 */
+     * and ref at t = 0, scale, everything else 0 */
     double t, H;
     double u[2];               /* u_P at t (the next Newton start) */
     double y[6];               /* plant outputs at t (vr_pout) */
     double out[4];             /* controller outputs at t (vr_cout) */
     double ref[4];             /* q_d, q_d_dot at t */
     long long halvings;        /* in a row */
-    void *state_plant, *state_ctrl;   /* the FMU states (fmi2GetFMUstate overwrites them in place) */
-    long long ref_n, ref_cur;  /* the reference table: entries, cursor */
+    void *state_plant, *state_ctrl;   /* the FMU states at the start of a macro step (fmi2GetFMUstate
+                                         overwrites them in place) */
+    void *attempt_plant, *attempt_ctrl;  /* at the start of an attempt (error control) */
+    long long attempts, rejections_in_a_row;
+    int rejected_last;
+    double scale[8];           /* the signals' scales (newton.py's fade); the caller sets |x(0)| */
     /* counts */
-    long long plant_steps, controller_steps, rollbacks, newton_iterations, macro_steps, halvings_total;
+    long long plant_steps, controller_steps, rollbacks, newton_iterations, macro_steps, halvings_total,
+        rejections;
     /* max ||q_tilde|| at the interior points of the steps, and its time */
     double peak, t_peak;
     /* the failure (status >= 2) */

@@ -19,7 +19,8 @@ from typing import Any
 from harness.coupling.kernels.build import load
 from harness.system.layout import N_COLUMNS
 
-NW_DONE, NW_MORE, NW_NO_CONVERGENCE, NW_NON_FINITE, NW_STATE_FAILED, NW_REF_FAILED = range(6)
+(NW_DONE, NW_MORE, NW_NO_CONVERGENCE, NW_NON_FINITE, NW_STATE_FAILED, NW_REF_FAILED,
+ NW_TOO_MANY_REJECTIONS) = range(7)
 COLS = N_COLUMNS  # the kernel's rows: layout.COLUMNS (layout.h)
 
 REF_EVAL = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_longlong)
@@ -37,7 +38,10 @@ class nw_config(ctypes.Structure):
                 ("vr_cout", ctypes.c_uint * 4), ("vr_cder", ctypes.c_uint * 12), ("der_order", ctypes.c_int * 12),
                 ("T", ctypes.c_double), ("h_max", ctypes.c_double), ("tol", ctypes.c_double),
                 ("fd_rel", ctypes.c_double), ("max_iter", ctypes.c_int), ("max_halvings", ctypes.c_int),
-                ("ref", _V), ("ref_cap", ctypes.c_longlong), ("ref_eval", _V)]
+                ("ref", _V), ("ref_cap", ctypes.c_longlong), ("ref_eval", _V),
+                ("controlled", ctypes.c_int), ("rtol", ctypes.c_double), ("atol", ctypes.c_double * 8),
+                ("safety", ctypes.c_double), ("fac_min", ctypes.c_double), ("fac_max", ctypes.c_double),
+                ("max_rejections", ctypes.c_int), ("force_reject", ctypes.c_longlong)]
 
 
 D, LL = ctypes.c_double, ctypes.c_longlong
@@ -45,9 +49,11 @@ D, LL = ctypes.c_double, ctypes.c_longlong
 
 class nw_state(ctypes.Structure):
     _fields_ = [("t", D), ("H", D), ("u", D * 2), ("y", D * 6), ("out", D * 4), ("ref", D * 4),
-                ("halvings", LL), ("state_plant", _V), ("state_ctrl", _V), ("ref_n", LL), ("ref_cur", LL),
+                ("halvings", LL), ("state_plant", _V), ("state_ctrl", _V), ("attempt_plant", _V),
+                ("attempt_ctrl", _V), ("attempts", LL), ("rejections_in_a_row", LL), ("rejected_last", ctypes.c_int),
+                ("scale", D * 8),
                 ("plant_steps", LL), ("controller_steps", LL), ("rollbacks", LL), ("newton_iterations", LL),
-                ("macro_steps", LL), ("halvings_total", LL), ("peak", D), ("t_peak", D),
+                ("macro_steps", LL), ("halvings_total", LL), ("rejections", LL), ("peak", D), ("t_peak", D),
                 ("error", ctypes.c_int), ("err_fmu", ctypes.c_int), ("err_call", ctypes.c_int),
                 ("err_t", D), ("err_H", D)]
 
@@ -80,9 +86,11 @@ class Kernel:
 
     def __init__(self, plant: Any, ctrl: Any, vrs: dict[str, list[int]], T: float, h_max: float,
                  tol: float, fd_rel: float, max_iter: int, max_halvings: int, ref_table: Any,
-                 ref_eval: Any) -> None:
+                 ref_eval: Any, control: dict[str, Any] | None = None) -> None:
         """plant, ctrl: fmpy FMU2Slaves; vrs: vr_pout, vr_pu, vr_cin, vr_cout, vr_cder, der_order;
-        ref_table: a C-contiguous float64 array (cap, 5); ref_eval(n) -> 0 (a REF_EVAL)."""
+        ref_table: a C-contiguous float64 array (cap >= 2, 5); ref_eval(n) -> 0 (a REF_EVAL);
+        control: the error control (rtol, atol (8), safety, fac_min, fac_max, max_rejections,
+        force_reject), None for fixed steps."""
         self.lib = library()
         c = nw_config()
         c.plant, c.ctrl = fmu_functions(plant), fmu_functions(ctrl)
@@ -91,12 +99,18 @@ class Kernel:
         c.T, c.h_max, c.tol, c.fd_rel = T, h_max, tol, fd_rel
         c.max_iter, c.max_halvings = max_iter, max_halvings
         if not (ref_table.flags["C_CONTIGUOUS"] and ref_table.dtype == "float64" and ref_table.ndim == 2
-                and ref_table.shape[0] >= 1 and ref_table.shape[1] == 5):
-            raise ValueError("ref_table: a C-contiguous float64 array of shape (cap >= 1, 5)")
+                and ref_table.shape[0] >= 2 and ref_table.shape[1] == 5):
+            raise ValueError("ref_table: a C-contiguous float64 array of shape (cap >= 2, 5)")
         self._ref_table = ref_table
         c.ref, c.ref_cap = ref_table.ctypes.data, ref_table.shape[0]
         self._ref_eval = ref_eval
         c.ref_eval = ctypes.cast(ref_eval, ctypes.c_void_p).value
+        c.force_reject = -1
+        if control is not None:
+            c.controlled = 1
+            c.atol[:] = control.pop("atol")
+            for k, v in control.items():
+                setattr(c, k, v)
         self.cfg = c
         self.st = nw_state()
         self._n = LL()
