@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "with rollback, error-controlled macro steps (--rtol, --atol)")
         sp.add_argument("--rtol", type=_positive("--rtol"), metavar="R",
                         help="with --coupling newton: the relative tolerance of the error-controlled macro "
-                             "steps (default: the scenario's step.rtol, 1e-2)")
+                             "steps (default: the scenario's step.rtol, 1e-3)")
         sp.add_argument("--atol", type=_positive("--atol"), metavar="A",
                         help="with --coupling newton: the absolute tolerance, times each signal's scale "
                              "(default: the scenario's step.atol, 1e-6)")

@@ -21,3 +21,14 @@ def test_bench_smoke_reports_ratios_and_both_floors() -> None:
         assert math.isfinite(comp[key]) and comp[key] > 0
     assert res["end_to_end"] == {}
     assert any("controller floor" in s for s in lines)
+
+
+def test_the_convergence_study_reports_errors_and_plant_steps_per_tolerance(tmp_path) -> None:  # noqa: ANN001
+    """A short horizon (the numbers of the README are from T = 5 s): the tighter tolerance gives
+    smaller errors against the monolithic solution, for more plant doSteps."""
+    lines: list[str] = []
+    res = bench.run_convergence(tmp_path, lines.append, rtols=(1e-2, 1e-4), betas=(10.0,), T=0.02)
+    lo, hi = res["cases"]
+    assert (lo["rtol"], hi["rtol"]) == (1e-2, 1e-4)
+    assert hi["electrical"] < lo["electrical"] and hi["plant_steps"] > lo["plant_steps"]
+    assert res["worst_ratio_beta10"] > 1 and any("tolerance proportionality" in s for s in lines)

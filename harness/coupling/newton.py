@@ -15,9 +15,23 @@ Per macro step [t, t + H], with both FMUs' states saved at t:
   An FMU call failing (status > 1) or a non-finite residual or Newton step inside the iteration
   is a non-convergence; a failing fmi2GetFMUstate / fmi2SetFMUstate stops the run.
 
-Step policy: H starts at h_first and doubles after each accepted step up to h_max (and never
-past T); a step whose Newton iteration does not converge in MAX_ITER iterations is rolled back
-and halved, at most MAX_HALVINGS times in a row; then the run stops with a clear error.
+Step policy (error control, the default): each attempt over [t, t + H] is the macro step H from
+t and, from the state at t again (a second pair of FMU states), two macro steps H/2 (step
+doubling). The difference of the two results at t + H on q, q_dot, I_P, u_P, weighted by
+rtol m + atol_x (m the larger of |x(t + H)| and the signal's fading scale, q weighted by
+|q_tilde|; atol_x = atol ATOL_SCALE_x), is the error estimate err (max norm). err <= 1: accepted,
+the two halves are the next two rows; else both FMUs go back to t (rollback) and the attempt is
+redone shorter. Either way the next H is H SAFETY / sqrt(err) (the scheme's local error grows
+like H^2), within [FAC_MIN, FAC_MAX] times H (at most 1 right after a rejection) and at most
+h_max, a safety cap (step.newton_max_factor h_lim, step.newton_max_h) no accuracy depends on.
+A step whose Newton iteration does not converge in MAX_ITER iterations is rolled back and
+halved, at most MAX_HALVINGS times in a row; more than MAX_REJECTIONS error-test failures in a
+row stop the run with a clear error. Step doubling rather than a predictor: the plant integrates
+q and q_dot accurately on its own, so the difference to an extrapolation measures the signals'
+curvature, not the coupling's error; doubling measures the scheme's actual error on every
+signal (measured: the worst u_P, I_P error against the monolithic solution 1.1 %, 0.11 %,
+0.02 % at rtol 1e-2, 1e-3, 1e-4, beta = 10, case zero). Fixed steps (step.h): every macro step
+h from the first one on, halved on non-convergence and doubled back, no error control.
 
 What it models: the explicit master is a digital implementation sampled at 1/h; this one
 approximates the continuous-time closed loop that Theorem 2 is about (the controller sees the
@@ -31,8 +45,7 @@ harness/coupling/kernels/newton.py, which calls the FMUs' own FMI functions; "py
 in this file. Both use plain scalar double arithmetic written the same way (norms as
 sqrt(a*a + b*b), the 2x2 Newton step by Cramer's rule, the kernel compiled without contraction
 into fused multiply-adds), and the same reference values: q_d, q_d_dot come from the
-trajectory's own (Python) evaluate(), in batches on the times the step policy will ask for if no
-step fails (Reference), re-predicted after a halving.
+trajectory's own (Python) evaluate(), once per attempt on its 1 or 2 end times (Reference).
 """
 from __future__ import annotations
 

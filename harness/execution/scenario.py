@@ -26,7 +26,7 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
                  comes from "betas" and u_bar[i] from the plant's u_hold[i]: not settable here.
     tau_dist     [0, 0]  constant disturbance torque on the plant (N m, Remark 3).
     step         {"h": null, "h_fraction": 0.5, "allow_unstable": false, "coupling": "gauss-seidel",
-                  "newton_max_factor": 1e6, "newton_max_h": 0.05, "rtol": 1e-2, "atol": 1e-6}
+                  "newton_max_factor": 1e6, "newton_max_h": 0.05, "rtol": 1e-3, "atol": 1e-6}
                  coupling: "gauss-seidel" (explicit, the default), "jacobi" (libcosim's scheme) or
                  "newton" (strong coupling, harness/coupling/newton.py: error-controlled macro
                  steps, the local error of q, q_dot, I_P, u_P estimated by step doubling and kept

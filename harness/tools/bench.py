@@ -404,6 +404,68 @@ def run_end_to_end(runs: int, work: Path, only: list[str] | None, log: Callable[
     return out
 
 
+CONVERGENCE_RTOLS = (1e-2, 1e-3, 1e-4)
+CONVERGENCE_BETAS = (2.0, 10.0)
+
+
+def newton_errors(sim: case_run.Simulated, plan: CasePlan) -> dict[str, float]:
+    """The Newton run's recorded rows against the monolithic solution at their times: q_tilde as
+    a share of max ||q_tilde_mono||, and the worst u_P[i], I_P[i] over the decade windows of the
+    electrical check, as a share of each window's largest |value|."""
+    from types import SimpleNamespace
+
+    from harness.paper import checks, monolithic
+    r = sim.rows
+    t = r[:, 0]
+    mono = monolithic.simulate(sim.summary["plant_parameters"], sim.summary["controller_parameters"],
+                               np.array(plan.q0), plan.make_trajectory(), t)
+    qt = r[:, [layout.COL["q[1]"], layout.COL["q[2]"]]] - r[:, [layout.COL["q_d[1]"], layout.COL["q_d[2]"]]]
+    e_q = float(np.max(np.linalg.norm(qt - mono["q_tilde"], axis=1)) /
+                np.max(np.linalg.norm(mono["q_tilde"], axis=1)))
+    case = SimpleNamespace(name=plan.name, beta=plan.beta, T=plan.T,
+                           data={c: r[:, layout.COL[c]] for c in checks.ELECTRICAL})
+    rows = checks.electrical_rows(case, t, mono)
+    by = {}
+    for name in checks.ELECTRICAL:
+        by[name] = max(x["relative"] for x in rows if x["signal"] == name)
+    return {"q_tilde": e_q, "electrical": max(by.values()), **by,
+            "alternations": sum(x["alternations"] for x in rows if x["from_s"] == checks.ELEC_FROM)}
+
+
+def run_convergence(work: Path, log: Callable[[str], None], rtols=CONVERGENCE_RTOLS,  # noqa: ANN001
+                    betas=CONVERGENCE_BETAS, T: float | None = None) -> dict[str, Any]:
+    """Tolerance proportionality of the Newton master: the paper's zero case at each beta, run
+    at each rtol (default atol), its errors against the monolithic solution and its plant
+    doSteps (the C kernel)."""
+    out: dict[str, Any] = {"rtols": list(rtols), "cases": []}
+    log("")
+    log("  Newton error control, tolerance proportionality: case zero (q_tilde(0) = 0), "
+        "errors against the monolithic solution (q_tilde: share of max ||q_tilde||; u_P, I_P: the worst "
+        "decade window, share of its largest |value|)")
+    log(f"  {'beta':>5} {'rtol':>7} {'q_tilde':>9} {'u_P, I_P':>9} {'plant doSteps':>14} {'rejections':>11}")
+    for beta in betas:
+        for rtol in rtols:
+            sc = scenario.load_scenario(None).with_overrides(betas=[beta], cases=["zero"], coupling="newton",
+                                                             rtol=rtol, T=T)
+            plan = planning.make_plans(sc, work / "conv", paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER)[0]
+            sim = case_run.simulate(plan)
+            err = newton_errors(sim, plan)
+            c = sim.summary["counts"]
+            row = {"beta": beta, "rtol": rtol, **err, "plant_steps": c["plant_steps"],
+                   "macro_steps": c["macro_steps"], "rejections": c["rejections"]}
+            out["cases"].append(row)
+            log(f"  {beta:5g} {rtol:7.0e} {100 * err['q_tilde']:8.3g}% {100 * err['electrical']:8.3g}% "
+                f"{c['plant_steps']:14,} {c['rejections']:11,}")
+    for beta in betas:
+        rs = [x for x in out["cases"] if x["beta"] == beta]
+        lo, hi = rs[0], rs[-1]
+        worst = lambda x: max(x["q_tilde"], x["electrical"])  # noqa: E731
+        ratio = worst(lo) / worst(hi) if worst(hi) > 0 else math.inf
+        out[f"worst_ratio_beta{beta:g}"] = ratio
+        log(f"  beta = {beta:g}: worst error at rtol {lo['rtol']:g} / at rtol {hi['rtol']:g} = {ratio:.3g}")
+    return out
+
+
 def _stats(xs: list[float]) -> dict[str, Any]:
     return {"median": statistics.median(xs), "min": min(xs), "max": max(xs),
             "spread": (max(xs) - min(xs)), "runs": xs}
@@ -499,11 +561,13 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
         else:
             log(f"  controller floor: not measured ({cfloor.get('error')})")
         end_to_end = run_end_to_end(paper_runs, work, only, log)
+        convergence = run_convergence(work, log) if (not only or "newton_convergence" in only) else {}
         return {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                             "cpus": os.cpu_count(), "python": platform.python_version()},
                 "setup": {"case": plan_c.name, "beta": beta, "h": plan_c.h, "h_lim": plan_c.h_lim, "steps": steps,
                           "repetitions": reps, "coupling_ours": "gauss-seidel"},
-                "us_per_step": results, "notes": notes, "fmu_compute": compute_out, "end_to_end": end_to_end}
+                "us_per_step": results, "notes": notes, "fmu_compute": compute_out, "end_to_end": end_to_end,
+                "newton_convergence": convergence}
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -514,7 +578,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition")
     p.add_argument("--reps", type=int, default=5, help="repetitions per master (at least 5 for the issue)")
     p.add_argument("--beta", type=float, default=2.0)
-    p.add_argument("--only", help=f"comma-separated subset of {', '.join(MASTERS + tuple(END_TO_END))}")
+    p.add_argument("--only", help=f"comma-separated subset of "
+                                  f"{', '.join(MASTERS + tuple(END_TO_END) + ('newton_convergence',))}")
     p.add_argument("--paper-runs", type=int, default=3, help="runs of each end-to-end paper (0: none)")
     p.add_argument("--dostep-calls", type=int, default=1_000_000)
     a = p.parse_args(argv)
