@@ -54,14 +54,15 @@ def _textbook_mass_eigs() -> tuple[float, float]:
 
 @lru_cache(maxsize=1)
 def _textbook_coriolis_sup() -> float:
-    """max over a grid of q2 and unit x of |C(q, x)|_2 for the textbook arm (un-normalised)."""
+    """max over a grid of q2 and unit x of |C(q, x)|_2 for the textbook arm (un-normalised); C is
+    linear in x, so C(q, x) = cos(a) C(q, e1) + sin(a) C(q, e2) for x at angle a."""
     arm = TextbookArm(PAPER_TRUE)
+    a = np.linspace(0.0, math.pi, 181)[:, None, None]
     best = 0.0
     for q2 in _grid(181):
-        for a in np.linspace(0.0, math.pi, 181):
-            x = np.array([math.cos(a), math.sin(a)])
-            C = arm.coriolis(np.array([0.0, q2]), x)  # B(q, x) y = C y: sup over unit y = |C|_2
-            best = max(best, float(np.linalg.norm(C, 2)))
+        q = np.array([0.0, q2])
+        C = np.cos(a) * arm.coriolis(q, np.array([1.0, 0.0])) + np.sin(a) * arm.coriolis(q, np.array([0.0, 1.0]))
+        best = max(best, float(np.linalg.norm(C, 2, axis=(1, 2)).max()))  # B(q, x) y = C y: sup over unit y
     return best
 
 
@@ -70,13 +71,11 @@ def _textbook_gravity_jacobian_sup() -> float:
     p = PAPER_TRUE
     a1 = (p["m1"] * p["lc1"] + (p["m2"] + p["m_e"]) * p["l1"]) * p["g"]
     a2 = (p["m2"] * p["lc2"] + p["m_e"] * p["l2"]) * p["g"]
-    best = 0.0
-    for q1 in _grid(361):
-        for q2 in _grid(361):
-            s1, s12 = math.sin(q1), math.sin(q1 + q2)
-            dg = np.array([[-a1 * s1 - a2 * s12, -a2 * s12], [-a2 * s12, -a2 * s12]])
-            best = max(best, float(np.linalg.norm(dg, 2)))
-    return best
+    q1, q2 = np.meshgrid(_grid(361), _grid(361), indexing="ij")
+    s1, s12 = np.sin(q1).ravel(), np.sin(q1 + q2).ravel()
+    dg = np.empty((s1.size, 2, 2))
+    dg[:, 0, 0], dg[:, 0, 1], dg[:, 1, 0], dg[:, 1, 1] = -a1 * s1 - a2 * s12, -a2 * s12, -a2 * s12, -a2 * s12
+    return float(np.linalg.norm(dg, 2, axis=(1, 2)).max())
 
 
 def test_rho_b_is_the_sup_of_the_coriolis_bilinear_form(consts: bound.BoundConstants) -> None:

@@ -9,7 +9,6 @@ each of which must fail. The full paper run is `./build.sh run` (see README).
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import zipfile

@@ -203,11 +203,17 @@ def _python_under_sanitizers(tmp_path: Path) -> dict[str, str]:
     return env
 
 
+# the tests of tests/test_newton.py that drive the Newton kernel (nw_run, nw_floor, its error paths)
+KERNEL_TESTS = ("c_kernel or kernel_builds or failing_state_save or failing_reference or "
+                "(rejected_and_redone_smaller and not python) or rejection_later")
+
+
 def test_the_harness_kernels_under_asan_and_ubsan(tmp_path: Path) -> None:
     """The C stepping kernel and the Newton kernel, sanitized, run the tests that drive them
-    (tests/test_fastpath.py, tests/test_newton.py; not the monolithic comparison: CasADi's
-    plugin loader uses RTLD_DEEPBIND, which the sanitizer runtime refuses). A canary library
-    with a heap overflow, loaded the same way, first proves that a report would show."""
+    (tests/test_fastpath.py; of tests/test_newton.py those that run the C kernel: KERNEL_TESTS,
+    not those of the Python loop alone, nor the monolithic comparison: CasADi's plugin loader
+    uses RTLD_DEEPBIND, which the sanitizer runtime refuses). A canary library with a heap
+    overflow, loaded the same way, first proves that a report would show."""
     env = _python_under_sanitizers(tmp_path)
     canary = tmp_path / "canary.c"
     canary.write_text(CANARY)
@@ -217,7 +223,7 @@ def test_the_harness_kernels_under_asan_and_ubsan(tmp_path: Path) -> None:
                        env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "ERROR: AddressSanitizer" in r.stderr, "the sanitizer canary did not report"
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_fastpath.py",
-                        "tests/test_newton.py", "-k", "not monolithic"], cwd=ROOT, env=env, capture_output=True,
+                        "tests/test_newton.py", "-k", f"not test_newton.py or {KERNEL_TESTS}"], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=900)
     out = r.stdout + r.stderr
     assert r.returncode == 0 and not any(s in out for s in SAN_REPORTS), out[-3000:]

@@ -147,7 +147,7 @@ def test_trajectory_sups_in_closed_form() -> None:
 
 def _along(path_q: np.ndarray, t: np.ndarray, reading: t2.Reading, mb: t2.ModelBounds) -> tuple[np.ndarray, np.ndarray]:
     """||h_qd(t)|| of (19) and ||h_Id(t)|| of (22) along a path q(t), from the textbook arm."""
-    arm, nom = TextbookArm(PAPER_TRUE), TextbookArm(PAPER_NOMINAL)
+    arm = TextbookArm(PAPER_TRUE)
     qd, qdd = TRAJ.evaluate(t)
     qddd = np.gradient(qdd, t, axis=0, edge_order=2)
     c = 1.2 * mb.rho_Pm_hat / mb.rho_Pm

@@ -145,7 +145,6 @@ def run_sample(task: Task, plant: FmuBlob, controller: FmuBlob) -> list[dict[str
     p, c = plant.path(), controller.path()
     out: list[dict[str, Any]] = []
     consts = None
-    delta_first: float | None = None
     for beta in task.betas:
         rec, sim, plan = one_run(task.spec, task.values, beta, p, c)
         rec = {"sample": task.sample, "beta": float(beta), **rec}

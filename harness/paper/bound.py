@@ -34,10 +34,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from functools import lru_cache
+from typing import Callable
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import minimize
 
 from fmu_src.model import rled as model
 
@@ -85,19 +85,30 @@ def _symbolic() -> dict[str, ca.Function]:
     }
 
 
-def _sup(fun, grid_fun, grid_axes: list[np.ndarray]) -> float:  # noqa: ANN001
-    """sup of fun(z) over a periodic box: the best of a grid (grid_fun: all points at once),
-    refined by Nelder-Mead from there."""
-    mesh = np.meshgrid(*grid_axes, indexing="ij")
+def sup_periodic(fun: Callable[[np.ndarray], np.ndarray], axes: list[np.ndarray], rounds: int = 24) -> float:
+    """sup of a smooth periodic fun (points (n, d) -> values (n,)): the best point of the grid
+    `axes`, refined by a shrinking grid around the best point so far (7 points per axis over
+    +- one spacing, then the spacing / 3; one vectorised call per round, 3^-24 of the grid's
+    spacing after 24 rounds: a local Nelder-Mead made hundreds of scalar calls for the same)."""
+    mesh = np.meshgrid(*axes, indexing="ij")
     pts = np.stack([m.ravel() for m in mesh], axis=1)
-    vals = np.asarray(grid_fun(pts), dtype=float)
-    z0 = pts[int(np.argmax(vals))]
-    res = minimize(lambda z: -fun(z), z0, method="Nelder-Mead",
-                   options={"xatol": 1e-10, "fatol": 1e-13, "maxiter": 4000})
-    return float(max(vals.max(), -res.fun))
+    vals = np.asarray(fun(pts), dtype=float)
+    best, z = float(vals.max()), pts[int(np.argmax(vals))]
+    step = np.array([float(a[1] - a[0]) if len(a) > 1 else 0.0 for a in axes])
+    offsets = np.stack([m.ravel() for m in np.meshgrid(*[np.linspace(-1.0, 1.0, 7)] * len(axes),
+                                                       indexing="ij")], axis=1)
+    for _ in range(rounds):
+        cand = z[None, :] + offsets * step[None, :]
+        v = np.asarray(fun(cand), dtype=float)
+        k = int(np.argmax(v))
+        if v[k] > best:
+            best, z = float(v[k]), cand[k]
+        step = step / 3.0
+    return best
 
 
-def _turn(n: int) -> np.ndarray:
+def turn(n: int) -> np.ndarray:
+    """n angles over a full turn, both ends included."""
     return np.linspace(-np.pi, np.pi, n)
 
 
@@ -106,21 +117,29 @@ def _mapped(f: ca.Function, n: int) -> ca.Function:
     return f if n == 1 else f.map(n)
 
 
-def _batch(f: ca.Function, p: list[float], *cols: np.ndarray) -> np.ndarray:
-    """f(*cols, p) at n points in one mapped call (each col an (n, k) array): (n, rows, columns)."""
-    n = cols[0].shape[0]
-    out = np.array(_mapped(f, n)(*[np.asarray(c, dtype=float).T for c in cols], np.tile(np.asarray(p)[:, None], (1, n))))
+def evaluate(f: ca.Function, *cols: np.ndarray) -> np.ndarray:
+    """f at n points in one mapped call: each col an (n, k) array, or a (k,) one that is the same
+    at every point; the result (n, rows, columns)."""
+    n = max(c.shape[0] for c in cols if np.ndim(c) == 2)
+    args = [np.asarray(c, dtype=float).T if np.ndim(c) == 2 else np.tile(np.asarray(c, dtype=float)[:, None], (1, n))
+            for c in cols]
+    out = np.array(_mapped(f, n)(*args))
     return out.reshape(f.size1_out(0), n, f.size2_out(0)).transpose(1, 0, 2)
 
 
-def _units(angles: np.ndarray) -> np.ndarray:
+def _batch(f: ca.Function, p: list[float], *cols: np.ndarray) -> np.ndarray:
+    return evaluate(f, *cols, np.asarray(p, dtype=float))
+
+
+def units(angles: np.ndarray) -> np.ndarray:
+    """The unit vectors (cos a, sin a), one row per angle."""
     return np.column_stack([np.cos(angles), np.sin(angles)])
 
 
 def _bilinear_norms(f: ca.Function, p: list[float], pts: np.ndarray) -> np.ndarray:
     """sup over unit y of |f(q, x, y)| (a spectral norm) at points (q1, q2, angle of x)."""
     n = pts.shape[0]
-    Q, X = pts[:, :2], _units(pts[:, 2])
+    Q, X = pts[:, :2], units(pts[:, 2])
     cols = [_batch(f, p, Q, X, np.tile(e, (n, 1))) for e in np.eye(2)]
     return np.linalg.norm(np.concatenate(cols, axis=2), ord=2, axis=(1, 2))
 
@@ -128,8 +147,7 @@ def _bilinear_norms(f: ca.Function, p: list[float], pts: np.ndarray) -> np.ndarr
 def min_eig_mass(p: list[float]) -> float:
     """rho_Pm = min over q of lambda_min(M_P(q))."""
     M = _symbolic()["M"]
-    return -_sup(lambda z: -float(np.linalg.eigvalsh(np.array(M(z, p)))[0]),
-                 lambda pts: -np.linalg.eigvalsh(_batch(M, p, pts))[:, 0], [_turn(GRID), _turn(GRID)])
+    return -sup_periodic(lambda pts: -np.linalg.eigvalsh(_batch(M, p, pts))[:, 0], [turn(GRID), turn(GRID)])
 
 
 @lru_cache(maxsize=16)
@@ -139,19 +157,14 @@ def _model_sups(p: tuple[float, ...]) -> tuple[float, float, float, float, float
     fn = _symbolic()
     pl = list(p)
     rho_Pm = min_eig_mass(pl)
-    rho_m = _sup(lambda z: float(np.linalg.eigvalsh(np.array(fn["M"](z, pl)))[-1]),
-                 lambda pts: np.linalg.eigvalsh(_batch(fn["M"], pl, pts))[:, -1],
-                 [_turn(GRID), _turn(GRID)]) / rho_Pm
-    angles = np.linspace(0.0, np.pi, ANGLE_GRID)
-    coarse = [_turn(GRID // 4), _turn(GRID // 4), angles]
+    rho_m = sup_periodic(lambda pts: np.linalg.eigvalsh(_batch(fn["M"], pl, pts))[:, -1],
+                         [turn(GRID), turn(GRID)]) / rho_Pm
+    coarse = [turn(GRID // 4), turn(GRID // 4), np.linspace(0.0, np.pi, ANGLE_GRID)]
     # sup over unit y of |B(q, x) y|, |f(q, a, b)| over unit b: spectral norms of the matrices
-    rho_b = _sup(lambda z: float(_bilinear_norms(fn["Bxy"], pl, z[None, :])[0]),
-                 lambda pts: _bilinear_norms(fn["Bxy"], pl, pts), coarse) / rho_Pm
-    rho_f = _sup(lambda z: float(_bilinear_norms(fn["f"], pl, z[None, :])[0]),
-                 lambda pts: _bilinear_norms(fn["f"], pl, pts), coarse) / rho_Pm
-    rho_g1 = _sup(lambda z: float(np.linalg.norm(np.array(fn["dg"](z, pl)), 2)),
-                  lambda pts: np.linalg.norm(_batch(fn["dg"], pl, pts), ord=2, axis=(1, 2)),
-                  [_turn(GRID), _turn(GRID)]) / rho_Pm
+    rho_b = sup_periodic(lambda pts: _bilinear_norms(fn["Bxy"], pl, pts), coarse) / rho_Pm
+    rho_f = sup_periodic(lambda pts: _bilinear_norms(fn["f"], pl, pts), coarse) / rho_Pm
+    rho_g1 = sup_periodic(lambda pts: np.linalg.norm(_batch(fn["dg"], pl, pts), ord=2, axis=(1, 2)),
+                          [turn(GRID), turn(GRID)]) / rho_Pm
     return rho_Pm, rho_m, rho_b, rho_f, rho_g1
 
 

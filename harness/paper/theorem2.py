@@ -26,19 +26,15 @@ import itertools
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from functools import lru_cache
-from typing import Any, Callable, Iterable
+from typing import Any, Iterable
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import minimize
-from scipy.signal import lfilter
 
 from harness.paper import bound
 from fmu_src.model import rled as model
 
 N_T = 20001        # time points over [0, T] for the trajectory's sups
-GRID = 73          # points per turn of a joint angle (5 deg)
-ANGLES = 24        # points per half turn of a unit direction
 
 # the design parameters of (35)-(38) and the bound rho_l of (29), by controller FMU name
 GAINS: tuple[str, ...] = ("gamma_0", *[f"gamma_s{i}" for i in range(1, 5)],
@@ -123,47 +119,16 @@ def _functions() -> dict[str, ca.Function]:
             "Mdot": ca.Function("Mdot", [s.q, x, s.p], [Mdot])}
 
 
-@lru_cache(maxsize=64)
-def _mapped(f: ca.Function, n: int) -> ca.Function:
-    return f if n == 1 else f.map(n)
-
-
-def _eval(f: ca.Function, *cols: np.ndarray) -> np.ndarray:
-    """f at n points in one mapped call (each col (n, k); a (k,) col is the same at every point)."""
-    n = max(c.shape[0] for c in cols if np.ndim(c) == 2)
-    args = [np.asarray(c, dtype=float).T if np.ndim(c) == 2 else np.tile(np.asarray(c, dtype=float)[:, None], (1, n))
-            for c in cols]
-    out = np.array(_mapped(f, n)(*args))
-    return out.reshape(f.size1_out(0), n, f.size2_out(0)).transpose(1, 0, 2)
-
-
 def matrix_norm(A: np.ndarray, norm: str) -> np.ndarray:
     """||A|| of a stack of matrices (n, r, c): induced 2-norm or Frobenius."""
     return np.linalg.norm(A, ord=2 if norm == "2" else "fro", axis=(1, 2))
 
 
-def sup_periodic(fun: Callable[[np.ndarray], np.ndarray], axes: list[np.ndarray]) -> float:
-    """sup of a smooth periodic fun (points (n, d) -> (n,)) : the best grid point, refined by
-    Nelder-Mead from there."""
-    mesh = np.meshgrid(*axes, indexing="ij")
-    pts = np.stack([m.ravel() for m in mesh], axis=1)
-    vals = fun(pts)
-    z0 = pts[int(np.argmax(vals))]
-    res = minimize(lambda z: -float(fun(z[None, :])[0]), z0, method="Nelder-Mead",
-                   options={"xatol": 1e-10, "fatol": 1e-13, "maxiter": 4000})
-    return float(max(vals.max(), -res.fun))
-
-
-def _turn(n: int = GRID) -> np.ndarray:
-    return np.linspace(-np.pi, np.pi, n)
-
-
-def _units(a: np.ndarray) -> np.ndarray:
-    return np.column_stack([np.cos(a), np.sin(a)])
-
-
 def _diag(d: dict[str, float], base: str) -> np.ndarray:
     return np.array([float(d[f"{base}[1]"]), float(d[f"{base}[2]"])])
+
+
+JOINTS = [bound.turn(bound.GRID)] * 2   # the grid of both joint angles
 
 
 @lru_cache(maxsize=16)
@@ -178,17 +143,17 @@ def _model_bounds(p: tuple[float, ...], p_hat: tuple[float, ...]) -> ModelBounds
     c = K_N / K_N_hat
 
     def dg(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return _eval(fn["dg"], q, np.array(p)) / rho_Pm, _eval(fn["dg"], q, np.array(p_hat)) / rho_Pm_hat
+        return bound.evaluate(fn["dg"], q, np.array(p)) / rho_Pm, bound.evaluate(fn["dg"], q, np.array(p_hat)) / rho_Pm_hat
 
     sups: dict[str, dict[str, float]] = {"rho_m1": {}, "rho_g1": {}, "rho_gg": {}, "rho_gg1": {}}
     for nm in ("2", "F"):
-        sups["rho_g1"][nm] = sup_periodic(lambda q: matrix_norm(dg(q)[0], nm), [_turn(), _turn()])      # (P5)
-        sups["rho_gg"][nm] = sup_periodic(lambda q: matrix_norm(dg(q)[1], nm), [_turn(), _turn()])      # (A2)
-        sups["rho_gg1"][nm] = sup_periodic(                                                            # (A2)
-            lambda q: matrix_norm(dg(q)[0] - c[None, :, None] * dg(q)[1], nm), [_turn(), _turn()])
-        sups["rho_m1"][nm] = sup_periodic(                                                             # (P5)
-            lambda z: matrix_norm(_eval(fn["Mdot"], z[:, :2], _units(z[:, 2]), np.array(p)), nm) / rho_Pm,
-            [_turn(GRID // 4), _turn(GRID // 4), np.linspace(0.0, np.pi, ANGLES)])
+        sups["rho_g1"][nm] = bound.sup_periodic(lambda q: matrix_norm(dg(q)[0], nm), JOINTS)      # (P5)
+        sups["rho_gg"][nm] = bound.sup_periodic(lambda q: matrix_norm(dg(q)[1], nm), JOINTS)      # (A2)
+        sups["rho_gg1"][nm] = bound.sup_periodic(                                  # (A2)
+            lambda q: matrix_norm(dg(q)[0] - c[None, :, None] * dg(q)[1], nm), JOINTS)
+        sups["rho_m1"][nm] = bound.sup_periodic(                                   # (P5)
+            lambda z: matrix_norm(bound.evaluate(fn["Mdot"], z[:, :2], bound.units(z[:, 2]), np.array(p)), nm) / rho_Pm,
+            [bound.turn(bound.GRID // 4), bound.turn(bound.GRID // 4), np.linspace(0.0, np.pi, bound.ANGLE_GRID)])
     R, R_hat = _diag(P, "R"), _diag(Ph, "R")
     Ke, Ke_hat = _diag(P, "K_e"), _diag(Ph, "K_e")
     return ModelBounds(
@@ -234,6 +199,7 @@ def lowpass(t: np.ndarray, x: np.ndarray) -> np.ndarray:
     e = math.exp(-d)
     b = (d + math.expm1(-d)) / d         # int_0^d (tau/d) e^(tau - d) dtau
     a = -math.expm1(-d) - b
+    from scipy.signal import lfilter  # here: scipy.signal takes a second to import, the CLI should not wait
     z = lfilter([b, a], [1.0, -e], np.asarray(x, dtype=float))
     return z - b * float(x[0]) * e ** np.arange(len(x))
 
