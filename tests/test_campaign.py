@@ -23,25 +23,12 @@ from harness.campaign import store
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-SPEC = """\
-base = "paper"
-samples = {samples}
-seed = 7
-method = "sobol"
-betas = [2, 10]
-T = {T}
-[plant]
-m_e = {{ uniform = [1.0, 3.0] }}
-"R[1]" = {{ relative = 0.2 }}
-[case]
-q_tilde0_deg = {{ uniform = [[-5, -5], [5, 5]] }}
-"""
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
 def write_spec(folder: Path, samples: int = 4, T: float = 0.05, extra: str = "") -> Path:
     p = folder / "spec.toml"
-    p.write_text(SPEC.format(samples=samples, T=T) + extra)
+    p.write_text(spec_mod.example(samples, T) + extra)
     return p
 
 
@@ -71,7 +58,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     ("", "outside the FMU's allowed range"),
 ])
 def test_a_bad_spec_is_one_line_and_exit_2(tmp_path, capsys, extra, words):
-    text = SPEC.format(samples=3, T=0.05) + extra
+    text = spec_mod.example(3, 0.05) + extra
     if not extra:
         text = text.replace("m_e = { uniform = [1.0, 3.0] }", "m_e = { uniform = [-1.0, 3.0] }")
     (tmp_path / "s.toml").write_text(text)
@@ -82,10 +69,10 @@ def test_a_bad_spec_is_one_line_and_exit_2(tmp_path, capsys, extra, words):
 
 
 def test_negative_samples_and_unknown_plant_parameter(tmp_path, capsys):
-    (tmp_path / "a.toml").write_text(SPEC.format(samples=-3, T=0.05))
+    (tmp_path / "a.toml").write_text(spec_mod.example(-3, 0.05))
     assert cli.main(["campaign", str(tmp_path / "a.toml"), "-o", str(tmp_path / "o")]) == 2
     assert "samples: must be >= 1" in capsys.readouterr().err
-    (tmp_path / "b.toml").write_text(SPEC.format(samples=3, T=0.05) + "[plant.mass]\nuniform = [1, 2]\n")
+    (tmp_path / "b.toml").write_text(spec_mod.example(3, 0.05) + "[plant.mass]\nuniform = [1, 2]\n")
     assert cli.main(["campaign", str(tmp_path / "b.toml"), "-o", str(tmp_path / "o")]) == 2
     assert "plant.mass: the plant FMU has no such parameter" in capsys.readouterr().err
 

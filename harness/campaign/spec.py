@@ -50,6 +50,15 @@ WORST_CASE = {"metric": "max_q_tilde_deg", "starts": 2, "max_evals": 40}
 MAX_SAMPLES = 10_000_000
 
 
+def example(samples: int = 1000, T: float | None = None) -> str:
+    """The issue's example spec as TOML (payload m_e, R[1] +-20 %, q_tilde(0) in a box, betas 2
+    and 10), with another sample count and horizon: what the benchmark and the tests run."""
+    horizon = "" if T is None else f"T = {T!r}\n"
+    return (f'base = "paper"\nsamples = {samples}\nseed = 7\nmethod = "sobol"\nbetas = [2, 10]\n{horizon}'
+            '[plant]\nm_e = { uniform = [1.0, 3.0] }\n"R[1]" = { relative = 0.2 }\n'
+            '[case]\nq_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }\n')
+
+
 class CampaignError(ValueError):
     """A campaign that cannot run (one clear line; exit 2)."""
 

@@ -21,23 +21,11 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from harness.campaign import engine, run as crun, store
+from harness.campaign import engine, run as crun, spec as spec_mod, store
 from harness.campaign.worker import FmuBlob, plan_of
 from harness.execution.sweep import run_sweep
 from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT, ROOT
 
-SPEC = """\
-base = "paper"
-samples = {samples}
-seed = 7
-method = "sobol"
-betas = [2, 10]
-[plant]
-m_e = {{ uniform = [1.0, 3.0] }}
-"R[1]" = {{ relative = 0.2 }}
-[case]
-q_tilde0_deg = {{ uniform = [[-5, -5], [5, 5]] }}
-"""
 
 
 def _dask(spec_path: Path, out: Path, workers: int) -> float:
@@ -75,7 +63,7 @@ def run_campaign_bench(samples: int, full: int, log: Callable[[str], None]) -> d
     with tempfile.TemporaryDirectory(prefix="campaign-bench-") as tmp:
         work = Path(tmp)
         spec = work / "spec.toml"
-        spec.write_text(SPEC.format(samples=samples))
+        spec.write_text(spec_mod.example(samples))
         res: dict[str, Any] = {"samples": samples, "runs": 2 * samples}
         res["dask_1_s"] = _dask(spec, work / "d1", 1)
         log(f"campaign bench: dask 1 worker {res['dask_1_s']:.1f} s")
@@ -89,7 +77,7 @@ def run_campaign_bench(samples: int, full: int, log: Callable[[str], None]) -> d
         res["overhead_dask_2_over_sweep_2_runs_only"] = res["dask_2_s"] / res["sweep_2_runs_s"]
         if full > 0:
             spec_full = work / "full.toml"
-            spec_full.write_text(SPEC.format(samples=full))
+            spec_full.write_text(spec_mod.example(full))
             t0 = time.perf_counter()
             r = subprocess.run([sys.executable, "-m", "harness", "campaign", str(spec_full), "-o", str(work / "full"),
                                 "--no-progress"], cwd=ROOT, capture_output=True, text=True)
