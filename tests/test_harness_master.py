@@ -259,6 +259,23 @@ def test_csv_trajectory_matches_the_formula(tmp_path, velocity):
     assert csvt.describe()["has_velocity"] is velocity
 
 
+def test_point_is_evaluate_at_one_time(tmp_path):
+    """point() (the Newton master's per-attempt values): the exponential's math.exp formula
+    within a few ulps of evaluate()'s numpy one; a CSV trajectory's is evaluate() itself."""
+    ref = trajectory.from_spec(scenario.DEFAULTS["trajectory"])
+    t = np.concatenate([[0.0, 1e-9, 1e-6], np.linspace(0.0, 6.0, 2001)])
+    qd, qdd = ref.evaluate(t)
+    want = np.hstack([qd, qdd])
+    got = np.array([ref.point(float(x)) for x in t])
+    assert np.all(np.abs(got - want) <= 4 * np.spacing(np.abs(want)))
+    assert got[0, 2] == got[0, 3] == 0.0 and np.array_equal(got[0, :2], ref.q_d0)
+    f = tmp_path / "traj.csv"
+    _write_traj(f, np.linspace(0.0, 3.0, 61), ref, False)
+    csvt = trajectory.CsvTrajectory(f)
+    b, bd = csvt.evaluate(t)
+    assert np.array_equal(np.array([csvt.point(float(x)) for x in t]), np.hstack([b, bd]))
+
+
 @pytest.mark.parametrize("text,msg", [
     ("t,q_d[1]\n0,1\n1,2\n", "header"),
     ("t,q_d[1],q_d[2]\n0.1,1,2\n1,2,3\n", "start at 0"),

@@ -288,7 +288,7 @@ def test_a_failing_state_save_stops_the_c_kernel(tmp_path: Path, monkeypatch: py
 
 
 class _Failing:
-    """A trajectory whose evaluate() fails beyond t = 0.01 (the kernel's callback must pass it on)."""
+    """A trajectory whose evaluate() and point() fail beyond t = 0.01 (the kernel's callback must pass it on)."""
 
     def __init__(self, traj) -> None:  # noqa: ANN001
         self.traj = traj
@@ -297,6 +297,11 @@ class _Failing:
         if np.max(t) > 0.01:
             raise ValueError("trajectory failed")
         return self.traj.evaluate(t)
+
+    def point(self, t: float):  # noqa: ANN201 (what the Newton master's Reference calls)
+        if t > 0.01:
+            raise ValueError("trajectory failed")
+        return self.traj.point(t)
 
     def __call__(self, t: float):  # noqa: ANN204
         qd, qdd = self.evaluate(np.array([float(t)]))

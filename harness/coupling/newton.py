@@ -45,7 +45,7 @@ harness/coupling/kernels/newton.py, which calls the FMUs' own FMI functions; "py
 in this file. Both use plain scalar double arithmetic written the same way (norms as
 sqrt(a*a + b*b), the 2x2 Newton step by Cramer's rule, the kernel compiled without contraction
 into fused multiply-adds), and the same reference values: q_d, q_d_dot come from the
-trajectory's own (Python) evaluate(), once per attempt on its 1 or 2 end times (Reference).
+trajectory's own (Python) point(), once per attempt on its 1 or 2 end times (Reference).
 """
 from __future__ import annotations
 
@@ -126,36 +126,39 @@ def point_reference(traj, t: float) -> Ref:  # noqa: ANN001
 
 
 class Reference:
-    """q_d, q_d_dot at the ends of an attempted step, from the trajectory's evaluate(): the step
+    """q_d, q_d_dot at the ends of an attempted step, from the trajectory's point(): the step
     sizes come from the error controller, so the times are not known in advance; each attempt
     writes its 1 (fixed steps: t + H) or 2 (error control: t + H/2, t + H) times into the table
     and evaluates them in one call. The C kernel writes the same times into the same table and
-    calls evaluate() through a callback: the same values, bitwise."""
+    calls evaluate() through a callback: the same values, bitwise. (One call per attempt: the
+    table is read and written through a ctypes view, the values come from point(), not from
+    numpy's evaluate(), whose overhead on two values was half of a Newton run.)"""
 
     def __init__(self, traj, cap: int | None = None) -> None:  # noqa: ANN001
         self.traj = traj
         self.table = np.zeros((max(2, cap or REF_CAP), 5))   # t, q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]
+        self._cells = (ctypes.c_double * self.table.size).from_buffer(self.table)
 
     def evaluate(self, n: int) -> None:
         """q_d, q_d_dot at the first n times of the table."""
-        qd, qdd = self.traj.evaluate(self.table[:n, 0].copy())
-        self.table[:n, 1:3] = qd
-        self.table[:n, 3:5] = qdd
+        cells, point = self._cells, self.traj.point
+        for i in range(0, 5 * n, 5):
+            cells[i + 1], cells[i + 2], cells[i + 3], cells[i + 4] = point(cells[i])
 
     def entry(self, i: int) -> Ref:
-        e = self.table[i]
-        return float(e[1]), float(e[2]), float(e[3]), float(e[4])
+        c, k = self._cells, 5 * i
+        return c[k + 1], c[k + 2], c[k + 3], c[k + 4]
 
     def at(self, t1: float) -> Ref:
         """q_d, q_d_dot at t1 (the kernel's ref_at())."""
-        self.table[0, 0] = t1
+        self._cells[0] = t1
         self.evaluate(1)
         return self.entry(0)
 
     def at2(self, t_mid: float, t1: float) -> tuple[Ref, Ref]:
         """q_d, q_d_dot at t_mid and t1 (the kernel's ref_at2())."""
-        self.table[0, 0] = t_mid
-        self.table[1, 0] = t1
+        self._cells[0] = t_mid
+        self._cells[5] = t1
         self.evaluate(2)
         return self.entry(0), self.entry(1)
 

@@ -65,6 +65,13 @@ class Trajectory:
         qd, qdd = self.evaluate(t)
         return qd.T, qdd.T
 
+    def point(self, t: float) -> tuple[float, float, float, float]:
+        """q_d[1], q_d[2], q_d_dot[1], q_d_dot[2] at one time, as Python floats: what a master
+        that picks its times one step at a time asks for (harness/coupling/newton.py). A
+        subclass may compute it without numpy (within a few ulps of evaluate())."""
+        qd, qdd = self.evaluate(np.array([float(t)]))
+        return float(qd[0, 0]), float(qd[0, 1]), float(qdd[0, 0]), float(qdd[0, 1])
+
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(q_d, q_d_dot), each of shape (2,), at one time (what an ODE solver wants)."""
         qd, qdd = self.evaluate(np.array([float(t)]))
@@ -89,6 +96,8 @@ class ExponentialTrajectory(Trajectory):
             raise TrajectoryError("trajectory: q_d0 and q_f must be finite")
         if not (math.isfinite(self.a) and self.a > 0):
             raise TrajectoryError(f"trajectory: a must be a finite number > 0, got {a!r}")
+        self._qf = (float(self.q_f[0]), float(self.q_f[1]))
+        self._d = (float(self._q0[0] - self.q_f[0]), float(self._q0[1] - self.q_f[1]))
 
     @property
     def q_d0(self) -> np.ndarray:
@@ -103,6 +112,16 @@ class ExponentialTrajectory(Trajectory):
         runs with an inner loop of 2 (about 5x slower)."""
         return self.formula(np.asarray(t, dtype=float).reshape(1, -1), np.exp, self._q0.reshape(2, 1),
                              self.q_f.reshape(2, 1))
+
+    def point(self, t: float) -> tuple[float, float, float, float]:
+        """The formula on Python floats with math.exp (about 1 us where evaluate() takes tens:
+        numpy's per-call overhead on two values)."""
+        a = self.a
+        e = math.exp(-a * t)
+        p = (1.0 + a * t) * e
+        v = (a * a) * t * e
+        d1, d2 = self._d
+        return self._qf[0] + d1 * p, self._qf[1] + d2 * p, -d1 * v, -d2 * v
 
     def symbolic(self, t):  # noqa: ANN001, ANN201 (CasADi expression in, CasADi expressions out)
         """(q_d, q_d_dot) as CasADi expressions of a symbolic t (for the monolithic solve)."""
