@@ -35,6 +35,7 @@ from harness.paper import bound
 from fmu_src.model import rled as model
 
 N_T = 20001        # time points over [0, T] for the trajectory's sups
+BLOCK_TIME = 20.0  # lowpass(): the longest time summed in one closed form (e^20 ~ 5e8)
 
 # the design parameters of (35)-(38) and the bound rho_l of (29), by controller FMU name
 GAINS: tuple[str, ...] = ("gamma_0", *[f"gamma_s{i}" for i in range(1, 5)],
@@ -194,14 +195,24 @@ class TrajectoryTerms:
 
 def lowpass(t: np.ndarray, x: np.ndarray) -> np.ndarray:
     """y(t) = int_0^t e^-(t - tau) x(tau) dtau, exact for x linear between the points of a
-    uniform grid t: y[k+1] = e y[k] + a x[k] + b x[k+1], y[0] = 0."""
+    uniform grid t: y[k] = e^-d y[k-1] + c[k], c[k] = b x[k] + a x[k-1], y[0] = 0. The recursion is
+    summed in closed form, y[k] = e^(-t_k) sum_{j<=k} e^(t_j) c[j] (scipy's lfilter without
+    importing scipy.signal, a second or more at every start), in blocks of at most BLOCK_TIME of
+    time (e^(t_j) stays below e^BLOCK_TIME; each block starts from the last y of the one before)."""
+    x = np.asarray(x, dtype=float)
     d = float(t[1] - t[0])
-    e = math.exp(-d)
     b = (d + math.expm1(-d)) / d         # int_0^d (tau/d) e^(tau - d) dtau
     a = -math.expm1(-d) - b
-    from scipy.signal import lfilter  # here: scipy.signal takes a second to import, the CLI should not wait
-    z = lfilter([b, a], [1.0, -e], np.asarray(x, dtype=float))
-    return z - b * float(x[0]) * e ** np.arange(len(x))
+    c = np.zeros_like(x)
+    c[1:] = b * x[1:] + a * x[:-1]
+    y = np.empty_like(x)
+    y[0] = 0.0
+    n = max(1, int(BLOCK_TIME / d))
+    for k0 in range(1, len(x), n):
+        k = np.arange(1, min(n, len(x) - k0) + 1, dtype=float)   # steps into the block
+        grow = np.exp(k * d)                                      # e^-k
+        y[k0:k0 + len(k)] = (np.cumsum(c[k0:k0 + len(k)] * grow) + y[k0 - 1]) / grow
+    return y
 
 
 def trajectory_terms(traj: Any, T: float, n: int = N_T) -> TrajectoryTerms:
