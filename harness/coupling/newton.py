@@ -329,11 +329,11 @@ def magnitudes(y, out, ref: Ref) -> tuple[float, ...]:  # noqa: ANN001
 
 def fade(M: tuple[float, ...], y1, out1, ref1: Ref, t0: float, t1: float) -> tuple[float, ...]:  # noqa: ANN001
     """The signals' scales after an accepted step [t0, t1] (the kernel's fade()): the larger of
-    |x(t1)| and the scale at t0 times (t0/t1)^3. So the scale is the largest |x(s)| (s/t)^3 of
-    the past: a peak fades by 1000 per decade of time. A signal passing through zero is held to
+    |x(t1)| and the scale at t0 times (t0/t1)^2. So the scale is the largest |x(s)| (s/t)^2 of
+    the past: a peak fades by 100 per decade of time. A signal passing through zero is held to
     rtol of its size on that time scale (about a tenth of its slope times t), not to rtol of its
     instantaneous value (which would ask for ever shorter steps towards the crossing); a
-    signal that decays faster than t^-3 after a transient still gets its own size within a
+    signal that decays faster than t^-2 after a transient still gets its own size within a
     decade."""
     f = t0 / t1
     f = f * f
