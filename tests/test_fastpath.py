@@ -229,8 +229,11 @@ def test_kernel_statistics_are_numpys(tmp_path, coupling):
 
 
 class _FakeFmu:
-    """Stands in for a harness.system.fmu.Fmu: fmi2GetReal/SetReal/DoStep as ctypes callbacks that write
-    scripted rows (plant: columns 0..5, controller: 10..13 of row k) and count the steps."""
+    """Stands in for an FMI 2.0 harness.system.fmu.Fmu: fmi2GetReal/SetReal/DoStep (the roles get, set,
+    step) as ctypes callbacks that write scripted rows (plant: columns 0..5, controller: 10..13 of
+    row k) and count the steps."""
+
+    fmi = 2
 
     GETSET = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t,
                               ctypes.POINTER(ctypes.c_double))
@@ -250,13 +253,13 @@ class _FakeFmu:
             self.k += 1
             return 0
         self._f = [self.GETSET(get), self.GETSET(lambda c, vr, nvr, value: 0), self.DOSTEP(step)]
-        self.functions = dict(zip(("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"), self._f))
+        self.functions = dict(zip(("get", "set", "step"), self._f))
 
     def component_address(self) -> int:
         return 1
 
-    def function_address(self, name: str) -> int:
-        return ctypes.cast(self.functions[name], ctypes.c_void_p).value
+    def function_address(self, role: str) -> int:
+        return ctypes.cast(self.functions[role], ctypes.c_void_p).value
 
 
 @pytest.mark.parametrize("fail_step", [None, 5, 0])

@@ -31,7 +31,8 @@ roots in the unit circle iff |b| < 1 and |a| < 1 + b (Jury); with 0 < a < 1, b >
 
     h < h_lim_J = min_i (L_i/R_i) ln(gamma_I/(gamma_I - R_i))   (about L/gamma_I, half of h_lim)
 
-The loop calls the FMUs' fmi2GetReal/fmi2SetReal/fmi2DoStep with precomputed value-reference
+The loop calls the FMUs' fmi2GetReal/fmi2SetReal/fmi2DoStep (FMI 3.0: fmi3GetFloat64/
+fmi3SetFloat64/fmi3DoStep; either FMU may be of either version) with precomputed value-reference
 arrays and pointers into one block buffer (layout.BUF_COLS), BLOCK steps at a time. Two
 implementations of the block, by plan.loop: "c" the C kernel (kernels/fastloop.c), which makes
 exactly the same FMI calls in the same order into the same buffer and while stepping copies the
@@ -56,7 +57,7 @@ from harness.observe.block import Block
 from harness.observe.observers import Observer, recording_stride
 from harness.system import trajectory as trajmod
 from harness.system.errors import InputError, RunError
-from harness.system.fmu import Fmu
+from harness.system.fmu import STATUS_NAMES, Fmu
 from harness.system.layout import (BUF, CTRL_IN, CTRL_OUT, OFF_CTRL_IN, OFF_CTRL_OUT, OFF_PLANT_OUT,
                                    OFF_REFERENCE, PLANT_IN, PLANT_OUT, W)
 from harness.system.pair import Coupled
@@ -64,20 +65,16 @@ from harness.system.plan import CasePlan
 
 BLOCK = 8192                 # steps per block of the hot loop
 
-GETSET = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p)
-DOSTEP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int)
-
-# the FMI calls of one step, by the index the loops report (0..5): (plant?, function)
-CALLS = ((True, "fmi2GetReal"), (False, "fmi2SetReal"), (False, "fmi2GetReal"), (True, "fmi2SetReal"),
-         (False, "fmi2DoStep"), (True, "fmi2DoStep"))
+# the FMI calls of one step, by the index the loops report (0..5): (plant?, role; Fmu.function_name)
+CALLS = ((True, "get"), (False, "set"), (False, "get"), (True, "set"), (False, "step"), (True, "step"))
 
 
 def raw_functions(fmu: Fmu) -> tuple[Any, Any, Any]:
-    """fmi2GetReal, fmi2SetReal, fmi2DoStep of the FMU's loaded library, as ctypes prototypes that
-    take plain integer addresses: the same C functions fmpy calls, without ctypes' per-call
-    pointer type checks (about 15 % of the loop's time)."""
-    return (GETSET(fmu.function_address("fmi2GetReal")), GETSET(fmu.function_address("fmi2SetReal")),
-            DOSTEP(fmu.function_address("fmi2DoStep")))
+    """The FMU's get, set and doStep (fmi2GetReal / fmi3GetFloat64, ...) of its loaded library as
+    ctypes prototypes that take plain integer addresses, with FMI 2.0's signatures
+    (Fmu.raw_calls): the same C functions fmpy calls, without ctypes' per-call pointer type
+    checks (about 15 % of the loop's time)."""
+    return fmu.raw_calls()
 
 
 def reference_rows(traj: trajmod.Trajectory, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +112,7 @@ class Explicit(Scheme):
 
     def partial(self, call: int) -> tuple[str, ...]:
         """The columns of a row already valid when its call `call` failed: the plant's outputs after
-        call 0, the controller's after its fmi2GetReal (Jacobi's call 3 comes before that row)."""
+        call 0, the controller's after its get (Jacobi's call 3 comes before that row)."""
         ctrl_from = 4 if self.jacobi else 3
         return (PLANT_OUT if call >= 1 else ()) + (CTRL_OUT if call >= ctrl_from else ())
 
@@ -179,11 +176,11 @@ class Explicit(Scheme):
                       partial=() if failed is None else self.partial(failed.call))
             if failed is not None:
                 observers.block_failed(b)   # a runaway value before the failure is the better diagnosis
-                plant, what = CALLS[failed.call]
+                plant, role = CALLS[failed.call]
                 who = P if plant else C
-                raise RunError(f"{plan.name}: the {'plant' if plant else 'controller'} FMU's {what} "
-                               f"returned {'Fatal' if failed.status == 4 else 'Error'} at t = {float(ts[failed.j]):.9g} s "
-                               f"(step {k0 + failed.j}): {who.last_error()}")
+                raise RunError(f"{plan.name}: the {'plant' if plant else 'controller'} FMU's {who.function_name(role)} "
+                               f"returned {STATUS_NAMES.get(failed.status, failed.status)} at "
+                               f"t = {float(ts[failed.j]):.9g} s (step {k0 + failed.j}): {who.last_error()}")
             observers.block(b)
             k0 = k1
         return {"h_first": h, "h_max": h, "t_end": n * h,

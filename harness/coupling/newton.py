@@ -2,7 +2,9 @@
 
 The explicit (Gauss-Seidel) master must keep h below h_lim because the controller's -gamma_I I
 feedback crosses the interface. This master takes macro steps hundreds of times longer, with
-only what FMI 2.0 co-simulation offers (fmi2GetFMUstate / fmi2SetFMUstate, input derivatives):
+only what FMI 2.0 co-simulation offers (fmi2GetFMUstate / fmi2SetFMUstate, input derivatives;
+FMI 3.0: its FMU states, and the derivatives as the controller's derivative inputs der_k_q[i],
+der_k_q_d[i], set before each step: harness.system.fmu.Fmu.set_input_derivatives):
 
 Per macro step [t, t + H], with both FMUs' states saved at t:
   r(u) = u - C(u): hold u on the plant over the step; step the plant; give the controller q(t)
@@ -61,7 +63,7 @@ from harness.coupling.limits import h_limit
 from harness.coupling.kernels import newton as nk
 from harness.observe.block import recorded_rows_block
 from harness.observe.observers import Observer
-from harness.system.errors import RunError
+from harness.system.errors import InputError, RunError
 from harness.system.fmu import FMICallException, Fmu
 from harness.system.layout import CTRL_IN, CTRL_OUT, PLANT_IN, PLANT_OUT
 from harness.system.pair import Coupled
@@ -89,6 +91,19 @@ MAX_H = 0.05          # step.newton_max_h s): no accuracy depends on them
 INTERIOR = tuple(k / 9.0 for k in range(1, 9))  # where the peak of ||q_tilde|| is also looked for
 
 Ref = tuple[float, float, float, float]  # q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]
+# the controller's input derivatives: orders 1-3 of q[1], q[2], q_d[1], q_d[2]
+DER_INPUTS = tuple(n for n in ("q[1]", "q[2]", "q_d[1]", "q_d[2]") for _ in range(3))
+DER_ORDERS = (1, 2, 3) * 4
+
+
+def derivative_vrs(controller: Fmu) -> list[int]:
+    """The value references the controller's input derivatives DER_INPUTS, DER_ORDERS are set on
+    (Fmu.input_derivative_vrs; FMI 3.0: its derivative inputs); InputError when it has none."""
+    try:
+        return controller.input_derivative_vrs(DER_INPUTS, DER_ORDERS)
+    except KeyError as exc:
+        raise InputError(f"{controller.path}: the Newton master needs the controller's input derivatives: "
+                         f"{exc.args[0]}") from None
 
 
 @dataclass
@@ -161,7 +176,7 @@ class Reference:
 
 
 class FmuState:
-    """One reusable FMU-state buffer of an FMU (fmi2GetFMUstate overwrites it in place)."""
+    """One reusable FMU-state buffer of an FMU (fmi2GetFMUstate / fmi3GetFMUState overwrites it in place)."""
 
     def __init__(self, fmu: Fmu) -> None:
         self.fmu = fmu
@@ -169,11 +184,11 @@ class FmuState:
 
     def save(self) -> None:
         if not self.fmu.save_state(self.ptr):
-            raise RunError(f"{self.fmu.path.name}: fmi2GetFMUstate failed")
+            raise RunError(f"{self.fmu.path.name}: {self.fmu.function_name('get_state')} failed")
 
     def restore(self) -> None:
         if not self.fmu.restore_state(self.ptr):
-            raise RunError(f"{self.fmu.path.name}: fmi2SetFMUstate failed")
+            raise RunError(f"{self.fmu.path.name}: {self.fmu.function_name('set_state')} failed")
 
     def free(self) -> None:
         self.fmu.free_state(self.ptr)
@@ -193,14 +208,12 @@ class NewtonMaster:
         self.p_u = self.P.vrs(PLANT_IN)
         self.c_in = self.C.vrs(CTRL_IN)        # q, I_P, q_d, q_d_dot
         self.c_out = self.C.vrs(CTRL_OUT)
-        q1, q2 = self.C.vr["q[1]"], self.C.vr["q[2]"]
-        d1, d2 = self.C.vr["q_d[1]"], self.C.vr["q_d[2]"]
-        self.c_der_vr = [q1, q1, q1, q2, q2, q2, d1, d1, d1, d2, d2, d2]
-        self.c_der_order = [1, 2, 3] * 4
+        self.c_der_names, self.c_der_order = list(DER_INPUTS), list(DER_ORDERS)
+        self.c_der_vr = derivative_vrs(self.C)   # FMI 3.0: the derivative inputs' value references
 
     # -- one evaluation of C(u) over [t, t + H] from the saved states
     def plant_outputs(self) -> list[float]:
-        return list(self.P.slave.getReal(self.p_out))
+        return self.P.get_real(self.p_out)
 
     def evaluate(self, t: float, H: float, u, y0, ref0: Ref, ref1: Ref, rollback: bool):  # noqa: ANN001, ANN201
         """(u_P of the controller, its outputs, the plant's outputs y(t + H))."""
@@ -208,17 +221,17 @@ class NewtonMaster:
             self.sP.restore()
             self.sC.restore()
             self.counts.rollbacks += 1
-        self.P.slave.setReal(self.p_u, [u[0], u[1]])
-        self.P.slave.doStep(t, H, 0)
+        self.P.set_real(self.p_u, [u[0], u[1]])
+        self.P.do_step(t, H, False)
         self.counts.plant_steps += 1
-        y1 = list(self.P.slave.getReal(self.p_out))
+        y1 = self.P.get_real(self.p_out)
         der = [*hermite(y0[2], y0[0], y1[2], y1[0], H), *hermite(y0[3], y0[1], y1[3], y1[1], H),
                *hermite(ref0[0], ref0[2], ref1[0], ref1[2], H), *hermite(ref0[1], ref0[3], ref1[1], ref1[3], H)]
-        self.C.slave.setRealInputDerivatives(self.c_der_vr, self.c_der_order, der)
-        self.C.slave.doStep(t, H, 0)
+        self.C.set_input_derivatives(self.c_der_names, self.c_der_order, der)
+        self.C.do_step(t, H, False)
         self.counts.controller_steps += 1
-        self.C.slave.setReal(self.c_in, [y1[2], y1[3], y1[4], y1[5], *ref1])
-        out = list(self.C.slave.getReal(self.c_out))
+        self.C.set_real(self.c_in, [y1[2], y1[3], y1[4], y1[5], *ref1])
+        out = self.C.get_real(self.c_out)
         return out[:2], out, y1
 
     def macro_step(self, t: float, H: float, u, y0, ref0: Ref | None = None,  # noqa: ANN001, ANN201
@@ -548,7 +561,7 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
                 raise _non_finite(st.err_t)
             if status == nk.NW_STATE_FAILED:
                 fmu = (nm.P, nm.C)[st.err_fmu]
-                raise RunError(f"{fmu.path.name}: fmi2{('Get', 'Set')[st.err_call]}FMUstate failed")
+                raise RunError(f"{fmu.path.name}: {fmu.function_name(('get_state', 'set_state')[st.err_call])} failed")
             if status == nk.NW_REF_FAILED and failures:
                 raise failures[0]
             raise RunError(f"Newton kernel: unexpected status {status}")
@@ -581,6 +594,7 @@ class Newton(Scheme):
         return h_limit(cp.L, cp.R, cp.gamma_I)
 
     def plan(self, plan: CasePlan, cp: Coupled) -> None:
+        derivative_vrs(cp.controller)   # refused here, before any run, when the controller has none
         plan.h_lim = self.limit(cp)
         max_factor = float(plan.step.get("newton_max_factor", MAX_FACTOR))
         max_h = plan.step.get("newton_max_h", MAX_H)
@@ -617,8 +631,8 @@ class Newton(Scheme):
         try:
             y = nm.plant_outputs()
             ref = point_reference(traj, 0.0)
-            nm.C.slave.setReal(nm.c_in, [y[2], y[3], y[4], y[5], *ref])
-            out = list(nm.C.slave.getReal(nm.c_out))
+            nm.C.set_real(nm.c_in, [y[2], y[3], y[4], y[5], *ref])
+            out = nm.C.get_real(nm.c_out)
             feed.rows(np.array([_row(0.0, ref, y, out)]), final=T <= 0.0)
             run = _run_python if plan.loop == "python" else _run_c
             peak, counts = run(nm, T, h_first, h_max, y, out, ref, feed, tol, force_reject)

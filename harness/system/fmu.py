@@ -1,12 +1,33 @@
-"""Load an FMI 2.0 co-simulation FMU with fmpy and talk to it by variable name.
+"""Load an FMI 2.0 or FMI 3.0 co-simulation FMU with fmpy and talk to it by variable name.
 
-fmpy does the work (unzip, read modelDescription.xml, load the binary, FMU2Slave); this module
-adds the name -> value reference map, a logger that keeps every message the FMU sends, and
-clear errors for a missing or unusable FMU file.
+fmpy does the work (unzip, read modelDescription.xml, load the binary, FMU2Slave / FMU3Slave);
+this module adds the name -> value reference map, a logger that keeps every message the FMU
+sends, clear errors for a missing or unusable FMU file, and version-neutral methods for every
+call the harness makes (``Fmu.fmi`` is 2 or 3): initialisation, stepping, Float64 ("Real")
+access by value reference, FMU states and input derivatives. Nothing outside this module calls
+fmpy's slave objects. ``FMI_FUNCTIONS`` is the one table that maps a call's role ("get", "set",
+"step", ...) to its FMI 2.0 and FMI 3.0 function names (for the C kernels' function pointers and
+for messages).
+
+What differs between the versions and is handled here:
+
+- FMI 3.0 has no fmi3SetupExperiment: ``setup_experiment`` keeps the start and stop time and
+  ``enter_initialization_mode`` passes them to fmi3EnterInitializationMode.
+- The logger: FMI 2.0's gets the instance name and printf-style text (our FMUs escape ``%``),
+  FMI 3.0's only the finished text (the instance is this one).
+- fmi3DoStep's out-arguments: a step that returns early or asks to terminate has not reached
+  t + h; ``do_step`` (and the C kernels) treat it as FMI 2.0's Discard (status 2), a failed step.
+- Input derivatives: FMI 3.0 co-simulation has none. Our FMI 3.0 controller has an input
+  ``der_<k>_<name>`` for the k-th derivative of the input ``<name>`` (docs/fmi.md, "FMI 3.0");
+  ``set_input_derivatives`` sets those inputs (fmi3SetFloat64), bitwise the same step as
+  fmi2SetRealInputDerivatives. The XML has no standard attribute for "the k-th derivative of an
+  input", so the link is that naming convention, checked against the model description (an
+  input of that name must exist and be a Float64 input).
 """
 from __future__ import annotations
 
 import ctypes
+import re
 import shutil
 import zipfile
 from dataclasses import dataclass, field
@@ -19,8 +40,45 @@ from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
 from fmpy.fmi2 import calloc as fmpy_calloc, free as fmpy_free
+from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
 
 STATUS_NAMES = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+VERSIONS = {"2.0": 2, "3.0": 3}
+DISCARD = 2   # the status of a step that did not reach t + h (fmi2Discard; FMI 3.0: earlyReturn, terminate)
+
+# role -> (FMI 2.0 function, FMI 3.0 function); None: the version has no such function
+FMI_FUNCTIONS: dict[str, tuple[str, str | None]] = {
+    "instantiate": ("fmi2Instantiate", "fmi3InstantiateCoSimulation"),
+    "setup_experiment": ("fmi2SetupExperiment", "fmi3EnterInitializationMode"),   # 3.0: its start/stop time
+    "enter_initialization": ("fmi2EnterInitializationMode", "fmi3EnterInitializationMode"),
+    "exit_initialization": ("fmi2ExitInitializationMode", "fmi3ExitInitializationMode"),
+    "get": ("fmi2GetReal", "fmi3GetFloat64"),
+    "set": ("fmi2SetReal", "fmi3SetFloat64"),
+    "step": ("fmi2DoStep", "fmi3DoStep"),
+    "terminate": ("fmi2Terminate", "fmi3Terminate"),
+    "get_state": ("fmi2GetFMUstate", "fmi3GetFMUState"),
+    "set_state": ("fmi2SetFMUstate", "fmi3SetFMUState"),
+    "free_state": ("fmi2FreeFMUstate", "fmi3FreeFMUState"),
+    "set_input_derivatives": ("fmi2SetRealInputDerivatives", None),   # 3.0: fmi3SetFloat64 on der inputs
+}
+REAL_TYPES = ("Real", "Float64")   # a double-valued variable's type in FMI 2.0 / FMI 3.0
+
+# ctypes prototypes of the binary's own functions, taking plain integer addresses (no per-call
+# pointer type checks: about 15 % of the Python loop's time)
+GETSET = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p)
+DOSTEP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int)
+GETSET3 = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p,
+                           ctypes.c_size_t)
+DOSTEP3 = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
+                           ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+
+DER_NAME = re.compile(r"der_([1-9][0-9]*)_(.+)")   # FMI 3.0: der_<order>_<input>
+
+
+def fmi_headers() -> Path:
+    """The folder of the FMI 2.0 and 3.0 C headers (fmpy ships both; the C kernels include them)."""
+    import fmpy
+    return Path(fmpy.__file__).parent / "c-code"
 
 
 class FmuFileError(ValueError):
@@ -40,23 +98,33 @@ class LogRecord:
 
 @dataclass
 class Fmu:
-    """One instance of a co-simulation FMU, addressed by variable names."""
+    """One instance of a co-simulation FMU (FMI 2.0 or 3.0), addressed by variable names."""
 
     path: Path
     instance_name: str
     model_description: object
-    slave: FMU2Slave
+    slave: FMU2Slave | FMU3Slave
     vr: dict[str, int]
     unzip_dir: Path
     log: list[LogRecord] = field(default_factory=list)
-    callbacks: Any = None            # the fmi2CallbackFunctions it was (or is to be) instantiated with
+    callbacks: Any = None            # FMI 2.0: the fmi2CallbackFunctions it was (or is to be) instantiated
+    #                                  with; FMI 3.0: its fmi3LogMessageCallback
     keep_alive: list = field(default_factory=list)   # ctypes callbacks that must outlive the instance
     owns_unzip_dir: bool = True
     instantiated: bool = False
+    fmi: int = 2                     # the FMI major version: 2 or 3
+    start_time: float = 0.0          # FMI 3.0: setup_experiment's times, for enter_initialization_mode
+    stop_time: float | None = None
+    logger: Callable[..., None] | None = None   # the Python logger (FMI 3.0: what FMU3Slave wraps)
+    der_vrs: dict[tuple[tuple[str, ...], tuple[int, ...]], list[int]] = field(default_factory=dict)
 
     @property
     def guid(self) -> str:
         return self.model_description.guid
+
+    @property
+    def fmi_version(self) -> str:
+        return self.model_description.fmiVersion
 
     def vrs(self, names: Iterable[str]) -> list[int]:
         out = []
@@ -66,12 +134,116 @@ class Fmu:
             out.append(self.vr[n])
         return out
 
+    # -- the FMI calls, version-neutral (each raises fmpy's FMICallException on a status > Warning)
+    def function_name(self, role: str) -> str:
+        """The FMI function of this FMU's version that does `role` (FMI_FUNCTIONS)."""
+        name = FMI_FUNCTIONS[role][self.fmi - 2]
+        if name is None:
+            raise KeyError(f"FMI {self.fmi}.0 has no function for {role!r}")
+        return name
+
+    def instantiate(self, logging_on: bool = False, **options: Any) -> None:
+        """fmi2Instantiate (with self.callbacks) or fmi3InstantiateCoSimulation (options: FMU3Slave's,
+        e.g. eventModeUsed)."""
+        if self.fmi == 3:
+            self.slave.instantiate(loggingOn=logging_on, logMessage=self.logger, **options)
+        else:
+            self.slave.instantiate(callbacks=self.callbacks, loggingOn=logging_on, **options)
+        self.instantiated = True
+
+    def setup_experiment(self, start_time: float = 0.0, stop_time: float | None = None) -> None:
+        """fmi2SetupExperiment; FMI 3.0: the times are kept for enter_initialization_mode."""
+        self.start_time, self.stop_time = start_time, stop_time
+        if self.fmi == 2:
+            self.slave.setupExperiment(startTime=start_time, stopTime=stop_time)
+
+    def enter_initialization_mode(self) -> None:
+        if self.fmi == 3:
+            self.slave.enterInitializationMode(startTime=self.start_time, stopTime=self.stop_time)
+        else:
+            self.slave.enterInitializationMode()
+
+    def exit_initialization_mode(self) -> None:
+        self.slave.exitInitializationMode()
+
+    def terminate(self) -> None:
+        self.slave.terminate()
+
+    def get_real(self, vrs: Sequence[int]) -> list[float]:
+        """fmi2GetReal / fmi3GetFloat64 of scalar variables."""
+        if self.fmi == 3:
+            return list(self.slave.getFloat64(list(vrs)))
+        return list(self.slave.getReal(vrs))
+
+    def set_real(self, vrs: Sequence[int], values: Sequence[float]) -> None:
+        """fmi2SetReal / fmi3SetFloat64 of scalar variables."""
+        if self.fmi == 3:
+            self.slave.setFloat64(list(vrs), [float(v) for v in values])
+        else:
+            self.slave.setReal(vrs, values)
+
+    def do_step(self, t: float, h: float, no_set_prior_state: bool = True) -> None:
+        """fmi2DoStep / fmi3DoStep; an FMI 3.0 step that returns early or asks to terminate did not
+        reach t + h and raises as a Discard."""
+        if self.fmi == 3:
+            _, terminate, early, _ = self.slave.doStep(t, h, no_set_prior_state)
+            if terminate or early:
+                raise FMICallException(function="fmi3DoStep", status=DISCARD)
+        else:
+            self.slave.doStep(t, h, no_set_prior_state)
+
     def get(self, names: Sequence[str]) -> list[float]:
-        return list(self.slave.getReal(self.vrs(names)))
+        return self.get_real(self.vrs(names))
 
     def set(self, values: dict[str, float]) -> None:
-        self.slave.setReal(self.vrs(values.keys()), [float(v) for v in values.values()])
+        self.set_real(self.vrs(values.keys()), [float(v) for v in values.values()])
 
+    # -- input derivatives
+    def derivative_inputs(self) -> dict[tuple[str, int], str]:
+        """FMI 3.0: {(input, order): the input carrying that derivative} (der_<order>_<input>);
+        empty for FMI 2.0, whose derivatives go through fmi2SetRealInputDerivatives."""
+        if self.fmi != 3:
+            return {}
+        inputs = {v.name: v for v in self.variables("input") if v.type in REAL_TYPES}
+        out = {}
+        for name in inputs:
+            m = DER_NAME.fullmatch(name)
+            if m and m.group(2) in inputs:
+                out[(m.group(2), int(m.group(1)))] = name
+        return out
+
+    def input_derivative_vrs(self, names: Sequence[str], orders: Sequence[int]) -> list[int]:
+        """The value references that set_input_derivatives(names, orders, ...) writes: FMI 2.0 the
+        inputs' own (with the orders: fmi2SetRealInputDerivatives), FMI 3.0 the derivative inputs'
+        (fmi3SetFloat64). KeyError naming the missing input when the FMU has none."""
+        key = (tuple(names), tuple(int(k) for k in orders))
+        got = self.der_vrs.get(key)
+        if got is not None:
+            return got
+        if len(key[0]) != len(key[1]):
+            raise ValueError(f"{len(key[0])} names but {len(key[1])} orders")
+        if self.fmi == 2:
+            got = self.vrs(key[0])
+        else:
+            ders = self.derivative_inputs()
+            missing = [f"der_{k}_{n}" for n, k in zip(*key) if (n, k) not in ders]
+            if missing:
+                raise KeyError(f"{self.path.name} (FMI 3.0) has no input {missing[0]} carrying the derivative of "
+                               f"order {missing[0].split('_')[1]} of an input (FMI 3.0 has no input derivatives)")
+            got = self.vrs(ders[(n, k)] for n, k in zip(*key))
+        self.der_vrs[key] = got
+        return got
+
+    def set_input_derivatives(self, names: Sequence[str], orders: Sequence[int], values: Sequence[float]) -> None:
+        """The orders-th derivatives of the inputs `names` over the next step: FMI 2.0
+        fmi2SetRealInputDerivatives, FMI 3.0 fmi3SetFloat64 on the derivative inputs."""
+        vrs = self.input_derivative_vrs(names, orders)
+        if self.fmi == 3:
+            self.slave.setFloat64(vrs, [float(v) for v in values])
+        else:
+            self.slave.setRealInputDerivatives(vrs, list(orders), list(values))
+
+    # -- the model description
     def variables(self, causality: str | None = None) -> list:
         return [v for v in self.model_description.modelVariables
                 if causality is None or v.causality == causality]
@@ -87,31 +259,63 @@ class Fmu:
         msgs = self.messages(2)
         return msgs[-1] if msgs else "no message from the FMU"
 
+    # -- the binary's own functions (the C kernels, the Python loops' ctypes prototypes)
     def component_address(self) -> int:
-        """The fmi2Component of this instance, as an integer address (for the C kernels)."""
+        """The fmi2Component / fmi3Instance of this instance, as an integer address (for the C kernels)."""
         comp = self.slave.component
         return comp if isinstance(comp, int) else ctypes.cast(comp, ctypes.c_void_p).value
 
-    def function_address(self, name: str) -> int:
-        """The address of one FMI function of the loaded binary (fmi2DoStep, ...): the same C
-        function fmpy calls, for the C kernels and for ctypes prototypes that skip fmpy's per-call
-        argument checks. This wrapper is the only place that reads fmpy's function table."""
-        return ctypes.cast(self.slave._functions[name], ctypes.c_void_p).value
+    def function_address(self, role: str) -> int:
+        """The address of the FMI function of the loaded binary that does `role` ("get", "set",
+        "step", "get_state", "set_state", "free_state", "set_input_derivatives": FMI_FUNCTIONS):
+        the same C function fmpy calls, for the C kernels and for ctypes prototypes that skip
+        fmpy's per-call argument checks. This wrapper is the only place that reads fmpy's
+        function table."""
+        return ctypes.cast(self.slave._functions[self.function_name(role)], ctypes.c_void_p).value
 
+    def raw_calls(self) -> tuple[Callable, Callable, Callable]:
+        """get(c, vr, n, values), set(c, vr, n, values), step(c, t, h, no_set_prior) on integer
+        addresses, FMI 2.0's signatures whatever the version: the binary's own functions (FMI 3.0:
+        behind a thin adapter passing nValues = n and the DoStep out-arguments; a step returning
+        early or asking to terminate returns DISCARD)."""
+        get, put, step = (self.function_address(r) for r in ("get", "set", "step"))
+        if self.fmi == 2:
+            return GETSET(get), GETSET(put), DOSTEP(step)
+        get3, set3, step3 = GETSET3(get), GETSET3(put), DOSTEP3(step)
+        flags = (ctypes.c_bool * 3)()
+        last = ctypes.c_double()
+        a_flags = [ctypes.addressof(flags) + i * ctypes.sizeof(ctypes.c_bool) for i in range(3)]
+        a_last = ctypes.addressof(last)
+
+        def get_real(c: int, vr: int, n: int, values: int) -> int:
+            return get3(c, vr, n, values, n)
+
+        def set_real(c: int, vr: int, n: int, values: int) -> int:
+            return set3(c, vr, n, values, n)
+
+        def do_step(c: int, t: float, h: float, no_set_prior: int) -> int:
+            _ = last
+            st = step3(c, t, h, bool(no_set_prior), *a_flags, a_last)
+            return DISCARD if st <= 1 and (flags[1] or flags[2]) else st
+
+        return get_real, set_real, do_step
+
+    # -- FMU states
     def save_state(self, state: ctypes.c_void_p) -> bool:
-        """fmi2GetFMUstate into state (allocated on the first call, then overwritten): True if OK."""
-        return self._state_call("fmi2GetFMUstate", ctypes.byref(state))
+        """fmi2GetFMUstate / fmi3GetFMUState into state (allocated on the first call, then
+        overwritten): True if OK."""
+        return self._state_call("get_state", ctypes.byref(state))
 
     def restore_state(self, state: ctypes.c_void_p) -> bool:
-        return self._state_call("fmi2SetFMUstate", state)
+        return self._state_call("set_state", state)
 
     def free_state(self, state: ctypes.c_void_p) -> None:
         if state.value:
-            self.slave.fmi2FreeFMUstate(self.slave.component, ctypes.byref(state))
+            getattr(self.slave, self.function_name("free_state"))(self.slave.component, ctypes.byref(state))
 
-    def _state_call(self, name: str, arg: Any) -> bool:
+    def _state_call(self, role: str, arg: Any) -> bool:
         try:
-            return getattr(self.slave, name)(self.slave.component, arg) == 0
+            return getattr(self.slave, self.function_name(role))(self.slave.component, arg) == 0
         except FMICallException:
             return False
 
@@ -152,43 +356,29 @@ def _checked_description(path: str, size: int, mtime_ns: int) -> Any:
         md = read_model_description(path, validate=False)
     except Exception as exc:  # fmpy raises plain Exceptions for unreadable XML
         raise FmuFileError(f"{p}: unreadable modelDescription.xml ({exc})") from exc
-    if md.fmiVersion != "2.0" or md.coSimulation is None:
-        raise FmuFileError(f"{p}: not an FMI 2.0 co-simulation FMU")
+    if md.fmiVersion not in VERSIONS or md.coSimulation is None:
+        raise FmuFileError(f"{p}: not an FMI 2.0 or FMI 3.0 co-simulation FMU "
+                           f"(fmiVersion {md.fmiVersion}{'' if md.coSimulation else ', no CoSimulation'})")
     return md
 
 
-def load(path: str | Path, instance_name: str, logging_on: bool = False,
-         echo: Callable[[LogRecord], None] | None = None, *, unzip_dir: str | Path | None = None,
-         guid: str | None = None, instantiate: bool = True) -> Fmu:
-    """Extract, read, load and instantiate (the FMU is then in the 'instantiated' state).
-
-    unzip_dir: an FMU already extracted there (instances on one directory share one loaded
-    library; the directory is then the caller's, not removed by free()); guid: instantiate with
-    another GUID than the model description's (a conformance test's wrong one); instantiate:
-    False loads the binary only (fmi2Instantiate is then the caller's, with fmu.callbacks)."""
-    path = Path(path)
+def model_description(path: str | Path) -> Any:
+    """The checked model description of the FMU file at path (FmuFileError when it is unusable)."""
+    p = Path(path)
     try:
-        st = path.stat()
+        st = p.stat()
     except OSError:
-        check_fmu_file(path)  # raises the clear error
+        check_fmu_file(p)  # raises the clear error
         raise
-    md = _checked_description(str(path.resolve()), st.st_size, st.st_mtime_ns)
-    owned = unzip_dir is None
-    where = Path(extract(str(path))) if owned else Path(unzip_dir)
+    return _checked_description(str(p.resolve()), st.st_size, st.st_mtime_ns)
 
-    def discard() -> None:
-        if owned:
-            shutil.rmtree(where, ignore_errors=True)
 
-    try:
-        slave = FMU2Slave(guid=guid or md.guid, unzipDirectory=str(where),
-                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
-    except Exception as exc:
-        discard()
-        raise FmuFileError(f"{path}: cannot load the binary ({exc})") from exc
-    fmu = Fmu(path=path, instance_name=instance_name, model_description=md, slave=slave,
-              vr={v.name: v.valueReference for v in md.modelVariables}, unzip_dir=where, owns_unzip_dir=owned)
+def fmi_version(path: str | Path) -> str:
+    """The fmiVersion of the FMU file at path: "2.0" or "3.0"."""
+    return model_description(path).fmiVersion
 
+
+def _fmi2_callbacks(fmu: Fmu, echo: Callable[[LogRecord], None] | None) -> None:
     def logger(env, name, status, category, message):  # noqa: ANN001 (ctypes callback)
         rec = LogRecord(instance=(name or b"").decode(errors="replace"), status=int(status),
                         category=(category or b"").decode(errors="replace"),
@@ -203,14 +393,62 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
     cb.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy_free)
     fmu.callbacks = cb
     fmu.keep_alive = [logger]
+
+
+def _fmi3_callbacks(fmu: Fmu, echo: Callable[[LogRecord], None] | None) -> None:
+    """FMI 3.0's logger: no instance name (this instance's), finished text (no format)."""
+    def logger(env, status, category, message):  # noqa: ANN001 (ctypes callback)
+        rec = LogRecord(instance=fmu.instance_name, status=int(status),
+                        category=(category or b"").decode(errors="replace"),
+                        message=(message or b"").decode(errors="replace"))
+        fmu.log.append(rec)
+        if echo is not None:
+            echo(rec)
+
+    fmu.logger = logger
+    fmu.callbacks = fmi3LogMessageCallback(logger)
+    fmu.keep_alive = [logger, fmu.callbacks]
+
+
+def load(path: str | Path, instance_name: str, logging_on: bool = False,
+         echo: Callable[[LogRecord], None] | None = None, *, unzip_dir: str | Path | None = None,
+         guid: str | None = None, instantiate: bool = True) -> Fmu:
+    """Extract, read, load and instantiate (the FMU is then in the 'instantiated' state); FMI 2.0
+    or FMI 3.0, from the model description's fmiVersion.
+
+    unzip_dir: an FMU already extracted there (instances on one directory share one loaded
+    library; the directory is then the caller's, not removed by free()); guid: instantiate with
+    another GUID (instantiation token) than the model description's (a conformance test's wrong
+    one); instantiate: False loads the binary only (then fmu.instantiate(), or a raw
+    fmi2Instantiate / fmi3InstantiateCoSimulation with fmu.callbacks, is the caller's)."""
+    path = Path(path)
+    md = model_description(path)
+    fmi = VERSIONS[md.fmiVersion]
+    owned = unzip_dir is None
+    where = Path(extract(str(path))) if owned else Path(unzip_dir)
+
+    def discard() -> None:
+        if owned:
+            shutil.rmtree(where, ignore_errors=True)
+
+    try:
+        slave = (FMU3Slave if fmi == 3 else FMU2Slave)(
+            guid=guid or md.guid, unzipDirectory=str(where), modelIdentifier=md.coSimulation.modelIdentifier,
+            instanceName=instance_name)
+    except Exception as exc:
+        discard()
+        raise FmuFileError(f"{path}: cannot load the binary ({exc})") from exc
+    fmu = Fmu(path=path, instance_name=instance_name, model_description=md, slave=slave,
+              vr={v.name: v.valueReference for v in md.modelVariables}, unzip_dir=where, owns_unzip_dir=owned,
+              fmi=fmi)
+    (_fmi3_callbacks if fmi == 3 else _fmi2_callbacks)(fmu, echo)
     if not instantiate:
         return fmu
     try:
-        slave.instantiate(callbacks=cb, loggingOn=logging_on)
+        fmu.instantiate(logging_on)
     except Exception as exc:
         msgs = "; ".join(fmu.messages()) or "no message"
         slave.freeLibrary()
         discard()
-        raise FmuFileError(f"{path}: fmi2Instantiate failed ({msgs})") from exc
-    fmu.instantiated = True
+        raise FmuFileError(f"{path}: {fmu.function_name('instantiate')} failed ({msgs})") from exc
     return fmu

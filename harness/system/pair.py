@@ -12,6 +12,9 @@ initialisation mode; the controller gets beta, its parameters and u_bar = u_hold
 initialisation mode, gets its inputs at t = 0 (q(0), I_P(0), q_d(0), q_d_dot(0)) and latches
 them when it exits initialisation mode.
 
+Either FMU may be FMI 2.0 or FMI 3.0 (harness.system.fmu.Fmu speaks both), a mixed pair too: the
+variable names, value references, causalities and units are the same in both versions.
+
 Runaway limits (``Coupled.runaway_limits``): the divergence guard's bounds on |I_P|, |u_P|, |q|,
 the scenario's absolute ones or scale_factor x the initial scale, whichever is larger.
 """
@@ -24,7 +27,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from harness.system.errors import InputError
-from harness.system.fmu import Fmu, FmuFileError, load
+from harness.system.fmu import REAL_TYPES, Fmu, FmuFileError, load
 from harness.system.layout import CTRL_IN, CTRL_OUT, PLANT_OUT
 from harness.system.plan import CasePlan
 
@@ -60,7 +63,7 @@ def open_fmu(path: str | Path, kind: str, instance_name: str, logging_on: bool =
                              f"expected '{expected}' ({hint})")
         need = PLANT_NEEDS if kind == "plant" else CONTROLLER_NEEDS
         caus = {v.name: v.causality for v in md.modelVariables}
-        for c, names in need.items():
+        for c, names in need.items():  # the same names and causalities in FMI 2.0 and 3.0
             for n in names:
                 if n not in caus:
                     raise InputError(f"{path}: the {kind} FMU has no variable '{n}' ({c}) that the harness connects")
@@ -102,8 +105,8 @@ def coupling_order(plant: Fmu, controller: Fmu) -> tuple[str, str]:
 
 def fmu_info(fmu: Fmu) -> dict[str, Any]:
     md = fmu.model_description
-    return {"path": str(Path(fmu.path).resolve()), "modelIdentifier": md.coSimulation.modelIdentifier,
-            "guid": md.guid, "version": md.version, "generationDateAndTime": md.generationDateAndTime,
+    return {"path": str(Path(fmu.path).resolve()), "fmiVersion": md.fmiVersion,
+            "modelIdentifier": md.coSimulation.modelIdentifier, "guid": md.guid, "version": md.version, "generationDateAndTime": md.generationDateAndTime,
             "sha256": hashlib.sha256(Path(fmu.path).read_bytes()).hexdigest()}
 
 
@@ -122,8 +125,9 @@ def check_fmus(plant_path: str | Path, controller_path: str | Path) -> dict[str,
 
 
 def parameter_names(fmu: Fmu, causality: str = "parameter") -> list[str]:
+    """The double-valued variables of a causality (type Real in FMI 2.0, Float64 in FMI 3.0)."""
     return [v.name for v in fmu.model_description.modelVariables
-            if v.causality == causality and v.type == "Real"]
+            if v.causality == causality and v.type in REAL_TYPES]
 
 
 def fmi_call(fmu: Fmu, what: str, fn: Callable[[], Any], exc_type: type = InputError) -> Any:
@@ -172,7 +176,7 @@ class Coupled:
     def free(self) -> None:
         for f in (self.controller, self.plant):
             try:
-                f.slave.terminate()
+                f.terminate()
             except Exception:  # noqa: BLE001 (already in error state: free anyway)
                 pass
             try:
@@ -203,26 +207,28 @@ def initialise(plan: CasePlan, instance_suffix: str = "", logging_on: bool = Fal
         coupling_order(P, C)
         # the plant: parameters (true plant unless overridden) and q0, at rest holding q0
         set_parameters(P, "plant", plan.plant_overrides)
-        fmi_call(P, "fmi2SetupExperiment", lambda: P.slave.setupExperiment(startTime=0.0))
-        fmi_call(P, "fmi2EnterInitializationMode (plant parameters refused?)", P.slave.enterInitializationMode)
+        fmi_call(P, P.function_name("setup_experiment"), lambda: P.setup_experiment(0.0))
+        fmi_call(P, f"{P.function_name('enter_initialization')} (plant parameters refused?)",
+                 P.enter_initialization_mode)
         fmi_call(P, "setting tau_dist", lambda: P.set({"tau_dist[1]": plan.tau_dist[0], "tau_dist[2]": plan.tau_dist[1]}))
         y0 = dict(zip(PLANT_OUT + ("u_hold[1]", "u_hold[2]"), P.get(list(PLANT_OUT) + ["u_hold[1]", "u_hold[2]"])))
-        fmi_call(P, "fmi2ExitInitializationMode", P.slave.exitInitializationMode)
+        fmi_call(P, P.function_name("exit_initialization"), P.exit_initialization_mode)
         u_hold = [y0["u_hold[1]"], y0["u_hold[2]"]]
         pnames = parameter_names(P)
         plant_parameters = dict(zip(pnames, P.get(pnames)))
         # the controller: beta, parameters (nominal unless overridden), u_bar from the plant
         set_parameters(C, "controller", {**plan.controller_overrides,
                                          "u_bar[1]": u_hold[0], "u_bar[2]": u_hold[1]})
-        fmi_call(C, "fmi2SetupExperiment", lambda: C.slave.setupExperiment(startTime=0.0))
-        fmi_call(C, "fmi2EnterInitializationMode (controller parameters refused?)", C.slave.enterInitializationMode)
+        fmi_call(C, C.function_name("setup_experiment"), lambda: C.setup_experiment(0.0))
+        fmi_call(C, f"{C.function_name('enter_initialization')} (controller parameters refused?)",
+                 C.enter_initialization_mode)
         traj = plan.make_trajectory()
         qd0, qdd0 = traj(0.0)
         fmi_call(C, "setting the inputs at t = 0", lambda: C.set({
             "q[1]": y0["q[1]"], "q[2]": y0["q[2]"], "I_P[1]": y0["I_P[1]"], "I_P[2]": y0["I_P[2]"],
             "q_d[1]": float(qd0[0]), "q_d[2]": float(qd0[1]),
             "q_d_dot[1]": float(qdd0[0]), "q_d_dot[2]": float(qdd0[1])}))
-        fmi_call(C, "fmi2ExitInitializationMode", C.slave.exitInitializationMode)
+        fmi_call(C, C.function_name("exit_initialization"), C.exit_initialization_mode)
         u0 = C.get(["u_P[1]", "u_P[2]"])
         cnames = parameter_names(C) + parameter_names(C, "calculatedParameter")
         controller_parameters = dict(zip(cnames, C.get(cnames)))

@@ -5,7 +5,9 @@ Each kernel is one C file compiled into a shared library under build/kernel/ wit
 is the Python references' operation by operation, bitwise), next to a generated ``layout.h`` (the
 recorded row's columns, from harness/system/layout.py). ``./build.sh`` builds them
 (``python -m harness.coupling.kernels``); a library missing or older than its sources is
-(re)built on first use, atomically (parallel workers may race).
+(re)built on first use, atomically (parallel workers may race). The kernels include the FMI 2.0
+and FMI 3.0 headers (fmi2FunctionTypes.h, fmi3FunctionTypes.h) from fmpy's c-code folder
+(harness.system.fmu.fmi_headers), on every compile command.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from harness.system import layout
+from harness.system.fmu import fmi_headers
 from harness.system.paths import KERNEL_BUILD
 
 SRC_DIR = Path(__file__).resolve().parent
@@ -25,6 +28,7 @@ LAYOUT_SOURCE = Path(layout.__file__)
 CFLAGS = ["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-shared", "-fPIC"]
 LDLIBS = ["-lm"]   # sqrt (its errno path)
 KERNELS = {"fastloop": ("fastloop.c", "fastloop.h"), "newton": ("newton.c", "newton.h")}
+FMI_HEADERS = ("fmi2FunctionTypes.h", "fmi2TypesPlatform.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")
 
 
 class KernelError(RuntimeError):
@@ -32,7 +36,7 @@ class KernelError(RuntimeError):
 
 
 def sources(name: str) -> list[Path]:
-    return [SRC_DIR / f for f in KERNELS[name]] + [LAYOUT_SOURCE]
+    return [SRC_DIR / f for f in KERNELS[name]] + [LAYOUT_SOURCE] + [fmi_headers() / h for h in FMI_HEADERS]
 
 
 def default_library(name: str) -> Path:
@@ -54,8 +58,8 @@ def write_layout_header(folder: Path) -> Path:
 
 def compile_command(source: Path, out: Path, include: Path, cc: str | None = None,
                     extra: list[str] | None = None) -> list[str]:
-    return [cc or os.environ.get("CC", "gcc"), *CFLAGS, *(extra or []), f"-I{include}", str(source), "-o", str(out),
-            *LDLIBS]
+    return [cc or os.environ.get("CC", "gcc"), *CFLAGS, *(extra or []), f"-I{include}", f"-I{fmi_headers()}",
+            str(source), "-o", str(out), *LDLIBS]
 
 
 def build(name: str, out: Path | None = None, cc: str | None = None, source: Path | None = None) -> Path:

@@ -1,4 +1,5 @@
-/* fastloop: see fastloop.h. The call sequence per step k (t_k = k * h, never accumulated):
+/* fastloop: see fastloop.h. The call sequence per step k (t_k = k * h, never accumulated; the
+ * names of FMI 2.0, for an FMI 3.0 FMU fmi3GetFloat64, fmi3SetFloat64, fmi3DoStep):
  *   0 plant fmi2GetReal(outputs)        -> row[off_pout..]
  *   1 controller fmi2SetReal(inputs)    <- row[off_cin..]   (q, I_P of call 0; reference)
  *   2 controller fmi2GetReal(outputs)   -> row[off_cout..]
@@ -14,34 +15,60 @@
 #include <math.h>
 #include <string.h>
 
+/* the FMU's get / set / doStep, of its version */
+static int fl_get(const fl_fmu *f, const unsigned int *vr, size_t n, double *v)
+{
+    if (f->fmi == 3)
+        return (int)f->get.v3(f->comp, vr, n, v, n);
+    return (int)f->get.v2(f->comp, vr, n, v);
+}
+
+static int fl_set(const fl_fmu *f, const unsigned int *vr, size_t n, const double *v)
+{
+    if (f->fmi == 3)
+        return (int)f->set.v3(f->comp, vr, n, v, n);
+    return (int)f->set.v2(f->comp, vr, n, v);
+}
+
+static int fl_step(const fl_fmu *f, double t, double h)
+{
+    if (f->fmi == 3) {
+        fmi3Boolean event = fmi3False, terminate = fmi3False, early = fmi3False;
+        fmi3Float64 last = t;
+        const int st = (int)f->step.v3(f->comp, t, h, fmi3True, &event, &terminate, &early, &last);
+        return st <= 1 && (terminate || early) ? 2 : st;  /* not at t + h: as fmi2Discard */
+    }
+    return (int)f->step.v2(f->comp, t, h, fmi2True);
+}
+
 #define FAIL(call_) do { res->failed = 1; res->j = j; res->call = (call_); res->status = st; return 1; } while (0)
 
 static int one_step(const fl_config *c, long long k, long long j, double *row, double *u_prev,
                     int full, fl_result *res)
 {
     int st;
-    st = c->plant.get(c->plant.comp, c->vr_pout, c->n_pout, row + c->off_pout);
+    st = fl_get(&c->plant, c->vr_pout, c->n_pout, row + c->off_pout);
     if (st > 1) FAIL(0);
     if (c->jacobi && full) {
-        st = c->ctrl.get(c->ctrl.comp, c->vr_cout + c->off_u, c->n_pin, u_prev);
+        st = fl_get(&c->ctrl, c->vr_cout + c->off_u, c->n_pin, u_prev);
         if (st > 1) FAIL(2);
-        st = c->plant.set(c->plant.comp, c->vr_pin, c->n_pin, u_prev);
+        st = fl_set(&c->plant, c->vr_pin, c->n_pin, u_prev);
         if (st > 1) FAIL(3);
     }
-    st = c->ctrl.set(c->ctrl.comp, c->vr_cin, c->n_cin, row + c->off_cin);
+    st = fl_set(&c->ctrl, c->vr_cin, c->n_cin, row + c->off_cin);
     if (st > 1) FAIL(1);
-    st = c->ctrl.get(c->ctrl.comp, c->vr_cout, c->n_cout, row + c->off_cout);
+    st = fl_get(&c->ctrl, c->vr_cout, c->n_cout, row + c->off_cout);
     if (st > 1) FAIL(2);
     if (!full) return 0;
     if (!c->jacobi) {
-        st = c->plant.set(c->plant.comp, c->vr_pin, c->n_pin, row + c->off_cout + c->off_u);
+        st = fl_set(&c->plant, c->vr_pin, c->n_pin, row + c->off_cout + c->off_u);
         if (st > 1) FAIL(3);
     }
     {
         const double t = (double)k * c->h;
-        st = c->ctrl.step(c->ctrl.comp, t, c->h, 1);
+        st = fl_step(&c->ctrl, t, c->h);
         if (st > 1) FAIL(4);
-        st = c->plant.step(c->plant.comp, t, c->h, 1);
+        st = fl_step(&c->plant, t, c->h);
         if (st > 1) FAIL(5);
     }
     return 0;
@@ -217,7 +244,7 @@ int fl_time_dostep(const fl_fmu *fmu, double t0, double h, long long n)
 {
     long long i;
     for (i = 0; i < n; i++) {
-        int st = fmu->step(fmu->comp, t0 + (double)i * h, h, 1);
+        int st = fl_step(fmu, t0 + (double)i * h, h);
         if (st > 1) return st;
     }
     return 0;

@@ -1,7 +1,7 @@
 /* fastloop: the master's inner stepping loop in C (see harness/coupling/kernels/fastloop.py, harness/coupling/explicit.py).
  *
- * It calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep (the function pointers of the
- * libraries fmpy loaded) in exactly the order of the Python reference loop of harness/coupling/explicit.py,
+ * It calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep, or for an FMI 3.0 FMU
+ * fmi3GetFloat64 / fmi3SetFloat64 / fmi3DoStep (the function pointers of the libraries fmpy loaded) in exactly the order of the Python reference loop of harness/coupling/explicit.py,
  * writing every value into the same row-major block buffer (W doubles per step).
  */
 #ifndef FASTLOOP_H
@@ -9,14 +9,19 @@
 
 #include <stddef.h>
 
-typedef int (*fl_getset)(void *c, const unsigned int *vr, size_t nvr, double *value);
-typedef int (*fl_dostep)(void *c, double t, double h, int no_set_prior_state);
+#include "fmi2FunctionTypes.h"  /* the FMI headers of both versions (fmpy's c-code folder) */
+#include "fmi3FunctionTypes.h"
 
+/* One FMU's functions, FMI 2.0 or FMI 3.0 (fmi): the kernel branches on the version at each call
+ * (fl_get, fl_set, fl_step in fastloop.c). An FMI 3.0 get/set passes nValues = the number of
+ * value references (scalar variables); an fmi3DoStep that returns early or asks to terminate has
+ * not reached t + h and counts as a failed call with status 2 (fmi2Discard). */
 typedef struct {
-    void *comp;       /* fmi2Component */
-    fl_getset get;    /* fmi2GetReal */
-    fl_getset set;    /* fmi2SetReal (const double *, same ABI) */
-    fl_dostep step;   /* fmi2DoStep */
+    void *comp;       /* fmi2Component / fmi3Instance */
+    union { fmi2GetRealTYPE *v2; fmi3GetFloat64TYPE *v3; } get;
+    union { fmi2SetRealTYPE *v2; fmi3SetFloat64TYPE *v3; } set;
+    union { fmi2DoStepTYPE *v2; fmi3DoStepTYPE *v3; } step;
+    int fmi;          /* 2 or 3 */
 } fl_fmu;
 
 typedef struct {
@@ -88,7 +93,7 @@ int fl_bare(const fl_config *cfg, long long k0, long long steps, double *row, do
 int fl_bare_ref(const fl_config *cfg, long long k0, long long steps, double *row, const double *qd,
                 const double *qdd, size_t ld, size_t off_ref, double *u_prev, fl_result *res);
 
-/* n calls of fmu.step(t0 + i h, h) alone; returns the first status > 1 or 0 */
+/* n calls of the FMU's doStep(t0 + i h, h) alone; returns the first status > 1 or 0 */
 int fl_time_dostep(const fl_fmu *fmu, double t0, double h, long long n);
 
 #endif

@@ -1,7 +1,8 @@
 """ctypes binding of the C stepping kernel (harness/coupling/kernels/fastloop.c).
 
 The kernel runs the explicit schemes' inner loop (harness/coupling/explicit.py) in C: it calls the FMUs' own
-fmi2GetReal / fmi2SetReal / fmi2DoStep, the function pointers of the libraries fmpy loaded,
+fmi2GetReal / fmi2SetReal / fmi2DoStep (FMI 3.0: fmi3GetFloat64 / fmi3SetFloat64 / fmi3DoStep,
+per FMU), the function pointers of the libraries fmpy loaded,
 with the components fmpy instantiated, in exactly the order of the Python reference loop, and
 writes the same block buffer. fmpy still extracts, loads, instantiates and initialises.
 
@@ -21,8 +22,9 @@ from harness.coupling.kernels.build import load
 
 
 class fl_fmu(ctypes.Structure):
+    """fastloop.h's fl_fmu (get, set, step: unions of the FMI 2.0 / 3.0 function pointers)."""
     _fields_ = [("comp", ctypes.c_void_p), ("get", ctypes.c_void_p), ("set", ctypes.c_void_p),
-                ("step", ctypes.c_void_p)]
+                ("step", ctypes.c_void_p), ("fmi", ctypes.c_int)]
 
 
 class fl_config(ctypes.Structure):
@@ -63,10 +65,10 @@ def library(path: Path | None = None) -> Any:
 
 
 def fmi_functions(fmu: Any) -> fl_fmu:
-    """The component and the fmi2GetReal/SetReal/DoStep addresses of an FMU (harness.system.fmu.Fmu,
-    or anything with its component_address() and function_address(name))."""
-    return fl_fmu(fmu.component_address(), *(fmu.function_address(n) for n in ("fmi2GetReal", "fmi2SetReal",
-                                                                                 "fmi2DoStep")))
+    """The component, the get/set/doStep addresses (fmi2GetReal/SetReal/DoStep or
+    fmi3GetFloat64/SetFloat64/DoStep) and the FMI version of an FMU (harness.system.fmu.Fmu, or
+    anything with its fmi, component_address() and function_address(role))."""
+    return fl_fmu(fmu.component_address(), *(fmu.function_address(r) for r in ("get", "set", "step")), fmu.fmi)
 
 
 class Kernel:

@@ -9,6 +9,8 @@
  *   controller fmi2SetRealInputDerivatives(orders 1-3 of the Hermite cubics of q and q_d);
  *   controller fmi2DoStep(t, H); controller fmi2SetReal(q, I_P of y1, q_d, q_d_dot at t + H);
  *   controller fmi2GetReal(u_P, s_hat).
+ * (An FMI 3.0 FMU: the same calls of its version, the derivatives as fmi3SetFloat64 of the
+ * derivative inputs; newton.h nw_fmu.)
  * A status > 1 of any of these is a non-convergence of the macro step (rolled back and halved);
  * a failing fmi2GetFMUstate / fmi2SetFMUstate stops the run (NW_STATE_FAILED). */
 #if defined(__clang__)
@@ -45,14 +47,70 @@ static double pmin(double a, double b)
     return b < a ? b : a;
 }
 
+/* the FMU's functions, of its version (nw_fmu) */
+static int nw_get(const nw_fmu *f, const unsigned int *vr, size_t n, double *v)
+{
+    if (f->fmi == 3)
+        return (int)f->get.v3(f->comp, vr, n, v, n);
+    return (int)f->get.v2(f->comp, vr, n, v);
+}
+
+static int nw_set(const nw_fmu *f, const unsigned int *vr, size_t n, const double *v)
+{
+    if (f->fmi == 3)
+        return (int)f->set.v3(f->comp, vr, n, v, n);
+    return (int)f->set.v2(f->comp, vr, n, v);
+}
+
+static int nw_step(const nw_fmu *f, double t, double h)
+{
+    if (f->fmi == 3) {
+        fmi3Boolean event = fmi3False, terminate = fmi3False, early = fmi3False;
+        fmi3Float64 last = t;
+        const int st = (int)f->step.v3(f->comp, t, h, fmi3False, &event, &terminate, &early, &last);
+        return st <= 1 && (terminate || early) ? 2 : st;  /* not at t + h: as fmi2Discard */
+    }
+    return (int)f->step.v2(f->comp, t, h, fmi2False);
+}
+
+static int nw_get_state(const nw_fmu *f, void **state)
+{
+    if (f->fmi == 3)
+        return (int)f->get_state.v3(f->comp, state);
+    return (int)f->get_state.v2(f->comp, state);
+}
+
+static int nw_set_state(const nw_fmu *f, void *state)
+{
+    if (f->fmi == 3)
+        return (int)f->set_state.v3(f->comp, state);
+    return (int)f->set_state.v2(f->comp, state);
+}
+
+static int nw_free_state(const nw_fmu *f, void **state)
+{
+    if (f->fmi == 3)
+        return (int)f->free_state.v3(f->comp, state);
+    return (int)f->free_state.v2(f->comp, state);
+}
+
+/* the input derivatives of orders `order` of the inputs vr (FMI 3.0: the values of the
+ * derivative inputs vr; order unused) */
+static int nw_set_der(const nw_fmu *f, const unsigned int *vr, size_t n, const int *order, const double *v)
+{
+    if (f->fmi == 3)
+        return (int)f->set.v3(f->comp, vr, n, v, n);
+    return (int)f->set_der(f->comp, vr, n, order, v);
+}
+
 static int states_save(const nw_config *c, nw_state *s, void **plant, void **ctrl)
 {
-    if (c->plant.get_state(c->plant.comp, plant) != 0) {
+    if (nw_get_state(&c->plant, plant) != 0) {
         s->err_fmu = 0;
         s->err_call = 0;
         return 1;
     }
-    if (c->ctrl.get_state(c->ctrl.comp, ctrl) != 0) {
+    if (nw_get_state(&c->ctrl, ctrl) != 0) {
         s->err_fmu = 1;
         s->err_call = 0;
         return 1;
@@ -62,12 +120,12 @@ static int states_save(const nw_config *c, nw_state *s, void **plant, void **ctr
 
 static int states_restore(const nw_config *c, nw_state *s, void *plant, void *ctrl)
 {
-    if (c->plant.set_state(c->plant.comp, plant) != 0) {
+    if (nw_set_state(&c->plant, plant) != 0) {
         s->err_fmu = 0;
         s->err_call = 1;
         return 1;
     }
-    if (c->ctrl.set_state(c->ctrl.comp, ctrl) != 0) {
+    if (nw_set_state(&c->ctrl, ctrl) != 0) {
         s->err_fmu = 1;
         s->err_call = 1;
         return 1;
@@ -132,20 +190,20 @@ static int evaluate(const nw_config *c, nw_state *s, double t, double H, const d
             return EV_STATE;
         s->rollbacks++;
     }
-    if (c->plant.set(c->plant.comp, c->vr_pu, 2, (double *)u) > 1)
+    if (nw_set(&c->plant, c->vr_pu, 2, u) > 1)
         return EV_FMU;
-    if (c->plant.step(c->plant.comp, t, H, 0) > 1)
+    if (nw_step(&c->plant, t, H) > 1)
         return EV_FMU;
     s->plant_steps++;
-    if (c->plant.get(c->plant.comp, c->vr_pout, 6, y1) > 1)
+    if (nw_get(&c->plant, c->vr_pout, 6, y1) > 1)
         return EV_FMU;
     hermite(y0[2], y0[0], y1[2], y1[0], H, der);          /* q[1] */
     hermite(y0[3], y0[1], y1[3], y1[1], H, der + 3);      /* q[2] */
     hermite(ref0[0], ref0[2], ref1[0], ref1[2], H, der + 6);  /* q_d[1] */
     hermite(ref0[1], ref0[3], ref1[1], ref1[3], H, der + 9);  /* q_d[2] */
-    if (c->ctrl.set_der(c->ctrl.comp, c->vr_cder, 12, c->der_order, der) > 1)
+    if (nw_set_der(&c->ctrl, c->vr_cder, 12, c->der_order, der) > 1)
         return EV_FMU;
-    if (c->ctrl.step(c->ctrl.comp, t, H, 0) > 1)
+    if (nw_step(&c->ctrl, t, H) > 1)
         return EV_FMU;
     s->controller_steps++;
     cin[0] = y1[2];
@@ -156,9 +214,9 @@ static int evaluate(const nw_config *c, nw_state *s, double t, double H, const d
     cin[5] = ref1[1];
     cin[6] = ref1[2];
     cin[7] = ref1[3];
-    if (c->ctrl.set(c->ctrl.comp, c->vr_cin, 8, cin) > 1)
+    if (nw_set(&c->ctrl, c->vr_cin, 8, cin) > 1)
         return EV_FMU;
-    if (c->ctrl.get(c->ctrl.comp, c->vr_cout, 4, out) > 1)
+    if (nw_get(&c->ctrl, c->vr_cout, 4, out) > 1)
         return EV_FMU;
     return EV_OK;
 }
@@ -521,25 +579,25 @@ int nw_release(const nw_config *c, nw_state *s)
 {
     int st = 0, r;
     if (s->state_plant != NULL) {
-        r = c->plant.free_state(c->plant.comp, &s->state_plant);
+        r = nw_free_state(&c->plant, &s->state_plant);
         if (r != 0)
             st = r;
         s->state_plant = NULL;
     }
     if (s->state_ctrl != NULL) {
-        r = c->ctrl.free_state(c->ctrl.comp, &s->state_ctrl);
+        r = nw_free_state(&c->ctrl, &s->state_ctrl);
         if (r != 0 && st == 0)
             st = r;
         s->state_ctrl = NULL;
     }
     if (s->attempt_plant != NULL) {
-        r = c->plant.free_state(c->plant.comp, &s->attempt_plant);
+        r = nw_free_state(&c->plant, &s->attempt_plant);
         if (r != 0 && st == 0)
             st = r;
         s->attempt_plant = NULL;
     }
     if (s->attempt_ctrl != NULL) {
-        r = c->ctrl.free_state(c->ctrl.comp, &s->attempt_ctrl);
+        r = nw_free_state(&c->ctrl, &s->attempt_ctrl);
         if (r != 0 && st == 0)
             st = r;
         s->attempt_ctrl = NULL;
@@ -553,25 +611,25 @@ int nw_floor(const nw_config *c, nw_state *s, double t0, double H, long long n_m
     int st;
     for (k = 0; k < n_macro; k++) {
         const long long m = (k + 1) * n_eval / n_macro - k * n_eval / n_macro;
-        if ((st = c->plant.get_state(c->plant.comp, &s->state_plant)) != 0)
+        if ((st = nw_get_state(&c->plant, &s->state_plant)) != 0)
             return st;
-        if ((st = c->ctrl.get_state(c->ctrl.comp, &s->state_ctrl)) != 0)
+        if ((st = nw_get_state(&c->ctrl, &s->state_ctrl)) != 0)
             return st;
         for (e = 0; e < m; e++) {
             if (e > 0) {
-                if ((st = c->plant.set_state(c->plant.comp, s->state_plant)) != 0)
+                if ((st = nw_set_state(&c->plant, s->state_plant)) != 0)
                     return st;
-                if ((st = c->ctrl.set_state(c->ctrl.comp, s->state_ctrl)) != 0)
+                if ((st = nw_set_state(&c->ctrl, s->state_ctrl)) != 0)
                     return st;
             }
-            if ((st = c->plant.step(c->plant.comp, t0, H, 0)) > 1)
+            if ((st = nw_step(&c->plant, t0, H)) > 1)
                 return st;
-            if ((st = c->ctrl.step(c->ctrl.comp, t0, H, 0)) > 1)
+            if ((st = nw_step(&c->ctrl, t0, H)) > 1)
                 return st;
         }
-        if ((st = c->plant.set_state(c->plant.comp, s->state_plant)) != 0)
+        if ((st = nw_set_state(&c->plant, s->state_plant)) != 0)
             return st;
-        if ((st = c->ctrl.set_state(c->ctrl.comp, s->state_ctrl)) != 0)
+        if ((st = nw_set_state(&c->ctrl, s->state_ctrl)) != 0)
             return st;
     }
     return 0;

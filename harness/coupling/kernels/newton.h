@@ -4,7 +4,8 @@
  * All macro steps of a run: per macro step [t, t + H], the implicit-Euler coupling r(u) = u - C(u)
  * solved by Newton with a finite-difference Jacobian and rollback through fmi2GetFMUstate /
  * fmi2SetFMUstate, the controller's inputs q and q_d given as cubic Hermite curves through
- * fmi2SetRealInputDerivatives (orders 1-3); the step policy (error control by step doubling:
+ * fmi2SetRealInputDerivatives (orders 1-3; FMI 3.0: the FMU states of fmi3GetFMUState /
+ * fmi3SetFMUState, the derivatives as inputs of their own, see nw_fmu); the step policy (error control by step doubling:
  * each attempt is the macro step H and two of H/2 from the same state, accepted when the weighted
  * difference at t + H is <= 1, resized by the controller; or fixed steps: doubling up to h_max;
  * halving on a non-convergence, at most max_halvings in a row); one row (harness.results.COLUMNS) per accepted
@@ -20,23 +21,27 @@
 
 #include <stddef.h>
 
-typedef int (*nw_getset)(void *c, const unsigned int *vr, size_t nvr, double *value);
-typedef int (*nw_dostep)(void *c, double t, double h, int no_set_prior_state);
-typedef int (*nw_getstate)(void *c, void **state);   /* fmi2GetFMUstate, fmi2FreeFMUstate */
-typedef int (*nw_setstate)(void *c, void *state);    /* fmi2SetFMUstate */
-typedef int (*nw_setder)(void *c, const unsigned int *vr, size_t nvr, const int *order, const double *value);
+#include "fmi2FunctionTypes.h"  /* the FMI headers of both versions (fmpy's c-code folder) */
+#include "fmi3FunctionTypes.h"
+
 /* the reference q_d, q_d_dot at the times ref[5 i] (i < n) into ref[5 i + 1 .. 5 i + 4]; 0: done */
 typedef int (*nw_ref_eval)(long long n);
 
+/* One FMU's functions, FMI 2.0 or FMI 3.0 (fmi); the kernel branches on the version at each call.
+ * FMI 3.0: get/set pass nValues = the number of value references (scalars); an fmi3DoStep that
+ * returns early or asks to terminate has not reached t + h (status 2, as fmi2Discard); the input
+ * derivatives are inputs of their own (FMI 3.0 co-simulation has none), set with fmi3SetFloat64
+ * on vr_cder (the derivative inputs' value references; der_order unused) and set_der is NULL. */
 typedef struct {
-    void *comp;              /* fmi2Component */
-    nw_getset get;           /* fmi2GetReal */
-    nw_getset set;           /* fmi2SetReal (const double *, same ABI) */
-    nw_dostep step;          /* fmi2DoStep */
-    nw_getstate get_state;   /* fmi2GetFMUstate */
-    nw_setstate set_state;   /* fmi2SetFMUstate */
-    nw_getstate free_state;  /* fmi2FreeFMUstate */
-    nw_setder set_der;       /* fmi2SetRealInputDerivatives */
+    void *comp;              /* fmi2Component / fmi3Instance */
+    union { fmi2GetRealTYPE *v2; fmi3GetFloat64TYPE *v3; } get;
+    union { fmi2SetRealTYPE *v2; fmi3SetFloat64TYPE *v3; } set;
+    union { fmi2DoStepTYPE *v2; fmi3DoStepTYPE *v3; } step;
+    union { fmi2GetFMUstateTYPE *v2; fmi3GetFMUStateTYPE *v3; } get_state;
+    union { fmi2SetFMUstateTYPE *v2; fmi3SetFMUStateTYPE *v3; } set_state;
+    union { fmi2FreeFMUstateTYPE *v2; fmi3FreeFMUStateTYPE *v3; } free_state;
+    fmi2SetRealInputDerivativesTYPE *set_der;   /* FMI 2.0 only */
+    int fmi;                 /* 2 or 3 */
 } nw_fmu;
 
 typedef struct {
@@ -45,7 +50,8 @@ typedef struct {
     unsigned int vr_pu[2];     /* plant: u_P[1], u_P[2] */
     unsigned int vr_cin[8];    /* controller: q[1..2], I_P[1..2], q_d[1..2], q_d_dot[1..2] */
     unsigned int vr_cout[4];   /* controller: u_P[1..2], s_hat[1..2] */
-    unsigned int vr_cder[12];  /* controller: q[1] x3, q[2] x3, q_d[1] x3, q_d[2] x3 */
+    unsigned int vr_cder[12];  /* controller: q[1] x3, q[2] x3, q_d[1] x3, q_d[2] x3 (FMI 3.0: the
+                                  inputs der_1_q[1], der_2_q[1], ... that carry those derivatives) */
     int der_order[12];         /* 1, 2, 3, ... */
     double T, h_max;
     double tol;                /* converged when |r| <= tol (1 + |u|) */

@@ -2,8 +2,10 @@
 
 The kernel runs all macro steps of a Newton run (harness/coupling/newton.py has the Python reference and
 the description): it calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep /
-fmi2GetFMUstate / fmi2SetFMUstate / fmi2SetRealInputDerivatives, the function pointers of the
-libraries fmpy loaded, with the components fmpy instantiated. The reference trajectory stays in
+fmi2GetFMUstate / fmi2SetFMUstate / fmi2SetRealInputDerivatives (FMI 3.0: fmi3GetFloat64 /
+fmi3SetFloat64 / fmi3DoStep / fmi3GetFMUState / fmi3SetFMUState, the input derivatives as
+fmi3SetFloat64 of the derivative inputs), the function pointers of the libraries fmpy loaded,
+with the components fmpy instantiated. The reference trajectory stays in
 Python: the kernel writes the times the step policy will ask for into a table and calls back
 (``ref_eval``) for q_d, q_d_dot there, through the same harness.coupling.newton.Reference code the Python
 path uses.
@@ -28,8 +30,9 @@ _V = ctypes.c_void_p
 
 
 class nw_fmu(ctypes.Structure):
+    """newton.h's nw_fmu (the function fields: unions of the FMI 2.0 / 3.0 function pointers)."""
     _fields_ = [("comp", _V), ("get", _V), ("set", _V), ("step", _V), ("get_state", _V), ("set_state", _V),
-                ("free_state", _V), ("set_der", _V)]
+                ("free_state", _V), ("set_der", _V), ("fmi", ctypes.c_int)]
 
 
 class nw_config(ctypes.Structure):
@@ -58,14 +61,14 @@ class nw_state(ctypes.Structure):
                 ("err_t", D), ("err_H", D)]
 
 
-FMI_NAMES = {"get": "fmi2GetReal", "set": "fmi2SetReal", "step": "fmi2DoStep", "get_state": "fmi2GetFMUstate",
-             "set_state": "fmi2SetFMUstate", "free_state": "fmi2FreeFMUstate",
-             "set_der": "fmi2SetRealInputDerivatives"}
+ROLES = ("get", "set", "step", "get_state", "set_state", "free_state")   # harness.system.fmu.FMI_FUNCTIONS
 
 
 def fmu_functions(fmu: Any) -> nw_fmu:
-    """The component and FMI function addresses of an FMU (harness.system.fmu.Fmu; see FMI_NAMES)."""
-    return nw_fmu(fmu.component_address(), *(fmu.function_address(n) for n in FMI_NAMES.values()))
+    """The component, FMI function addresses (ROLES, and fmi2SetRealInputDerivatives for FMI 2.0)
+    and FMI version of an FMU (harness.system.fmu.Fmu)."""
+    set_der = fmu.function_address("set_input_derivatives") if fmu.fmi == 2 else None
+    return nw_fmu(fmu.component_address(), *(fmu.function_address(r) for r in ROLES), set_der, fmu.fmi)
 
 
 P = ctypes.POINTER
@@ -87,7 +90,8 @@ class Kernel:
     def __init__(self, plant: Any, ctrl: Any, vrs: dict[str, list[int]], T: float, h_max: float,
                  tol: float, fd_rel: float, max_iter: int, max_halvings: int, ref_table: Any,
                  ref_eval: Any, control: dict[str, Any] | None = None) -> None:
-        """plant, ctrl: fmpy FMU2Slaves; vrs: vr_pout, vr_pu, vr_cin, vr_cout, vr_cder, der_order;
+        """plant, ctrl: harness.system.fmu.Fmu (FMI 2.0 or 3.0); vrs: vr_pout, vr_pu, vr_cin, vr_cout,
+        vr_cder (the controller's Fmu.input_derivative_vrs), der_order;
         ref_table: a C-contiguous float64 array (cap >= 2, 5); ref_eval(n) -> 0 (a REF_EVAL);
         control: the error control (rtol, atol (8), safety, fac_min, fac_max, max_rejections,
         force_reject), None for fixed steps."""
