@@ -14,7 +14,8 @@ the initialisation is not timed. Masters:
   fast        our master's fast path: the Gauss-Seidel scheme with loop="c" (the kernel per block of 8192
               steps, the reference per block with numpy, extrema, decimated recording, checks)
   python      our master's pure Python reference loop (loop="python"), same recording
-  fmpy_naive  a naive fmpy loop: slave.getReal/setReal/doStep with Python lists every step
+  fmpy_naive  a naive fmpy loop: get_real/set_real/do_step of harness.system.fmu.Fmu (fmpy's
+              FMU2Slave getReal/setReal/doStep) with Python lists every step
   libcosim    libcosimpy (libcosim's fixed-step algorithm): both FMUs, the 6 connections, the
               reference held at q_d(0) (not connected). libcosim's fixed-step master steps all
               slaves in parallel from the values of the previous communication point: a Jacobi
@@ -129,7 +130,7 @@ def run_master_loop(plan: CasePlan) -> float:
 def run_fmpy_naive(plan: CasePlan) -> float:
     cp = pair.initialise(plan, "_bench")
     try:
-        P, C = cp.plant.slave, cp.controller.slave
+        P, C = cp.plant, cp.controller
         v_pout, v_cin = cp.plant.vrs(layout.PLANT_OUT), cp.controller.vrs(layout.CTRL_IN)
         v_cout, v_pin = cp.controller.vrs(layout.CTRL_OUT), cp.plant.vrs(layout.PLANT_IN)
         h, n = plan.h, plan.n_steps
@@ -140,12 +141,12 @@ def run_fmpy_naive(plan: CasePlan) -> float:
 
         def loop() -> None:
             for k in range(n):
-                y = P.getReal(v_pout)
-                C.setReal(v_cin, list(y[2:6]) + ref[k])
-                u = C.getReal(v_cout)
-                P.setReal(v_pin, list(u[:2]))
-                C.doStep(tl[k], h)
-                P.doStep(tl[k], h)
+                y = P.get_real(v_pout)
+                C.set_real(v_cin, y[2:6] + ref[k])
+                u = C.get_real(v_cout)
+                P.set_real(v_pin, u[:2])
+                C.do_step(tl[k], h)
+                P.do_step(tl[k], h)
         return _timed(loop)
     finally:
         cp.free()
@@ -216,22 +217,21 @@ def run_container(plan: CasePlan, fmu_path: Path, u_hold: list[float]) -> float:
     from harness.system.fmu import load
     f = load(fmu_path, "container")
     try:
-        s = f.slave
         sets = {"rled_plant.q0[1]": plan.q0[0], "rled_plant.q0[2]": plan.q0[1],
                 "oya_controller.beta": plan.beta, "oya_controller.u_bar[1]": u_hold[0],
                 "oya_controller.u_bar[2]": u_hold[1]}
         sets = {k: v for k, v in sets.items() if k in f.vr}
         f.set(sets)
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
-        s.exitInitializationMode()
+        f.setup_experiment(0.0)
+        f.enter_initialization_mode()
+        f.exit_initialization_mode()
         h, n = plan.h, plan.n_steps
         ts = np.arange(n) * h
         qd, qdd = plan.make_trajectory().evaluate(ts)
         ref = np.ascontiguousarray(np.hstack([qd, qdd]))
         vr = (ctypes.c_uint * 4)(*f.vrs(layout.CTRL_IN[4:]))
         _, cset, cstep = explicit.raw_functions(f)
-        comp = s.component
+        comp = f.component_address()
         a_vr, base = ctypes.addressof(vr), ref.ctypes.data
         tl = ts.tolist()
 
@@ -243,7 +243,7 @@ def run_container(plan: CasePlan, fmu_path: Path, u_hold: list[float]) -> float:
         return w
     finally:
         try:
-            f.slave.terminate()
+            f.terminate()
         except Exception:  # noqa: BLE001
             pass
         f.free()
@@ -264,7 +264,7 @@ def dostep_ns(plan: CasePlan, h: float, n: int) -> dict[str, float]:
             st = lib.fl_time_dostep(ctypes.byref(fm), 0.0, h, n)
             w = time.perf_counter() - t0
             if st:
-                raise RuntimeError(f"{key} fmi2DoStep failed ({st}) while timing")
+                raise RuntimeError(f"{key} {f.function_name('step')} failed ({st}) while timing")
             out[key] = w / n * 1e9
         return out
     finally:

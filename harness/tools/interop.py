@@ -143,7 +143,7 @@ def loop(plan: CasePlan, scheme: str, clock: str = "harness") -> np.ndarray:
     qd, qdd = traj.evaluate(ts)
     vy, vu = P.vrs(Y), C.vrs(U)
     vcin, vpin = C.vrs(layout.CTRL_IN), P.vrs(U)
-    ps, cs = P.slave, C.slave
+    ps, cs = P, C
     rows = np.empty((n + 1, len(ROW_COLUMNS)))
     rows[:, 0] = ts
 
@@ -151,41 +151,41 @@ def loop(plan: CasePlan, scheme: str, clock: str = "harness") -> np.ndarray:
         return [y[0], y[1], y[4], y[5], qd[k, 0], qd[k, 1], qdd[k, 0], qdd[k, 1]]
 
     try:
-        y = ps.getReal(vy)
-        u = cs.getReal(vu)            # after initialisation: g(x_c(0), y(0))
+        y = ps.get_real(vy)
+        u = cs.get_real(vu)            # after initialisation: g(x_c(0), y(0))
         for k in range(n + 1):
             t = float(ts[k])
             h = float(hs[k]) if k < n else 0.0
             if scheme == "gauss-seidel":
-                y = ps.getReal(vy)
-                cs.setReal(vcin, cin(k, y))
-                u = cs.getReal(vu)
+                y = ps.get_real(vy)
+                cs.set_real(vcin, cin(k, y))
+                u = cs.get_real(vu)
                 rows[k, 1:7], rows[k, 7:9] = y, u
                 if k == n:
                     break
-                ps.setReal(vpin, u)
-                cs.doStep(t, h)
-                ps.doStep(t, h)
+                ps.set_real(vpin, u)
+                cs.do_step(t, h)
+                ps.do_step(t, h)
             elif scheme == "jacobi":
                 rows[k, 1:7], rows[k, 7:9] = y, u
                 if k == n:
                     break
-                cs.setReal(vcin, cin(k, y))
-                ps.setReal(vpin, u)
-                cs.doStep(t, h)
-                ps.doStep(t, h)
-                y = ps.getReal(vy)
-                u = cs.getReal(vu)
+                cs.set_real(vcin, cin(k, y))
+                ps.set_real(vpin, u)
+                cs.do_step(t, h)
+                ps.do_step(t, h)
+                y = ps.get_real(vy)
+                u = cs.get_real(vu)
             else:  # plant-first
                 rows[k, 1:7], rows[k, 7:9] = y, u
                 if k == n:
                     break
-                ps.setReal(vpin, u)
-                ps.doStep(t, h)
-                y = ps.getReal(vy)
-                cs.setReal(vcin, cin(k + 1, y))
-                cs.doStep(t, h)
-                u = cs.getReal(vu)
+                ps.set_real(vpin, u)
+                ps.do_step(t, h)
+                y = ps.get_real(vy)
+                cs.set_real(vcin, cin(k + 1, y))
+                cs.do_step(t, h)
+                u = cs.get_real(vu)
     finally:
         cp.free()
     return rows
