@@ -16,7 +16,7 @@ from typing import Any, Sequence
 
 from harness import coupling
 from harness.system.errors import InputError, MasterError, RunError
-from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT, ROOT
+from harness.system.paths import ROOT, add_fmu_arguments, resolve_fmu_arguments
 from harness.output.results import ResultsError, remove_stale
 from harness.execution.scenario import PAPER_SCENARIO, ScenarioError
 from harness.execution.sweep import Interrupted
@@ -29,8 +29,9 @@ DEFAULT_RESULTS = ROOT / "results"
 DESCRIPTION = """\
 Co-simulation harness for the two-link electrically driven robot arm (dist/rled_plant.fmu) under
 the observer-based robust controller of Oya, Su, Kobayashi (IEEE T-RO 2004,
-dist/oya_controller.fmu). It couples the two FMI 2.0 FMUs with fmpy, reproduces the paper's
-Section IV, and checks the paper's guarantees (error bound (40), Remark 2, Corollary 1, (39),
+dist/oya_controller.fmu). It couples the two FMUs with fmpy, FMI 2.0 by default or FMI 3.0
+(--fmi 3: dist/*_fmi3.fmu; --plant/--controller take either version, a mixed pair too),
+reproduces the paper's Section IV, and checks the paper's guarantees (error bound (40), Remark 2, Corollary 1, (39),
 agreement with an independent monolithic solution)."""
 
 EPILOG = """\
@@ -63,6 +64,7 @@ examples:
   python -m harness paper                        # everything, about 14 s
   python -m harness paper --coupling newton      # the same with the Newton master, about 3 s
   python -m harness paper --T 0.2 -o /tmp/quick  # a quick look: first 0.2 s only
+  python -m harness paper --fmi 3                # the same with the FMI 3.0 FMUs (bitwise the same CSVs)
   python -m harness run my.json --betas 2,4 --cases zero
   python -m harness check results/paper
 
@@ -127,10 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def run_options(sp: argparse.ArgumentParser, default_out: str) -> None:
         sp.add_argument("-o", "--out", metavar="OUT", help=f"results folder (default: {default_out})")
-        sp.add_argument("--plant", metavar="PATH", default=str(DEFAULT_PLANT),
-                        help="plant FMU (default: dist/rled_plant.fmu)")
-        sp.add_argument("--controller", metavar="PATH", default=str(DEFAULT_CONTROLLER),
-                        help="controller FMU (default: dist/oya_controller.fmu)")
+        add_fmu_arguments(sp)
         sp.add_argument("--T", type=_positive("--T"), metavar="SECONDS", help="override the horizon T")
         sp.add_argument("--betas", type=_betas, metavar="B1,B2,...", help="override the betas, e.g. 2,4,10")
         sp.add_argument("--cases", metavar="NAME,...", help="run only these initial-error cases, e.g. zero,caption")
@@ -430,6 +429,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     total = sum(p.n_steps for p in plans)
     print(f"scenario {scen.name} ({scen.source}): {len(plans)} case(s), T = {scen.T:g} s, {total:,} steps, "
           f"{jobs} worker(s) on {cores} core(s) -> {out}")
+    print("FMUs: " + ", ".join(f"{k} FMI {f['fmiVersion']} ({f['path']})" for k, f in fmus.items() if k != "order"))
     for p in plans:
         print(f"  {p.name:<20} beta = {p.beta:<5g} h_lim = {p.h_lim * 1e6:8.4f} us  h = {p.h * 1e6:8.4f} us "
               f"({p.step_note})  steps = {p.n_steps:,}")
@@ -479,6 +479,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     _DEBUG = bool(getattr(args, "debug", False))
+    if hasattr(args, "fmi"):   # every command that takes --plant / --controller
+        resolve_fmu_arguments(args)
     try:
         if args.command == "run":
             return cmd_run(args, Path(args.scenario), None)

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from harness import coupling
-from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT
+from harness.system.paths import add_fmu_arguments
 
 HELP = "a robustness campaign: a spec's uncertainty set sampled, run on Dask, resumable"
 EPILOG = """\
@@ -68,8 +68,7 @@ def add_parser(sub: Any, parser_class: type) -> None:
     g.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="progress on stderr even when it is not a terminal")
     g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    sp.add_argument("--plant", metavar="PATH", default=str(DEFAULT_PLANT), help="plant FMU")
-    sp.add_argument("--controller", metavar="PATH", default=str(DEFAULT_CONTROLLER), help="controller FMU")
+    add_fmu_arguments(sp)
     sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
 
 

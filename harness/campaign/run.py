@@ -23,6 +23,7 @@ from harness.campaign.worker import FmuBlob, Task, run_sample, run_with_rows
 from harness.campaign.worst import search
 from harness.output.results import atomic_write_text
 from harness.system.errors import InputError
+from harness.system.fmu import REAL_TYPES, fmi_version
 from harness.system.pair import open_fmu
 
 
@@ -43,12 +44,12 @@ class Options:
 
 
 def fmu_parameters(path: str, kind: str) -> dict[str, dict[str, float]]:
-    """{name: {start, min, max}} of the FMU's Real parameters."""
+    """{name: {start, min, max}} of the FMU's Real (FMI 3.0: Float64) parameters."""
     fmu = open_fmu(path, kind, f"{kind}_campaign")
     try:
         out = {}
         for v in fmu.variables("parameter"):
-            if v.type != "Real":
+            if v.type not in REAL_TYPES:
                 continue
             lo = float(v.min) if v.min is not None else -float("inf")
             hi = float(v.max) if v.max is not None else float("inf")
@@ -187,7 +188,8 @@ def run(opts: Options) -> dict[str, Any]:
         records = store.write_samples(opts.out, spec.columns, values, spec.betas)
         summary: dict[str, Any] = {"digest": spec.digest(), "spec": spec.raw, "coupling": spec.coupling,
                                    "runs": n_runs, "ran_now": ran, "skipped": skipped, "samples_wall_s": t_runs,
-                                   "engine": opts.scheduler or f"LocalCluster({opts.workers})"}
+                                   "engine": opts.scheduler or f"LocalCluster({opts.workers})",
+                                   "fmi": {"plant": fmi_version(opts.plant), "controller": fmi_version(opts.controller)}}
         if opts.analyse:
             t1 = time.perf_counter()
             wc = worst_case(opts, spec, records, blobs, c)

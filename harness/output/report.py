@@ -148,7 +148,8 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
     for k in ("plant", "controller"):
         f = (s.get("fmus") or {}).get(k)
         if f:
-            L.append(f"- {k} FMU: `{f.get('path')}` ({f.get('modelIdentifier')}, GUID {f.get('guid')}, "
+            L.append(f"- {k} FMU: `{f.get('path')}` (FMI {f.get('fmiVersion', '2.0')}, {f.get('modelIdentifier')}, "
+                     f"GUID {f.get('guid')}, "
                      f"sha256 {str(f.get('sha256', ''))[:12]})")
     L.append("")
     L += ["## Checks", ""]
@@ -172,7 +173,8 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
     L += ["## How the numbers were made", "",
           f"- Coupling scheme of this run: {results.summary.get('coupling', 'gauss-seidel')}.",
           *tolerance_lines(results),
-          "- The default master `harness/coupling/explicit.py` (fmpy, FMU2Slave level): Gauss-Seidel coupling ordered by "
+          "- The default master `harness/coupling/explicit.py` (fmpy's FMU2Slave / FMU3Slave level: FMI 2.0 or 3.0 "
+          "FMUs, the version of each above): Gauss-Seidel coupling ordered by "
           "the declared dependencies. At each t_k = k h: read the plant's q, I_P; set them and the reference "
           "q_d(t_k), q_d_dot(t_k) on the controller; read its u_P(t_k) (direct feedthrough); set it on the "
           "plant; step both to t_k + h. A sampled-data loop with zero-order hold.",

@@ -33,11 +33,12 @@ DEG = math.pi / 180.0
 
 
 def fmu_start_values(path: str | Path) -> dict[str, float]:
-    """The Real parameters' start values of an FMU (its defaults)."""
+    """The Real (FMI 3.0: Float64) parameters' start values of an FMU (its defaults)."""
     from fmpy import read_model_description
+    from harness.system.fmu import REAL_TYPES
     md = read_model_description(str(path))
     return {v.name: float(v.start) for v in md.modelVariables
-            if v.causality == "parameter" and v.type == "Real" and v.start is not None}
+            if v.causality == "parameter" and v.type in REAL_TYPES and v.start is not None}
 
 
 def scenario_inputs(scen: Any, plant_fmu: str | Path, controller_fmu: str | Path) -> dict[str, Any]:
@@ -137,8 +138,7 @@ def add_parser(sub: Any, debug_default: Any) -> None:
     sp.add_argument("--baseline", metavar="DIR", help="with --run: an existing results folder of the given design")
     sp.add_argument("--coupling", choices=coupling.NAMES, help="with --run: coupling scheme")
     sp.add_argument("-j", "--jobs", metavar="N", help="with --run: worker processes")
-    sp.add_argument("--plant", metavar="PATH", default=str(paths.DEFAULT_PLANT), help="plant FMU")
-    sp.add_argument("--controller", metavar="PATH", default=str(paths.DEFAULT_CONTROLLER), help="controller FMU")
+    paths.add_fmu_arguments(sp)
     sp.add_argument("--debug", action="store_true", default=debug_default, help=argparse.SUPPRESS)
 
 

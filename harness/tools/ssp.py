@@ -26,6 +26,9 @@ fixed-step algorithm: a Jacobi scheme, see harness/tools/interop.py) delay the c
 one step, which about halves the stable step (the Jacobi limit ~ L/gamma_I against the harness's
 h_lim ~ 2 L/gamma_I). Unless the scenario fixes step.h, the archive's step is therefore
 0.25 h_lim (rounded down to whole nanoseconds, libcosim's time unit), not the harness's 0.5 h_lim.
+
+FMI 3.0 FMUs (--fmi 3) are embedded the same way, their Float64 connectors as ssc:Real; SSP 1.0
+itself describes FMI 1.0 and 2.0 components, so a master reading SSP 1.0 may refuse them.
 """
 from __future__ import annotations
 
@@ -42,6 +45,7 @@ from harness.coupling import base
 from harness.system import errors
 from harness.system import pair
 from harness.system import paths
+from harness.system.fmu import REAL_TYPES
 from harness.execution import planning
 
 NS_SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
@@ -78,15 +82,15 @@ def _ssv(name: str, values: dict[str, float]) -> str:
 
 
 def _connectors(fmu_path: str, used: set[str]) -> str:
-    """ssd:Connectors of a component: every Real input, output and parameter that is connected
-    or bound, with the causality of the FMU's modelDescription."""
+    """ssd:Connectors of a component: every Real (FMI 3.0: Float64) input, output and parameter that
+    is connected or bound, with the causality of the FMU's modelDescription."""
     from fmpy import read_model_description
     md = read_model_description(fmu_path, validate=False)
     kinds = {"input": "input", "output": "output", "parameter": "parameter",
              "calculatedParameter": "calculatedParameter"}
     out = []
     for v in md.modelVariables:
-        if v.name in used and v.type == "Real" and v.causality in kinds:
+        if v.name in used and v.type in REAL_TYPES and v.causality in kinds:
             out.append(f'        <ssd:Connector name={quoteattr(v.name)} kind="{kinds[v.causality]}"><ssc:Real/>'
                        f'</ssd:Connector>')
     return "\n".join(out)
@@ -185,8 +189,7 @@ def add_parser(sub, parser_class, debug_default) -> None:  # noqa: ANN001, ARG00
     sp.add_argument("-o", "--out", metavar="FILE.ssp", required=True, help="the archive to write")
     sp.add_argument("--case", metavar="NAME", help="initial-error case (default: the first)")
     sp.add_argument("--beta", type=float, metavar="B", help="beta (default: the scenario's first)")
-    sp.add_argument("--plant", metavar="PATH", default=str(paths.DEFAULT_PLANT), help="plant FMU")
-    sp.add_argument("--controller", metavar="PATH", default=str(paths.DEFAULT_CONTROLLER), help="controller FMU")
+    paths.add_fmu_arguments(sp)
     sp.add_argument("--hold-reference", action="store_true",
                     help="export a non-constant reference held at q_d(0) (a different experiment)")
     sp.add_argument("--debug", action="store_true", default=debug_default, help=argparse.SUPPRESS)
