@@ -134,8 +134,13 @@ static const char *mode_name(fmu_mode m) {
     return "?";
 }
 
+const char *fmu_function(const fmu_instance *inst) {
+    return inst != NULL && inst->fn != NULL ? inst->fn : "";
+}
+
 int fmu_begin(fmu_instance *inst, fmu_op op, const char *fn) {
     if (inst == NULL) return 0;
+    inst->fn = fn;
     LOG_CALL(inst, "%s", fn);
     if (((unsigned)inst->mode & TRANSITIONS[op].allowed) == 0) {
         LOG_ERROR(inst, "%s: illegal call sequence: not allowed in state %s", fn, mode_name(inst->mode));
@@ -243,6 +248,7 @@ fmu_instance *fmu_instantiate(const fmu_model_t *m, const fmu_callbacks *cb, siz
      * (fmu_set_debug_logging): tracing every call slows a tight co-simulation loop severalfold */
     for (int j = 0; j < FMU_N_LOG_CATEGORIES; j++) inst->log_on[j] = logging_on && j != FMU_LOGCALLS;
     inst->mode = FMU_MODE_INSTANTIATED;
+    inst->fn = fn;
     set_start_values(inst);
     LOG_CALL(inst, "%s(\"%s\")", fn, instance_name);
     return inst;

@@ -151,6 +151,7 @@ struct fmu_instance {
     double last_successful_time;
     void *work;         /* model scratch, owned by the model */
     void *api_env;      /* the instance's copy of the API's environment (cb.env), or NULL */
+    const char *fn;     /* the API function being executed (fmu_begin's fn): fmu_function() */
 };
 
 /* The model file defines exactly one of these. */
@@ -163,6 +164,10 @@ extern const fmu_model_t FMU_MODEL;
 #endif
 
 /* ---------------------------------------------------------------- services for models and APIs */
+
+/* The name of the API function the instance is executing (fmi2DoStep, fmi3DoStep, ...: what the
+ * API passed to fmu_begin), for a model's messages; "" before any call. */
+const char *fmu_function(const fmu_instance *inst);
 
 /* Log when the category is on; FMU_ERROR, FMU_FATAL and FMU_WARNING always log. */
 void fmu_log(fmu_instance *inst, fmu_log_category cat, fmu_status status, const char *fmt, ...)

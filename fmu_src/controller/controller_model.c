@@ -222,7 +222,8 @@ static int calc_outputs(fmu_instance *inst) {
 
 _Static_assert(VR_q_2 == VR_q_1 + 1 && VR_q_d_2 == VR_q_d_1 + 1, "q[i], q_d[i] have contiguous value references");
 
-/* fmi2SetRealInputDerivatives: derivatives of q[i] and q_d[i], orders 1..3, for the next step */
+/* input derivatives of q[i] and q_d[i], orders 1..3, for the next step (fmi2SetRealInputDerivatives;
+ * FMI 3.0: the derivative inputs, passed on by the core before each step) */
 static int set_input_derivative(fmu_instance *inst, unsigned vr, int order, double value, int apply) {
     int slot;
     if (vr == VR_q_1 || vr == VR_q_2)
@@ -231,13 +232,13 @@ static int set_input_derivative(fmu_instance *inst, unsigned vr, int order, doub
         slot = X_DQD + OYA_POLY_ORDER * (int)(vr - VR_q_d_1);
     else {
         fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
-                "fmi2SetRealInputDerivatives: %s takes no derivatives (only q[i] and q_d[i] do)",
+                "%s: %s takes no derivatives (only q[i] and q_d[i] do)", fmu_function(inst),
                 inst->model->vars[vr].name);
         return -1;
     }
     if (order < 1 || order > OYA_POLY_ORDER) {
         fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
-                "fmi2SetRealInputDerivatives: order %d of %s refused (1 to %d)", order,
+                "%s: order %d of %s refused (1 to %d)", fmu_function(inst), order,
                 inst->model->vars[vr].name, OYA_POLY_ORDER);
         return -1;
     }
@@ -276,7 +277,8 @@ static int do_step(fmu_instance *inst, double t, double h) {
     }
     if (!isfinite(w_next[0]) || !isfinite(w_next[1]) || !isfinite(integ[0]) || !isfinite(integ[1])) {
         fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
-                "fmi2DoStep: the observer state became non-finite in [%g, %g]; the step is refused", t, t + h);
+                "%s: the observer state became non-finite in [%g, %g]; the step is refused", fmu_function(inst),
+                t, t + h);
         return -1;
     }
     for (int i = 0; i < 2; i++) {

@@ -15,7 +15,7 @@
 #include "rled_params.h"
 #include "rled_plant_vars.h"
 
-/* One fmi2DoStep may take at most this many RK4 sub-steps (about seconds of CPU). */
+/* One doStep (fmi2DoStep, fmi3DoStep) may take at most this many RK4 sub-steps (about seconds of CPU). */
 #define MAX_SUBSTEPS 10000000.0
 /* RK4 is stable for |lambda h| < 2.78. With the inputs held, each motor's armature and its joint
  * form lambda^2 + (R/L) lambda + K_e K_PN / (L m) = 0 (m >= rho_Pm, the least eigenvalue of M_P
@@ -150,9 +150,9 @@ static int do_step(fmu_instance *inst, double t, double h) {
     long n;
     if (n_real > MAX_SUBSTEPS) {
         fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
-                "fmi2DoStep: a step of %g s needs %.0f RK4 sub-steps of at most h_substep = %g s; the limit is"
-                " %.0f per call: use shorter communication steps or a larger h_max", h, n_real, h_max,
-                MAX_SUBSTEPS);
+                "%s: a step of %g s needs %.0f RK4 sub-steps of at most h_substep = %g s; the limit is"
+                " %.0f per call: use shorter communication steps or a larger h_max", fmu_function(inst), h, n_real,
+                h_max, MAX_SUBSTEPS);
         return FMU_STEP_REFUSED;
     }
     n = n_real < 1.0 ? 1 : (long)n_real;
@@ -167,8 +167,8 @@ static int do_step(fmu_instance *inst, double t, double h) {
             for (int i = 0; i < RLED_N_X; i++) {
                 if (!isfinite(x[i])) {
                     fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
-                            "fmi2DoStep: the state became non-finite in [%g, %g]; the step is refused", t,
-                            t + h);
+                            "%s: the state became non-finite in [%g, %g]; the step is refused",
+                            fmu_function(inst), t, t + h);
                     return -1;
                 }
             }
@@ -177,8 +177,8 @@ static int do_step(fmu_instance *inst, double t, double h) {
     if (fabs(x[X_QD]) > RUNAWAY_Q_DOT || fabs(x[X_QD + 1]) > RUNAWAY_Q_DOT || fabs(x[X_I]) > RUNAWAY_I ||
         fabs(x[X_I + 1]) > RUNAWAY_I) {
         fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
-                "fmi2DoStep: the state diverges at t = %g (q_dot = [%g, %g] rad/s, I_P = [%g, %g] A);"
-                " the step is refused", t + h, x[X_QD], x[X_QD + 1], x[X_I], x[X_I + 1]);
+                "%s: the state diverges at t = %g (q_dot = [%g, %g] rad/s, I_P = [%g, %g] A);"
+                " the step is refused", fmu_function(inst), t + h, x[X_QD], x[X_QD + 1], x[X_I], x[X_I + 1]);
         return -1;
     }
     memcpy(inst->x, x, sizeof x);
