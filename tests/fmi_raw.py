@@ -1,9 +1,9 @@
 """Instances of one FMU on one loaded library for the FMU tests, and the error assertions they
 share.
 
-`raw_instances` makes harness.system.fmu.Fmu instances that all sit on one unzip directory
-chosen by the test (so they share one loaded library, as a tool that instantiates an FMU twice
-does), optionally with another GUID or not yet instantiated.
+`raw_instances` makes harness.system.fmu.Fmu instances (FMI 2.0 or 3.0) that all sit on one
+unzip directory chosen by the test (so they share one loaded library, as a tool that instantiates
+an FMU twice does), optionally with another GUID or not yet instantiated.
 """
 from __future__ import annotations
 
@@ -14,13 +14,13 @@ from typing import Callable, Iterator, Protocol, Sequence
 import pytest
 from fmpy import extract
 from fmpy.fmi1 import FMICallException
-from fmpy.fmi2 import FMU2Slave
 
 from harness.system.fmu import Fmu, load
 
 
 class FmuLike(Protocol):
-    slave: FMU2Slave
+    """What the FMU tests use of harness.system.fmu.Fmu (FMI 2.0 or 3.0)."""
+    fmi: int
 
     def get(self, names: Sequence[str]) -> list[float]: ...
 
@@ -52,7 +52,7 @@ def raw_instances(fmu_path: Path, unzip_dir: Path) -> Iterator[Callable[..., Fmu
 def fmi_word(f, word: str) -> str:  # noqa: ANN001
     """An FMI 2.0 function name as the FMU of f's version calls it (fmi3_adapter.FMI3_NAMES)."""
     from fmi3_adapter import rename
-    return rename(word, getattr(f, "fmi", 2))
+    return rename(word, f.fmi)
 
 
 def assert_logged(f: FmuLike, *words: str) -> None:

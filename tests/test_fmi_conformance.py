@@ -11,10 +11,11 @@ names of outputs and fixed parameters. The equations and physics of each model a
 test_plant_fmu.py and test_controller_fmu.py.
 
 Every model runs twice: as the FMI 2.0 FMU and as the FMI 3.0 FMU (keys plant_fmi3,
-controller_fmi3), the latter through fmi3_adapter (fmpy's FMU3Slave under FMU2Slave's method
-names; log lines are looked for under the FMI 3.0 function names). Where the two versions differ
-(instantiation arguments, configuration mode, null instances, the exported function set), a test
-of each version's own.
+controller_fmi3), both through harness.system.fmu.Fmu, the harness's own wrapper, with its
+version-neutral calls (log lines are looked for under the FMI 3.0 function names:
+fmi3_adapter.rename). Where the two versions differ (instantiation arguments, configuration mode,
+null instances, the exported function set), a test of each version's own, on fmpy's FMU2Slave or
+FMU3Slave (Fmu.slave).
 """
 from __future__ import annotations
 
@@ -36,10 +37,9 @@ from fmpy import read_model_description
 from fmpy.fmi2 import fmi2CoSimulation, fmi2ModelExchange
 from fmpy.validation import validate_fmu
 
-from fmi3_adapter import load3, raw3_instances
 from fmi_exports import required_functions
 from fmi_raw import FmuLike, assert_logged, expect_error, fmi_word, mentions, raw_instances
-from harness.system.fmu import Fmu
+from harness.system.fmu import Fmu, load
 
 ROOT = Path(__file__).resolve().parents[1]
 FMUTOOL = ROOT / ".venv" / "bin" / "fmutool"
@@ -180,15 +180,15 @@ def model_path(model: Model) -> Path:
 
 @pytest.fixture
 def make_fmu(model: Model, make_fmu: MakeFmu) -> Iterator[MakeFmu]:
-    """conftest's make_fmu for the FMI 2.0 models; for the FMI 3.0 ones the same through fmi3_adapter
-    (make_fmu(kind, ...) loads the FMU of that kind in the test's FMI version)."""
+    """conftest's make_fmu for the FMI 2.0 models; for the FMI 3.0 ones the same with the FMI 3.0
+    FMUs (make_fmu(kind, ...) loads the FMU of that kind in the test's FMI version)."""
     if model.fmi == 2:
         yield make_fmu
         return
-    made = []
+    made: list[Fmu] = []
 
-    def factory(kind: str, name: str | None = None, logging_on: bool = False):  # noqa: ANN202
-        f = load3(fmu_path_of(MODELS[f"{kind}_fmi3"]), name or f"{kind}{len(made)}", logging_on=logging_on)
+    def factory(kind: str, name: str | None = None, logging_on: bool = False) -> Fmu:
+        f = load(fmu_path_of(MODELS[f"{kind}_fmi3"]), name or f"{kind}{len(made)}", logging_on=logging_on)
         made.append(f)
         return f
 
@@ -204,11 +204,8 @@ def model_md(model_path: Path):  # noqa: ANN201 (fmpy ModelDescription)
 
 @pytest.fixture
 def raw_factory(model: Model, model_path: Path, tmp_path: Path) -> Iterator[Callable[..., Fmu]]:
-    """raw_factory(name, guid=None, instantiate=True) -> Fmu (FMI 3.0: Fmu3) of the model, all on one library."""
-    if model.fmi == 3:
-        yield from raw3_instances(model_path, tmp_path / "unzipped")
-    else:
-        yield from raw_instances(model_path, tmp_path / "unzipped")
+    """raw_factory(name, guid=None, instantiate=True) -> Fmu of the model, all on one library."""
+    yield from raw_instances(model_path, tmp_path / "unzipped")
 
 
 # ================================================================ driving helpers
@@ -218,13 +215,13 @@ Seq = list[tuple[Inputs, float]]
 
 def initialize(f: FmuLike, m: Model, params: dict[str, float] | None = None) -> Inputs:
     """Parameters, then initialisation mode with the model's initial inputs; returns them."""
-    f.slave.setupExperiment(startTime=0.0)
+    f.setup_experiment(0.0)
     if params:
         f.set(params)
-    f.slave.enterInitializationMode()
+    f.enter_initialization_mode()
     inputs = m.init_inputs(f)
     f.set(inputs)
-    f.slave.exitInitializationMode()
+    f.exit_initialization_mode()
     return inputs
 
 
@@ -239,7 +236,7 @@ def play(f: FmuLike, m: Model, t: float, seq: Seq) -> list[list[str]]:
     for inputs, h in seq:
         f.set(inputs)
         out.append([v.hex() for v in f.get(m.outputs)])
-        f.slave.doStep(t, h)
+        f.do_step(t, h)
         t += h
     out.append([v.hex() for v in f.get(m.outputs)])
     return out
@@ -255,11 +252,11 @@ def prepared(f: FmuLike, m: Model, seed: int, params: dict[str, float] | None = 
 
 
 def serialized_state(f: FmuLike) -> bytes:
-    state = f.slave.getFMUstate()
+    state = f.get_fmu_state()
     try:
-        return bytes(f.slave.serializeFMUstate(state))
+        return f.serialize_fmu_state(state)
     finally:
-        f.slave.freeFMUstate(state)
+        f.free_fmu_state(state)
 
 
 def shipped_library(fmu_path: Path, ident: str, dest: Path, fmi: int = 2) -> Path:
@@ -461,9 +458,9 @@ def test_invalid_step_size_refused(make_fmu: MakeFmu, model: Model) -> None:
     initialize(f, model)
     for h in (0.0, -1e-3, math.nan, math.inf):
         with pytest.raises(Exception):
-            f.slave.doStep(0.0, h)
+            f.do_step(0.0, h)
     assert_logged(f, "communicationStepSize")
-    f.slave.doStep(0.0, 1e-3)
+    f.do_step(0.0, 1e-3)
 
 
 def test_communication_point_checked_with_relative_tolerance(make_fmu: MakeFmu, model: Model) -> None:
@@ -472,18 +469,18 @@ def test_communication_point_checked_with_relative_tolerance(make_fmu: MakeFmu, 
     initialize(g, model)
     t = 0.0
     for _ in range(500):
-        f.slave.doStep(t, 1e-3)
-        g.slave.doStep(t, 1e-3)
+        f.do_step(t, 1e-3)
+        g.do_step(t, 1e-3)
         t += 1e-3
     for wrong in (t * (1 + 1e-8), t - 1e-3, t + 1e-3, math.nan):
         with pytest.raises(Exception):
-            f.slave.doStep(wrong, 1e-3)
+            f.do_step(wrong, 1e-3)
     assert_logged(f, "currentCommunicationPoint")
-    f.slave.doStep(t * (1 + 1e-10), 1e-3)  # e.g. a master counting integer nanoseconds
-    g.slave.doStep(t, 1e-3)
+    f.do_step(t * (1 + 1e-10), 1e-3)  # e.g. a master counting integer nanoseconds
+    g.do_step(t, 1e-3)
     assert f.get(model.outputs) == g.get(model.outputs)
     nanoseconds = round((t + 1e-3) * 1e9)
-    f.slave.doStep(nanoseconds * 1e-9, 1e-3)
+    f.do_step(nanoseconds * 1e-9, 1e-3)
 
 
 # ================================================================ (5) refused values
@@ -497,8 +494,8 @@ def test_refused_set_changes_nothing(make_fmu: MakeFmu, model: Model) -> None:
     with pytest.raises(Exception):
         f.set({good: good_value, bad: bad_value})
     assert_logged(f, bad)
-    f.slave.setupExperiment(startTime=0.0)
-    f.slave.enterInitializationMode()
+    f.setup_experiment(0.0)
+    f.enter_initialization_mode()
     assert f.get([good, bad]) == [start[good], start[bad]]
 
 
@@ -507,13 +504,13 @@ def test_non_finite_input_refused(make_fmu: MakeFmu, model: Model, case: int) ->
     name, value = model.non_finite_inputs[case]
     f = make_fmu(model.kind)
     initialize(f, model)
-    f.slave.doStep(0.0, 1e-3)
+    f.do_step(0.0, 1e-3)
     before = f.get([*model.outputs, name])
     with pytest.raises(Exception):
         f.set({name: value})
     assert_logged(f, name, "not finite")
     assert f.get([*model.outputs, name]) == before
-    f.slave.doStep(1e-3, 1e-3)  # still usable
+    f.do_step(1e-3, 1e-3)  # still usable
     assert np.isfinite(f.get(model.outputs)).all()
 
 
@@ -531,7 +528,7 @@ def test_nan_and_inf_are_refused_for_every_parameter_and_input(make_fmu: MakeFmu
     # all or nothing: a good value next to a refused one is not taken either
     out0 = f.get(model.outputs)
     (in0,) = f.get([inputs[0]])
-    expect_error(f, lambda: f.slave.setReal([f.vr[inputs[0]], f.vr[inputs[1]]], [in0 + 0.5, math.nan]), inputs[1])
+    expect_error(f, lambda: f.set_real([f.vr[inputs[0]], f.vr[inputs[1]]], [in0 + 0.5, math.nan]), inputs[1])
     assert f.get([inputs[0]]) == [in0]
     assert f.get(model.outputs) == out0
 
@@ -542,11 +539,11 @@ def test_nan_and_inf_are_refused_for_every_parameter_and_input(make_fmu: MakeFmu
 def init_outputs_and_run(f: FmuLike, m: Model, seq: Seq) -> tuple[list[float], list[list[str]]]:
     """From instantiated (or reset) with start values: outputs and calculated parameters in
     initialisation mode and after it, then a run."""
-    f.slave.setupExperiment(startTime=0.0)
-    f.slave.enterInitializationMode()
+    f.setup_experiment(0.0)
+    f.enter_initialization_mode()
     init_out = f.get([*m.outputs, *m.calculated])
     f.set(m.init_inputs(f))
-    f.slave.exitInitializationMode()
+    f.exit_initialization_mode()
     return init_out + f.get(m.calculated), play(f, m, 0.0, seq)
 
 
@@ -561,13 +558,13 @@ def test_reset_returns_to_start_values(make_fmu: MakeFmu, model: Model, terminat
     prepared(f, model, 31, model.params_b, n=60)
     f.set(model.random_inputs(np.random.default_rng(33)))
     if terminated:
-        f.slave.terminate()
-    f.slave.reset()
+        f.terminate()
+    f.reset()
     expect_error(f, lambda: f.get([model.outputs[0]]), "fmi2GetReal")  # instantiated again
-    f.slave.setupExperiment(startTime=0.0)
-    f.slave.enterInitializationMode()
+    f.setup_experiment(0.0)
+    f.enter_initialization_mode()
     assert dict(zip(settable, f.get(settable))) == start
-    f.slave.reset()  # reset from initialisation mode too
+    f.reset()  # reset from initialisation mode too
     init_out, traj = init_outputs_and_run(f, model, seq)
     assert init_out == fresh_init
     assert traj == fresh_traj  # time restarts at 0, the state is the initial one
@@ -576,22 +573,22 @@ def test_reset_returns_to_start_values(make_fmu: MakeFmu, model: Model, terminat
 def test_log_categories_and_call_trace(make_fmu: MakeFmu, model: Model) -> None:
     f = make_fmu(model.kind, logging_on=True)
     # loggingOn turns on every category except the call trace, which is asked for by name
-    f.slave.setupExperiment(startTime=0.0)
+    f.setup_experiment(0.0)
     assert not any(r.category == "logCalls" for r in f.log)
-    f.slave.reset()
+    f.reset()
     assert any(r.category == "logEvents" and "reset" in r.message for r in f.log)
-    f.slave.setDebugLogging(True, ["logCalls"])
+    f.set_debug_logging(True, ["logCalls"])
     initialize(f, model)
-    f.slave.doStep(0.0, 1e-3)
+    f.do_step(0.0, 1e-3)
     calls = [r.message for r in f.log if r.category == "logCalls"]
     for fn in ("fmi2SetupExperiment", "fmi2EnterInitializationMode", "fmi2ExitInitializationMode", "fmi2DoStep"):
         assert any(fmi_word(f, fn) in m for m in calls), f"{fn} not traced: {calls}"
-    f.slave.setDebugLogging(False, ["logCalls"])
+    f.set_debug_logging(False, ["logCalls"])
     n = len(f.log)
-    f.slave.doStep(1e-3, 1e-3)
+    f.do_step(1e-3, 1e-3)
     assert not any(r.category == "logCalls" for r in f.log[n:])
     with pytest.raises(Exception):
-        f.slave.setDebugLogging(True, ["noSuchCategory"])
+        f.set_debug_logging(True, ["noSuchCategory"])
     assert_logged(f, "noSuchCategory")
 
 
@@ -602,21 +599,21 @@ def test_get_set_fmu_state_repeats_bitwise(make_fmu: MakeFmu, model: Model) -> N
     f = make_fmu(model.kind)
     t_saved = prepared(f, model, 1, model.params_b)
     saved_out = f.get(model.outputs)
-    state = f.slave.getFMUstate()
+    state = f.get_fmu_state()
     seq = random_sequence(model, 2, 60)
     first = play(f, model, t_saved, seq)
-    f.slave.setFMUstate(state)
+    f.set_fmu_state(state)
     assert f.get(model.outputs) == saved_out
     second = play(f, model, t_saved, seq)
     assert first == second
     assert first[0] != first[-1]  # it moved
     # the saved state is reusable and a stale time is refused after a restore
-    f.slave.setFMUstate(state)
+    f.set_fmu_state(state)
     with pytest.raises(Exception):
-        f.slave.doStep(t_saved + sum(h for _, h in seq), 1e-4)
+        f.do_step(t_saved + sum(h for _, h in seq), 1e-4)
     assert_logged(f, "currentCommunicationPoint")
     assert play(f, model, t_saved, seq[:9])[:9] == first[:9]  # the 9th reading: after 8 steps and new inputs
-    f.slave.freeFMUstate(state)
+    f.free_fmu_state(state)
 
 
 CHILD = r"""
@@ -624,25 +621,19 @@ import json, sys
 sys.path.insert(0, sys.argv[1])
 from harness.system.fmu import load
 job = json.loads(sys.stdin.read())
-if job["fmi"] == 3:
-    sys.path.insert(0, sys.argv[1] + "/tests")
-    from pathlib import Path
-    from fmi3_adapter import load3
-    f = load3(Path(job["fmu"]), "fresh_process")
-else:
-    f = load(job["fmu"], "fresh_process")
-state = f.slave.deSerializeFMUstate(bytes.fromhex(job["bytes"]))
-f.slave.setFMUstate(state)
+f = load(job["fmu"], "fresh_process")   # FMI 2.0 or 3.0
+state = f.deserialize_fmu_state(bytes.fromhex(job["bytes"]))
+f.set_fmu_state(state)
 res = {"restored": [v.hex() for v in f.get(job["outputs"])], "traj": []}
 t = job["t"]
 for inputs, h in job["seq"]:
     f.set(inputs)
     res["traj"].append([v.hex() for v in f.get(job["outputs"])])
-    f.slave.doStep(t, h)
+    f.do_step(t, h)
     t += h
 res["traj"].append([v.hex() for v in f.get(job["outputs"])])
 res["params"] = [v.hex() for v in f.get(job["params"])]
-f.slave.freeFMUstate(state)
+f.free_fmu_state(state)
 f.free()
 sys.stdout.write(json.dumps(res))
 """
@@ -677,10 +668,10 @@ def test_serialized_state_restores_in_process(make_fmu: MakeFmu, model: Model) -
     blob = serialized_state(a)
     seq = random_sequence(model, 6, 50)
     here = play(a, model, t_saved, seq)
-    state = b.slave.deSerializeFMUstate(blob)
-    b.slave.setFMUstate(state)
+    state = b.deserialize_fmu_state(blob)
+    b.set_fmu_state(state)
     assert play(b, model, t_saved, seq) == here
-    b.slave.freeFMUstate(state)
+    b.free_fmu_state(state)
 
 
 def fnv1a64(data: bytes) -> int:
@@ -716,7 +707,7 @@ def test_corrupted_serialized_states_are_refused(make_fmu: MakeFmu, model: Model
     f = make_fmu(model.kind)
     t_saved = prepared(f, model, 7, dict([model.forge_nan, model.forge_negative]), n=20)
     blob = serialized_state(f)
-    good = f.slave.deSerializeFMUstate(blob)
+    good = f.deserialize_fmu_state(blob)
     seq = random_sequence(model, 8, 10)
     after = play(f, model, t_saved, seq)
     other = make_fmu(OTHER[model.kind].kind)
@@ -725,15 +716,15 @@ def test_corrupted_serialized_states_are_refused(make_fmu: MakeFmu, model: Model
     for name, data in bad_inputs.items():
         n_err = len(f.messages(min_status=3))
         with pytest.raises(Exception):
-            f.slave.deSerializeFMUstate(data, good)  # into the existing state: must not spoil it
+            f.deserialize_fmu_state(data, good)  # into the existing state: must not spoil it
         assert len(f.messages(min_status=3)) > n_err, f"{name}: refused without a message"
     assert any("checksum" in m for m in f.messages(min_status=3))
     assert any(mentions(m, model.forge_nan[0]) for m in f.messages(min_status=3))
     assert any(mentions(m, model.forge_negative[0]) for m in f.messages(min_status=3))
     # the instance and the earlier good state survived the refusals
-    f.slave.setFMUstate(good)
+    f.set_fmu_state(good)
     assert play(f, model, t_saved, seq) == after
-    f.slave.freeFMUstate(good)
+    f.free_fmu_state(good)
 
 
 # ================================================================ (8) two instances
@@ -756,24 +747,24 @@ def test_two_instances_interleaved_equal_each_alone(raw_factory: Callable[..., F
     assert ctypes.cast(getattr(a.slave.dll, do_step), ctypes.c_void_p).value == \
         ctypes.cast(getattr(b.slave.dll, do_step), ctypes.c_void_p).value
     # initialise in an interleaved order too: B's parameters must not leak into A
-    a.slave.setupExperiment(startTime=0.0)
-    b.slave.setupExperiment(startTime=0.0)
+    a.setup_experiment(0.0)
+    b.setup_experiment(0.0)
     b.set(model.params_b)
-    a.slave.enterInitializationMode()
-    b.slave.enterInitializationMode()
+    a.enter_initialization_mode()
+    b.enter_initialization_mode()
     ib, ia = model.init_inputs(b), model.init_inputs(a)
     b.set(ib)
     a.set(ia)
-    b.slave.exitInitializationMode()
-    a.slave.exitInitializationMode()
+    b.exit_initialization_mode()
+    a.exit_initialization_mode()
     rows_a, rows_b, ta, tb = [], [], 0.0, 0.0
     for (va, ha), (vb, hb) in zip(seq_a, seq_b):
         a.set(va)
         b.set(vb)
         rows_b.append([v.hex() for v in b.get(model.outputs)])
         rows_a.append([v.hex() for v in a.get(model.outputs)])
-        b.slave.doStep(tb, hb)
-        a.slave.doStep(ta, ha)
+        b.do_step(tb, hb)
+        a.do_step(ta, ha)
         ta, tb = ta + ha, tb + hb
     rows_a.append([v.hex() for v in a.get(model.outputs)])
     rows_b.append([v.hex() for v in b.get(model.outputs)])
@@ -796,13 +787,11 @@ def test_fmi3_instantiation_refusals(raw_factory: Callable[..., Fmu], model: Mod
         f = raw_factory(name, instantiate=False, **load_kw)
         with pytest.raises(Exception, match="instantiate"):
             f.instantiate(**inst_kw)
-        f.instantiated = False
+        assert not f.instantiated
         assert any(word in m for m in f.messages(min_status=3)), (name, f.log)
     f = raw_factory("me", instantiate=False)
-    s = f.slave.s
-    from fmpy.fmi3 import fmi3LogMessageCallback
-    keep = fmi3LogMessageCallback(f.logger())
-    comp = s.fmi3InstantiateModelExchange(b"me", model_md.guid.encode(), b"", False, False, None, keep)
+    s = f.slave
+    comp = s.fmi3InstantiateModelExchange(b"me", model_md.guid.encode(), b"", False, False, None, f.callbacks)
     assert not comp
     assert any("co-simulation" in m for m in f.messages(min_status=3)), f.log
     f.instantiate()  # and co-simulation works
@@ -814,7 +803,7 @@ def test_fmi3_call_sequence(make_fmu: MakeFmu, model: Model) -> None:
     the experiment's times, step mode with fmi3DoStep's out-arguments, the independent variable,
     and the event-mode functions refused (hasEventMode="false")."""
     f = make_fmu(model.kind)
-    s = f.slave.s
+    s = f.slave
     param = next(iter(model.params_b))
     expect_error(f, lambda: f.get([model.outputs[0]]), "fmi3GetFloat64")
     expect_error(f, lambda: s.doStep(0.0, 1e-3), "fmi3DoStep")
@@ -848,10 +837,9 @@ def run_both_versions(model2_: Model, seed: int, derivatives: bool) -> tuple[lis
     """One random sequence through the FMI 2.0 and the FMI 3.0 FMU of a model: the readings (hex).
     With derivatives (controller): random orders 1-3 on q[i], q_d[i] before each step, through
     fmi2SetRealInputDerivatives in 2.0 and the der_k_* inputs in 3.0."""
-    from harness.system.fmu import load
     m3 = MODELS[f"{model2_.kind}_fmi3"]
     f2 = load(fmu_path_of(model2_), "v2")
-    f3 = load3(fmu_path_of(m3), "v3")
+    f3 = load(fmu_path_of(m3), "v3")
     try:
         rng = np.random.default_rng(seed + 1000)
         seq = random_sequence(model2_, seed, 40)
@@ -871,7 +859,7 @@ def run_both_versions(model2_: Model, seed: int, derivatives: bool) -> tuple[lis
                     else:
                         f.set({f"der_{k}_{b}[{i}]": v for (b, i, k), v in ders.items()})
                 rows.append([v.hex() for v in f.get(m.outputs)])
-                f.slave.doStep(t, h)
+                f.do_step(t, h)
                 t += h
             rows.append([v.hex() for v in f.get(m.outputs)])
             out.append(rows)

@@ -169,6 +169,12 @@ class Fmu:
     def terminate(self) -> None:
         self.slave.terminate()
 
+    def reset(self) -> None:
+        self.slave.reset()
+
+    def set_debug_logging(self, on: bool, categories: Sequence[str]) -> None:
+        self.slave.setDebugLogging(on, list(categories))
+
     def get_real(self, vrs: Sequence[int]) -> list[float]:
         """fmi2GetReal / fmi3GetFloat64 of scalar variables."""
         if self.fmi == 3:
@@ -300,7 +306,33 @@ class Fmu:
 
         return get_real, set_real, do_step
 
-    # -- FMU states
+    # -- FMU states: new ones, raising on failure (get_fmu_state ...), or one reused buffer that
+    # fmi2GetFMUstate / fmi3GetFMUState overwrites in place, with a status (save_state ...: masters)
+    def get_fmu_state(self) -> Any:
+        """A new FMU state of the instance (free it with free_fmu_state)."""
+        return self.slave.getFMUState() if self.fmi == 3 else self.slave.getFMUstate()
+
+    def set_fmu_state(self, state: Any) -> None:
+        if self.fmi == 3:
+            self.slave.setFMUState(state)
+        else:
+            self.slave.setFMUstate(state)
+
+    def free_fmu_state(self, state: Any) -> None:
+        if self.fmi == 3:
+            self.slave.freeFMUState(state)
+        else:
+            self.slave.freeFMUstate(state)
+
+    def serialize_fmu_state(self, state: Any) -> bytes:
+        return bytes(self.slave.serializeFMUState(state) if self.fmi == 3 else self.slave.serializeFMUstate(state))
+
+    def deserialize_fmu_state(self, data: bytes, state: Any = None) -> Any:
+        """The serialised state data as an FMU state (into state when given, else a new one)."""
+        if self.fmi == 3:
+            return self.slave.deserializeFMUState(data, state)
+        return self.slave.deSerializeFMUstate(data, state)
+
     def save_state(self, state: ctypes.c_void_p) -> bool:
         """fmi2GetFMUstate / fmi3GetFMUState into state (allocated on the first call, then
         overwritten): True if OK."""
