@@ -39,6 +39,10 @@ the generated rled_rk4 (4 right-hand-side evaluations), timed alone in C from th
 sources/rled_gen.c compiled as the FMU compiles it (-std=c11 -O2); the controller's floor: the
 arithmetic of one held-input step (the observer (15) at the new inputs and its exact advance),
 timed alone in C from its sources/oya_eqs.c.
+
+--fmi 3 runs all of it on the FMI 3.0 FMUs (dist/*_fmi3.fmu: fmi3GetFloat64 / fmi3SetFloat64 /
+fmi3DoStep; the kernels' FMI 3.0 branch); libcosim and fmucontainer may not take them (a master
+that fails is reported as failed, the others still run).
 """
 from __future__ import annotations
 
@@ -77,11 +81,11 @@ DEFAULT_OUT = ROOT / "results" / "bench.json"
 MASTERS = ("c_loop", "fast", "python", "fmpy_naive", "libcosim", "container")
 
 
-def bench_plan(beta: float, n: int, loop: str, out_dir: Path) -> CasePlan:
-    """The paper's caption case at beta, h = 0.5 h_lim rounded down to whole ns, n steps."""
+def bench_plan(beta: float, n: int, loop: str, out_dir: Path, fmi: int = 2) -> CasePlan:
+    """The paper's caption case at beta, h = 0.5 h_lim rounded down to whole ns, n steps, with the
+    FMUs of FMI version fmi (paths.DEFAULT_FMUS)."""
     d = {"T": 5.0, "betas": [beta], "cases": [{"name": "caption", "q_tilde0_deg": [5.0, -5.0]}]}
-    (plan,) = planning.make_plans(scenario.from_dict(d), out_dir, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER,
-                                loop=loop)
+    (plan,) = planning.make_plans(scenario.from_dict(d), out_dir, *paths.DEFAULT_FMUS[fmi], loop=loop)
     h_ns = math.floor(0.5 * plan.h_lim * 1e9)
     plan.h = h_ns * 1e-9
     plan.n_steps = n
@@ -356,9 +360,10 @@ def ctrl_floor_ns(plan: CasePlan, n: int, work: Path, h: float = 1e-6) -> dict[s
 END_TO_END = {"paper_explicit": ("gauss-seidel", 30.0), "paper_newton": ("newton", 3.0)}  # coupling, target [s]
 
 
-def run_paper(coupling: str, out: Path) -> dict[str, Any]:
+def run_paper(coupling: str, out: Path, fmi: int = 2) -> dict[str, Any]:
     """One ``python -m harness paper`` in a subprocess: its wall time and what it reported."""
-    cmd = [sys.executable, "-m", "harness", "paper", "-o", str(out), "--no-progress", "--coupling", coupling]
+    cmd = [sys.executable, "-m", "harness", "paper", "-o", str(out), "--no-progress", "--coupling", coupling,
+           "--fmi", str(fmi)]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -373,7 +378,8 @@ def run_paper(coupling: str, out: Path) -> dict[str, Any]:
             "max_mono_relative": max(row["relative"] for row in mono["table"]) if mono else None}
 
 
-def run_end_to_end(runs: int, work: Path, only: list[str] | None, log: Callable[[str], None]) -> dict[str, Any]:
+def run_end_to_end(runs: int, work: Path, only: list[str] | None, log: Callable[[str], None],
+                   fmi: int = 2) -> dict[str, Any]:
     out: dict[str, Any] = {}
     names = [n for n in END_TO_END if not only or n in only]
     if runs <= 0 or not names:
@@ -383,7 +389,7 @@ def run_end_to_end(runs: int, work: Path, only: list[str] | None, log: Callable[
     for name in names:
         coupling, target = END_TO_END[name]
         try:
-            got = [run_paper(coupling, work / f"{name}_{i}") for i in range(runs)]
+            got = [run_paper(coupling, work / f"{name}_{i}", fmi) for i in range(runs)]
         except Exception as exc:  # noqa: BLE001
             out[name] = {"error": str(exc)}
             log(f"  {name:<15} failed: {exc}")
@@ -433,7 +439,7 @@ def newton_errors(sim: case_run.Simulated, plan: CasePlan) -> dict[str, float]:
 
 
 def run_convergence(work: Path, log: Callable[[str], None], rtols=CONVERGENCE_RTOLS,  # noqa: ANN001
-                    betas=CONVERGENCE_BETAS, T: float | None = None) -> dict[str, Any]:
+                    betas=CONVERGENCE_BETAS, T: float | None = None, fmi: int = 2) -> dict[str, Any]:
     """Tolerance proportionality of the Newton master: the paper's zero case at each beta, run
     at each rtol (default atol), its errors against the monolithic solution and its plant
     doSteps (the C kernel)."""
@@ -447,7 +453,7 @@ def run_convergence(work: Path, log: Callable[[str], None], rtols=CONVERGENCE_RT
         for rtol in rtols:
             sc = scenario.load_scenario(None).with_overrides(betas=[beta], cases=["zero"], coupling="newton",
                                                              rtol=rtol, T=T)
-            plan = planning.make_plans(sc, work / "conv", paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER)[0]
+            plan = planning.make_plans(sc, work / "conv", *paths.DEFAULT_FMUS[fmi])[0]
             sim = case_run.simulate(plan)
             err = newton_errors(sim, plan)
             c = sim.summary["counts"]
@@ -473,12 +479,12 @@ def _stats(xs: list[float]) -> dict[str, Any]:
 
 def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list[str] | None = None,
               dostep_calls: int = 1_000_000, log: Callable[[str], None] = print,
-              paper_runs: int = 3) -> dict[str, Any]:
+              paper_runs: int = 3, fmi: int = 2) -> dict[str, Any]:
     work = Path(tempfile.mkdtemp(prefix="harness-bench-"))
     try:
-        plan_c = bench_plan(beta, steps, "c", work)
-        plan_py = bench_plan(beta, steps, "python", work)
-        log(f"bench: RLED pair, caption case, beta = {beta:g}, h = {plan_c.h * 1e9:.0f} ns "
+        plan_c = bench_plan(beta, steps, "c", work, fmi)
+        plan_py = bench_plan(beta, steps, "python", work, fmi)
+        log(f"bench: RLED pair (FMI {fmi}.0 FMUs), caption case, beta = {beta:g}, h = {plan_c.h * 1e9:.0f} ns "
             f"(0.5 h_lim = {0.5 * plan_c.h_lim * 1e9:.1f} ns, rounded down to whole ns), {steps:,} steps, "
             f"{reps} repetitions")
         cp = pair.initialise(plan_c, "_uhold")
@@ -546,8 +552,8 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
         if "ns_per_step" in cfloor:
             compute_out["controller_dostep_over_floor"] = compute["controller"] / cfloor["ns_per_step"]
         log("")
-        log(f"  FMU compute at h = 1e-6 s ({dostep_calls:,} calls each, timed in C): plant fmi2DoStep "
-            f"{compute['plant']:.0f} ns, controller fmi2DoStep {compute['controller']:.0f} ns")
+        log(f"  FMU compute at h = 1e-6 s ({dostep_calls:,} calls each, timed in C): plant fmi{fmi}DoStep "
+            f"{compute['plant']:.0f} ns, controller fmi{fmi}DoStep {compute['controller']:.0f} ns")
         if "ns_per_rk4_substep" in floor:
             log(f"  plant floor: one RK4 sub-step (rled_rk4, 4 RHS evaluations) {floor['ns_per_rk4_substep']:.0f} ns "
                 f"({floor['ns_per_rhs_evaluation']:.0f} ns per RHS); plant DoStep / floor = "
@@ -560,12 +566,12 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
                 f"{compute_out['controller_dostep_over_floor']:.2f}")
         else:
             log(f"  controller floor: not measured ({cfloor.get('error')})")
-        end_to_end = run_end_to_end(paper_runs, work, only, log)
-        convergence = run_convergence(work, log) if (not only or "newton_convergence" in only) else {}
+        end_to_end = run_end_to_end(paper_runs, work, only, log, fmi)
+        convergence = run_convergence(work, log, fmi=fmi) if (not only or "newton_convergence" in only) else {}
         return {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                             "cpus": os.cpu_count(), "python": platform.python_version()},
-                "setup": {"case": plan_c.name, "beta": beta, "h": plan_c.h, "h_lim": plan_c.h_lim, "steps": steps,
-                          "repetitions": reps, "coupling_ours": "gauss-seidel"},
+                "setup": {"case": plan_c.name, "fmi": fmi, "beta": beta, "h": plan_c.h, "h_lim": plan_c.h_lim,
+                          "steps": steps, "repetitions": reps, "coupling_ours": "gauss-seidel"},
                 "us_per_step": results, "notes": notes, "fmu_compute": compute_out, "end_to_end": end_to_end,
                 "newton_convergence": convergence}
     finally:
@@ -578,6 +584,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition")
     p.add_argument("--reps", type=int, default=5, help="repetitions per master (at least 5 for the issue)")
     p.add_argument("--beta", type=float, default=2.0)
+    p.add_argument("--fmi", type=int, choices=sorted(paths.DEFAULT_FMUS), default=2,
+                   help="the FMI version of the FMUs benchmarked (dist/*.fmu or dist/*_fmi3.fmu; default 2)")
     p.add_argument("--only", help=f"comma-separated subset of "
                                   f"{', '.join(MASTERS + tuple(END_TO_END) + ('newton_convergence',))}, campaign "
                                   "(the campaign engine: harness/tools/campaign_bench.py; not in the default run)")
@@ -595,7 +603,7 @@ def main(argv: list[str] | None = None) -> int:
         res["campaign"] = run_campaign_bench(a.campaign_samples, a.campaign_full, lambda s: print(s, flush=True))
         only = [x for x in only if x != "campaign"]
     if only is None or only:
-        res.update(run_bench(a.steps, a.reps, a.beta, only, a.dostep_calls, paper_runs=a.paper_runs))
+        res.update(run_bench(a.steps, a.reps, a.beta, only, a.dostep_calls, paper_runs=a.paper_runs, fmi=a.fmi))
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")
