@@ -189,7 +189,8 @@ def run(opts: Options) -> dict[str, Any]:
         summary: dict[str, Any] = {"digest": spec.digest(), "spec": spec.raw, "coupling": spec.coupling,
                                    "runs": n_runs, "ran_now": ran, "skipped": skipped, "samples_wall_s": t_runs,
                                    "engine": opts.scheduler or f"LocalCluster({opts.workers})",
-                                   "fmi": {"plant": fmi_version(opts.plant), "controller": fmi_version(opts.controller)}}
+                                   "fmi": {"plant": fmi_version(opts.plant),
+                                           "controller": fmi_version(opts.controller)}}
         if opts.analyse:
             t1 = time.perf_counter()
             wc = worst_case(opts, spec, records, blobs, c)

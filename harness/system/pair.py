@@ -106,7 +106,8 @@ def coupling_order(plant: Fmu, controller: Fmu) -> tuple[str, str]:
 def fmu_info(fmu: Fmu) -> dict[str, Any]:
     md = fmu.model_description
     return {"path": str(Path(fmu.path).resolve()), "fmiVersion": md.fmiVersion,
-            "modelIdentifier": md.coSimulation.modelIdentifier, "guid": md.guid, "version": md.version, "generationDateAndTime": md.generationDateAndTime,
+            "modelIdentifier": md.coSimulation.modelIdentifier, "guid": md.guid, "version": md.version,
+            "generationDateAndTime": md.generationDateAndTime,
             "sha256": hashlib.sha256(Path(fmu.path).read_bytes()).hexdigest()}
 
 

@@ -1,7 +1,8 @@
 /* fastloop: the master's inner stepping loop in C (see harness/coupling/kernels/fastloop.py, harness/coupling/explicit.py).
  *
  * It calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep, or for an FMI 3.0 FMU
- * fmi3GetFloat64 / fmi3SetFloat64 / fmi3DoStep (the function pointers of the libraries fmpy loaded) in exactly the order of the Python reference loop of harness/coupling/explicit.py,
+ * fmi3GetFloat64 / fmi3SetFloat64 / fmi3DoStep (the function pointers of the libraries fmpy
+ * loaded) in exactly the order of the Python reference loop of harness/coupling/explicit.py,
  * writing every value into the same row-major block buffer (W doubles per step).
  */
 #ifndef FASTLOOP_H

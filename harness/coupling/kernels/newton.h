@@ -5,7 +5,8 @@
  * solved by Newton with a finite-difference Jacobian and rollback through fmi2GetFMUstate /
  * fmi2SetFMUstate, the controller's inputs q and q_d given as cubic Hermite curves through
  * fmi2SetRealInputDerivatives (orders 1-3; FMI 3.0: the FMU states of fmi3GetFMUState /
- * fmi3SetFMUState, the derivatives as inputs of their own, see nw_fmu); the step policy (error control by step doubling:
+ * fmi3SetFMUState, the derivatives as inputs of their own, see nw_fmu); the step policy (error
+ * control by step doubling:
  * each attempt is the macro step H and two of H/2 from the same state, accepted when the weighted
  * difference at t + H is <= 1, resized by the controller; or fixed steps: doubling up to h_max;
  * halving on a non-convergence, at most max_halvings in a row); one row (harness.results.COLUMNS) per accepted
