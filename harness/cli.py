@@ -38,9 +38,9 @@ EPILOG = """\
 commands:
   paper     the whole of Section IV (harness/scenarios/paper.json: 3 initial errors x
             beta in {2, 4, 10}, T = 5 s) into results/paper/, then the checks, the plots and
-            results/paper/report.md (and checks.json). About 14 s on 2 cores with the
-            explicit coupling (beta = 10 needs ~1.3e7 steps of 0.39 us per case), about 3 s
-            with --coupling newton.
+            results/paper/report.md (and checks.json). With the explicit coupling beta = 10
+            needs ~1.3e7 steps of 0.39 us per case; --coupling newton takes about 1/5 of
+            its time (README, Performance).
   main      the same as paper (what ./build.sh run calls).
   run       any scenario file (JSON or TOML; see harness/execution/scenario.py for every key) into
             results/<scenario name>/ or -o OUT, then the checks, plots and report.
@@ -57,12 +57,12 @@ commands:
             --run OUT, the scenario run with them and with its own gains, compared.
 
 coupling schemes (--coupling): gauss-seidel (default, explicit, h <= h_lim), jacobi (libcosim's,
-h <= about h_lim/2), newton (strong coupling with rollback, macro steps up to
-min(1000 h_lim, 3 ms)).
+h <= about h_lim/2), newton (strong coupling with rollback, error-controlled macro steps:
+--rtol, --atol).
 
 examples:
-  python -m harness paper                        # everything, about 14 s
-  python -m harness paper --coupling newton      # the same with the Newton master, about 3 s
+  python -m harness paper                        # everything (the explicit master)
+  python -m harness paper --coupling newton      # the same with the Newton master, about 5x faster
   python -m harness paper --T 0.2 -o /tmp/quick  # a quick look: first 0.2 s only
   python -m harness paper --fmi 3                # the same with the FMI 3.0 FMUs (bitwise the same CSVs)
   python -m harness run my.json --betas 2,4 --cases zero
