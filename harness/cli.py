@@ -283,7 +283,7 @@ def warm_up(figures: bool) -> threading.Thread:
     the checks report them."""
     def work() -> None:
         try:
-            mod = load_checks()
+            load_checks()
             importlib.import_module("harness.paper.monolithic")
             if figures:
                 importlib.import_module("harness.output.plots").preload()
