@@ -239,3 +239,27 @@ def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     assert wc["value"] >= start  # the search starts from the worst sample and keeps the best
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"] == 6 and s["worst_runs"][0]["status"] == "ok" and "thm2_default" in s["worst_runs"][0]
+
+
+def _twice(x: int, shared: int) -> int:
+    time.sleep(0.1)  # the last tasks are still to come when the first result is in
+    return 2 * x + shared
+
+
+def test_a_task_the_scheduler_gives_up_is_submitted_again_and_reported_once():
+    """engine.map_tasks: a task whose future is cancelled under it (what the scheduler did to a
+    killed worker's finished task: "already forgotten") runs again under a new key; every task's
+    result reaches on_result exactly once."""
+    from distributed import Client, Future, LocalCluster
+    from harness.campaign import engine
+    got: list[tuple[int, int]] = []
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl, \
+            Client(cl) as c:
+        def on_result(t: int, r: int) -> None:
+            if not got:  # the first result in: the scheduler gives up a task still to come
+                c.cancel([Future(f"t-{5 if t != 5 else 4}", client=c)], force=True)
+            got.append((t, r))
+        keys = []
+        engine.map_tasks(c, _twice, list(range(6)), (100,), lambda t: keys.append(t) or f"t-{t}", on_result)
+    assert sorted(got) == [(t, 2 * t + 100) for t in range(6)]
+    assert len(keys) == 7   # six tasks and one submitted again

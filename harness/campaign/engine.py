@@ -6,8 +6,9 @@ uses an existing cluster whose workers were started with ``dask worker``; they n
 repository's Python environment (see harness/campaign/worker.py), not a shared filesystem.
 
 Tasks are submitted with ``pure=False`` and a key naming the campaign's digest and the sample;
-a worker that dies mid-task has its task rescheduled by the scheduler on another worker, and the
-client receives each task's result once. The client alone writes OUT.
+a worker that dies mid-task has its task rescheduled by the scheduler on another worker (or, if
+the scheduler gives the task up, map_tasks submits it again), and the client receives each
+task's result once. The client alone writes OUT.
 """
 from __future__ import annotations
 
@@ -94,22 +95,48 @@ class Bar:
                 self.stream.flush()
 
 
+RESUBMITS = 3   # times a task lost with its worker is submitted again (each under a new key)
+
+
 def map_tasks(c: Any, fn: Callable[..., Any], tasks: list[Any], shared: tuple[Any, ...], key: Callable[[Any], str],
               on_result: Callable[[Any, Any], None]) -> None:
     """fn(task, *shared) for every task on the cluster; on_result(task, result) as they finish
-    (in this process). shared: scattered once to every worker."""
-    from distributed import as_completed
+    (in this process). shared: scattered once to every worker.
+
+    A worker that dies usually has its tasks rescheduled by the scheduler (retries=2). When the
+    scheduler instead gives a task up (the client's future cancelled, "already forgotten", seen
+    when a worker is killed just as its result was ready; or KilledWorker), the task is
+    submitted again under a new key, RESUBMITS times at most: tasks are pure functions of their
+    arguments and on_result runs once per task, so nothing is lost or written twice."""
+    from distributed import KilledWorker, as_completed
+    from distributed.client import FutureCancelledError
     if not tasks:
         return
     scattered = [c.scatter(x, broadcast=True, hash=False) for x in shared]
-    futures = {}
+    futures: dict[Any, tuple[Any, int]] = {}
+
+    def submit(t: Any, attempt: int) -> Any:
+        k = key(t) if attempt == 0 else f"{key(t)}-again{attempt}"
+        f = c.submit(fn, t, *scattered, key=k, pure=False, retries=2)
+        futures[f] = (t, attempt)
+        return f
+
     for t in tasks:
-        f = c.submit(fn, t, *scattered, key=key(t), pure=False, retries=2)
-        futures[f] = t
+        submit(t, 0)
+    ac = as_completed(list(futures))
     try:
-        for f in as_completed(futures):
-            on_result(futures[f], f.result())
-            f.release()
+        for f in ac:
+            t, attempt = futures.pop(f)
+            try:
+                res = f.result()
+            except (FutureCancelledError, KilledWorker):
+                if attempt >= RESUBMITS:
+                    raise
+                ac.add(submit(t, attempt + 1))
+                continue
+            finally:
+                f.release()
+            on_result(t, res)
     except BaseException:
         c.cancel(list(futures), force=True)
         raise
