@@ -114,7 +114,7 @@ class ExponentialTrajectory(Trajectory):
                              self.q_f.reshape(2, 1))
 
     def point(self, t: float) -> tuple[float, float, float, float]:
-        """The formula on Python floats with math.exp (about 1 us where evaluate() takes tens:
+        """The formula on Python floats with math.exp (a few us where evaluate() takes tens:
         numpy's per-call overhead on two values)."""
         a = self.a
         e = math.exp(-a * t)
