@@ -439,7 +439,7 @@ def test_the_rollback_of_an_attempt_restores_both_fmus_bitwise(tmp_path: Path) -
         cp = pair.initialise(plan, suffix)
         nm = newton.NewtonMaster(cp, plan.make_trajectory())
         y = nm.plant_outputs()
-        ref = newton.point_reference(nm.traj, 0.0)
+        ref = nm.traj.point(0.0)
         nm.C.slave.setReal(nm.c_in, [*y[2:4], *y[4:6], *ref])
         out = list(nm.C.slave.getReal(nm.c_out))
         return cp, nm, y, out, ref

@@ -135,11 +135,6 @@ def _norm2(a: float, b: float) -> float:
     return math.sqrt(a * a + b * b)
 
 
-def point_reference(traj, t: float) -> Ref:  # noqa: ANN001
-    qd, qdd = traj(t)
-    return float(qd[0]), float(qd[1]), float(qdd[0]), float(qdd[1])
-
-
 class Reference:
     """q_d, q_d_dot at the ends of an attempted step, from the trajectory's point(): the step
     sizes come from the error controller, so the times are not known in advance; each attempt
@@ -243,9 +238,9 @@ class NewtonMaster:
         then both FMUs are back at t (ref0, ref1: q_d, q_d_dot at t and t + H; default: from the
         trajectory)."""
         if ref0 is None:
-            ref0 = point_reference(self.traj, t)
+            ref0 = self.traj.point(t)
         if ref1 is None:
-            ref1 = point_reference(self.traj, t + H)
+            ref1 = self.traj.point(t + H)
         self.sP.save()
         self.sC.save()
         u0, u1 = float(u[0]), float(u[1])
@@ -633,7 +628,7 @@ class Newton(Scheme):
         feed = _Feed(observers)
         try:
             y = nm.plant_outputs()
-            ref = point_reference(traj, 0.0)
+            ref = traj.point(0.0)
             nm.C.set_real(nm.c_in, [y[2], y[3], y[4], y[5], *ref])
             out = nm.C.get_real(nm.c_out)
             feed.rows(np.array([_row(0.0, ref, y, out)]), final=T <= 0.0)
