@@ -249,3 +249,23 @@ def test_rk4_is_one_classical_rk4_step_of_the_textbook_rhs(fns: dict[str, ca.Fun
         got = np.array(fns["rled_rk4"](x, u, tau, pv, h)).ravel()
         # compare the increments, not the states (the states hide errors in small steps)
         assert rel_close(got - x, want - x, 1e-10), f"h = {h}: {got - x} != {want - x}"
+
+
+def test_merged_subexpressions_change_no_value() -> None:
+    """The generated functions are the model's expressions after common-subexpression
+    elimination (rled._function): bitwise the same values as without it, at random points."""
+    merged, plain = model.functions(), model.functions(merged=False)
+    assert set(merged) == set(plain)
+    assert merged["rled_rk4"].n_instructions() < plain["rled_rk4"].n_instructions()
+    rng = np.random.default_rng(23)
+    for _ in range(200):
+        pv = pvec(PAPER_TRUE) * rng.uniform(0.5, 2.0, model.N_P)
+        x = np.concatenate([rng.uniform(-math.pi, math.pi, 2), rng.uniform(-3, 3, 2), rng.uniform(-10, 10, 2)])
+        u, tau, h = rng.uniform(-60, 60, 2), rng.uniform(-20, 20, 2), 10.0 ** rng.uniform(-7, -2)
+        args = {"rled_rhs": (x, u, tau, pv), "rled_rk4": (x, u, tau, pv, h), "rled_hold": (x[:2], pv),
+                "rled_mass": (x[:2], pv), "rled_gravity": (x[:2], pv)}
+        for name, a in args.items():
+            got = [np.array(v) for v in merged[name].call(list(a))]
+            want = [np.array(v) for v in plain[name].call(list(a))]
+            for g, w in zip(got, want):
+                assert np.array_equal(g, w), f"{name}: {g.ravel()} != {w.ravel()}"

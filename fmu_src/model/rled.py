@@ -109,15 +109,25 @@ def rhs(s: Symbols, I_P: ca.SX, u: ca.SX, tau: ca.SX) -> ca.SX:
     return ca.vertcat(s.q_dot, q_ddot, I_dot)
 
 
-def functions() -> dict[str, ca.Function]:
-    """The CasADi functions generated to C (names are the C symbols' stems)."""
+def _function(name: str, ins: list[ca.SX], outs: list[ca.SX], names_in: list[str],
+              names_out: list[str], merged: bool = True) -> ca.Function:
+    """A CasADi function of the expressions after common-subexpression elimination: the
+    Lagrangian's derivatives repeat the same sines, cosines and products (the RK4 step had 164
+    trig calls for 2 distinct angles and their sum); merged, the generated C does each once.
+    Merging identical operations does not change a value: the results are bitwise the same."""
+    return ca.Function(name, ins, ca.cse(outs) if merged else outs, names_in, names_out)
+
+
+def functions(merged: bool = True) -> dict[str, ca.Function]:
+    """The CasADi functions generated to C (names are the C symbols' stems); merged False: without
+    the common-subexpression elimination (the test that it changes no value)."""
     s = make_symbols()
     u = ca.SX.sym("u_P", N_Q)
     tau = ca.SX.sym("tau_dist", N_Q)
     I_P = ca.SX.sym("I_P", N_Q)
     xdot = rhs(s, I_P, u, tau)
     x = ca.vertcat(s.q, s.q_dot, I_P)
-    f = ca.Function("rled_rhs", [x, u, tau, s.p], [xdot], ["x", "u_P", "tau_dist", "p"], ["x_dot"])
+    f = _function("rled_rhs", [x, u, tau, s.p], [xdot], ["x", "u_P", "tau_dist", "p"], ["x_dot"], merged=merged)
 
     # One classical RK4 step with inputs held; the plant FMU repeats it inside fmi2DoStep.
     h = ca.SX.sym("h")
@@ -126,15 +136,17 @@ def functions() -> dict[str, ca.Function]:
     k3 = f(x + 0.5 * h * k2, u, tau, s.p)
     k4 = f(x + h * k3, u, tau, s.p)
     x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    rk4 = ca.Function("rled_rk4", [x, u, tau, s.p, h], [x_next], ["x", "u_P", "tau_dist", "p", "h"], ["x_next"])
+    rk4 = _function("rled_rk4", [x, u, tau, s.p, h], [x_next], ["x", "u_P", "tau_dist", "p", "h"], ["x_next"],
+                    merged=merged)
 
     M = mass_matrix(s)
     g_P = gravity(s)
     # Holding current and voltage at rest: K_PN I_P(0) = g_P(q0), u_hold = R I_P(0).
     I0 = g_P / ca.vertcat(s.par("K_PN[1]"), s.par("K_PN[2]"))
-    hold = ca.Function("rled_hold", [s.q, s.p], [I0, s.diag("R") @ I0], ["q0", "p"], ["I_P0", "u_hold"])
-    mass = ca.Function("rled_mass", [s.q, s.p], [M], ["q", "p"], ["M_P"])
-    grav = ca.Function("rled_gravity", [s.q, s.p], [g_P], ["q", "p"], ["g_P"])
+    hold = _function("rled_hold", [s.q, s.p], [I0, s.diag("R") @ I0], ["q0", "p"], ["I_P0", "u_hold"],
+                     merged=merged)
+    mass = _function("rled_mass", [s.q, s.p], [M], ["q", "p"], ["M_P"], merged=merged)
+    grav = _function("rled_gravity", [s.q, s.p], [g_P], ["q", "p"], ["g_P"], merged=merged)
     return {"rled_rhs": f, "rled_rk4": rk4, "rled_hold": hold, "rled_mass": mass, "rled_gravity": grav}
 
 
