@@ -9,9 +9,11 @@ from __future__ import annotations
 import math
 from functools import lru_cache
 
+import casadi as ca
 import numpy as np
 import pytest
 
+from fmu_src.model import rled as model
 from harness.paper import bound
 from textbook import PAPER_TRUE, TextbookArm
 
@@ -153,3 +155,18 @@ def test_the_controller_starts_where_V0_assumes(make_fmu, consts: bound.BoundCon
     L = np.diag([PAPER_TRUE["L[1]"], PAPER_TRUE["L[2]"]])
     expected = s_hat @ M @ s_hat + consts.eps_q * qt0 @ qt0 + I_tilde_F0 @ L @ I_tilde_F0
     assert bound.initial_lyapunov(PAPER_TRUE, q0, qt0, consts) == pytest.approx(expected, rel=1e-12)
+
+
+def test_joint_dependence_leaves_out_only_the_angles_a_function_does_not_depend_on() -> None:
+    """M, B and dM/dq of the two-link arm are invariant under q1, its gravity Jacobian is not; a
+    function that changes with q1 by a part in 1e9 keeps its q1 grid (the sup would miss it)."""
+    p = model.param_vector(dict(PAPER_TRUE))
+    fn = bound._symbolic()
+    assert bound.joint_dependence(fn["M"], p) == (False, True)
+    assert bound.joint_dependence(fn["Bxy"], p) == (False, True)
+    assert bound.joint_dependence(fn["f"], p) == (False, True)
+    assert bound.joint_dependence(fn["dg"], p) == (True, True)
+    q, pp = ca.SX.sym("q", 2), ca.SX.sym("p", model.N_P)
+    weak = ca.Function("weak", [q, pp], [fn["M"](q, pp) * (1.0 + 1e-9 * ca.cos(q[0]))])
+    assert bound.joint_dependence(weak, p) == (True, True)
+    assert [len(a) for a in bound.joint_axes(fn["M"], p, bound.GRID)] == [1, bound.GRID]

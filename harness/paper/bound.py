@@ -14,8 +14,10 @@ g = (g_P - g_P(q(0))) / rho_Pm, with rho_Pm = min over q of lambda_min(M_P(q)):
 - rho_d1 = sup_t |q_d_dot(t)|                           (A3, from the trajectory)
 
 Every sup over q is taken on a grid of (q1, q2) over a full turn each (and, for rho_b and
-rho_f, the unit directions as angles), then refined by Nelder-Mead from the best grid point;
-the functions are smooth and periodic, so the refined value is the sup to about 1e-10 relative.
+rho_f, the unit directions as angles), then refined by a shrinking grid around the best point
+(sup_periodic); the functions are smooth and periodic, so the refined value is the sup to about
+1e-10 relative. An angle a function is found not to depend on (joint_dependence: M, B and dM/dq
+do not change with q1) is left out of the grid.
 The matrices come from fmu_src/model/rled.py (the same expressions the plant FMU is generated from).
 
 V(0), from (41)-(42) at t = 0 with q_dot(0) = 0, I(0) = 0, q_d_dot(0) = 0 and the observer's
@@ -112,18 +114,52 @@ def turn(n: int) -> np.ndarray:
     return np.linspace(-np.pi, np.pi, n)
 
 
+INVARIANCE_TOL = 1e-12   # relative change of a value over a turn of an angle that counts as none
+
+
+def joint_dependence(f: ca.Function, p: list[float], samples: int = 16) -> tuple[bool, ...]:
+    """Whether f (inputs q, then others, the last one the parameter vector p) changes with each
+    joint angle: f at `samples` random points of the other inputs, each at `samples` values of
+    the angle; "no" when every value stays within INVARIANCE_TOL of the largest |value|. The
+    two-link arm's M, B and dM/dq are invariant under a rotation of the whole arm about joint 1
+    (its gravity is not); CasADi's structural depends_on cannot see it (cos(q1)^2 + sin(q1)^2
+    terms of the Hessian), so the values decide."""
+    rng = np.random.default_rng(0)
+    n_q = f.size1_in(0)
+    others = [rng.uniform(-1.0, 1.0, (samples, f.size1_in(i))) for i in range(1, f.n_in() - 1)]
+    base = rng.uniform(-np.pi, np.pi, (samples, n_q))
+    out = []
+    for j in range(n_q):
+        Q = np.repeat(base, samples, axis=0)
+        Q[:, j] = np.tile(rng.uniform(-np.pi, np.pi, samples), samples)
+        vals = evaluate(f, Q, *[np.repeat(o, samples, axis=0) for o in others], np.asarray(p, dtype=float))
+        vals = vals.reshape(samples, samples, -1)
+        spread = np.max(np.abs(vals - vals[:, :1, :]))
+        out.append(bool(spread > INVARIANCE_TOL * max(float(np.max(np.abs(vals))), 1e-300)))
+    return tuple(out)
+
+
+def joint_axes(f: ca.Function, p: list[float], n: int) -> list[np.ndarray]:
+    """The grid of the joint angles for a sup of f(q, ..., p) over q: a full turn of n points for
+    each angle f depends on (joint_dependence), the single angle 0 for the others (a sup over an
+    angle a function does not depend on is its value anywhere)."""
+    return [turn(n) if dep else np.zeros(1) for dep in joint_dependence(f, p)]
+
+
 @lru_cache(maxsize=64)
-def _mapped(f: ca.Function, n: int) -> ca.Function:
-    return f if n == 1 else f.map(n)
+def _mapped(f: ca.Function, n: int, shared: tuple[int, ...]) -> ca.Function:
+    """f at n points; the inputs `shared` the same at every point (passed once: a tiled copy of
+    the parameter vector cost 5x the evaluation itself in the conversion to CasADi)."""
+    return f if n == 1 else f.map(f"{f.name()}_{n}", "serial", n, list(shared), [])
 
 
 def evaluate(f: ca.Function, *cols: np.ndarray) -> np.ndarray:
     """f at n points in one mapped call: each col an (n, k) array, or a (k,) one that is the same
     at every point; the result (n, rows, columns)."""
     n = max(c.shape[0] for c in cols if np.ndim(c) == 2)
-    args = [np.asarray(c, dtype=float).T if np.ndim(c) == 2 else np.tile(np.asarray(c, dtype=float)[:, None], (1, n))
-            for c in cols]
-    out = np.array(_mapped(f, n)(*args))
+    shared = tuple(i for i, c in enumerate(cols) if np.ndim(c) != 2)
+    args = [np.asarray(c, dtype=float).T if np.ndim(c) == 2 else np.asarray(c, dtype=float) for c in cols]
+    out = np.array(_mapped(f, n, shared)(*args))
     return out.reshape(f.size1_out(0), n, f.size2_out(0)).transpose(1, 0, 2)
 
 
@@ -138,16 +174,15 @@ def units(angles: np.ndarray) -> np.ndarray:
 
 def _bilinear_norms(f: ca.Function, p: list[float], pts: np.ndarray) -> np.ndarray:
     """sup over unit y of |f(q, x, y)| (a spectral norm) at points (q1, q2, angle of x)."""
-    n = pts.shape[0]
     Q, X = pts[:, :2], units(pts[:, 2])
-    cols = [_batch(f, p, Q, X, np.tile(e, (n, 1))) for e in np.eye(2)]
+    cols = [_batch(f, p, Q, X, e) for e in np.eye(2)]
     return np.linalg.norm(np.concatenate(cols, axis=2), ord=2, axis=(1, 2))
 
 
 def min_eig_mass(p: list[float]) -> float:
     """rho_Pm = min over q of lambda_min(M_P(q))."""
     M = _symbolic()["M"]
-    return -sup_periodic(lambda pts: -np.linalg.eigvalsh(_batch(M, p, pts))[:, 0], [turn(GRID), turn(GRID)])
+    return -sup_periodic(lambda pts: -np.linalg.eigvalsh(_batch(M, p, pts))[:, 0], joint_axes(M, p, GRID))
 
 
 @lru_cache(maxsize=16)
@@ -158,13 +193,14 @@ def _model_sups(p: tuple[float, ...]) -> tuple[float, float, float, float, float
     pl = list(p)
     rho_Pm = min_eig_mass(pl)
     rho_m = sup_periodic(lambda pts: np.linalg.eigvalsh(_batch(fn["M"], pl, pts))[:, -1],
-                         [turn(GRID), turn(GRID)]) / rho_Pm
-    coarse = [turn(GRID // 4), turn(GRID // 4), np.linspace(0.0, np.pi, ANGLE_GRID)]
+                         joint_axes(fn["M"], pl, GRID)) / rho_Pm
+    direction = [np.linspace(0.0, np.pi, ANGLE_GRID)]
     # sup over unit y of |B(q, x) y|, |f(q, a, b)| over unit b: spectral norms of the matrices
-    rho_b = sup_periodic(lambda pts: _bilinear_norms(fn["Bxy"], pl, pts), coarse) / rho_Pm
-    rho_f = sup_periodic(lambda pts: _bilinear_norms(fn["f"], pl, pts), coarse) / rho_Pm
+    rho_b = sup_periodic(lambda pts: _bilinear_norms(fn["Bxy"], pl, pts),
+                         joint_axes(fn["Bxy"], pl, GRID // 4) + direction) / rho_Pm
+    rho_f = sup_periodic(lambda pts: _bilinear_norms(fn["f"], pl, pts), joint_axes(fn["f"], pl, GRID // 4) + direction) / rho_Pm
     rho_g1 = sup_periodic(lambda pts: np.linalg.norm(_batch(fn["dg"], pl, pts), ord=2, axis=(1, 2)),
-                          [turn(GRID), turn(GRID)]) / rho_Pm
+                          joint_axes(fn["dg"], pl, GRID)) / rho_Pm
     return rho_Pm, rho_m, rho_b, rho_f, rho_g1
 
 

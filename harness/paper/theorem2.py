@@ -129,7 +129,6 @@ def _diag(d: dict[str, float], base: str) -> np.ndarray:
     return np.array([float(d[f"{base}[1]"]), float(d[f"{base}[2]"])])
 
 
-JOINTS = [bound.turn(bound.GRID)] * 2   # the grid of both joint angles
 
 
 @lru_cache(maxsize=16)
@@ -147,14 +146,15 @@ def _model_bounds(p: tuple[float, ...], p_hat: tuple[float, ...]) -> ModelBounds
         return bound.evaluate(fn["dg"], q, np.array(p)) / rho_Pm, bound.evaluate(fn["dg"], q, np.array(p_hat)) / rho_Pm_hat
 
     sups: dict[str, dict[str, float]] = {"rho_m1": {}, "rho_g1": {}, "rho_gg": {}, "rho_gg1": {}}
+    joints = bound.joint_axes(fn["dg"], list(p), bound.GRID)
     for nm in ("2", "F"):
-        sups["rho_g1"][nm] = bound.sup_periodic(lambda q: matrix_norm(dg(q)[0], nm), JOINTS)      # (P5)
-        sups["rho_gg"][nm] = bound.sup_periodic(lambda q: matrix_norm(dg(q)[1], nm), JOINTS)      # (A2)
+        sups["rho_g1"][nm] = bound.sup_periodic(lambda q: matrix_norm(dg(q)[0], nm), joints)      # (P5)
+        sups["rho_gg"][nm] = bound.sup_periodic(lambda q: matrix_norm(dg(q)[1], nm), joints)      # (A2)
         sups["rho_gg1"][nm] = bound.sup_periodic(                                  # (A2)
-            lambda q: matrix_norm(dg(q)[0] - c[None, :, None] * dg(q)[1], nm), JOINTS)
+            lambda q: matrix_norm(dg(q)[0] - c[None, :, None] * dg(q)[1], nm), joints)
         sups["rho_m1"][nm] = bound.sup_periodic(                                   # (P5)
             lambda z: matrix_norm(bound.evaluate(fn["Mdot"], z[:, :2], bound.units(z[:, 2]), np.array(p)), nm) / rho_Pm,
-            [bound.turn(bound.GRID // 4), bound.turn(bound.GRID // 4), np.linspace(0.0, np.pi, bound.ANGLE_GRID)])
+            bound.joint_axes(fn["Mdot"], list(p), bound.GRID // 4) + [np.linspace(0.0, np.pi, bound.ANGLE_GRID)])
     R, R_hat = _diag(P, "R"), _diag(Ph, "R")
     Ke, Ke_hat = _diag(P, "K_e"), _diag(Ph, "K_e")
     return ModelBounds(
