@@ -211,7 +211,7 @@ def test_an_fmi3_step_that_does_not_reach_t_plus_h_is_a_discard(flag: int) -> No
     calls: list[float] = []
     step = _step3(calls, 0, flag)
     f = Fmu(path=Path("fake_fmi3.fmu"), instance_name="fake", model_description=None,
-            slave=_Slave(step, (flag == 1, flag == 2)), vr={}, unzip_dir=Path("."), owns_unzip_dir=False, fmi=3)
+            slave=_Slave(step, (flag == 1, flag == 2)), vr={}, unzip_dir=Path("."), fmi=3)
     with pytest.raises(FMICallException) as exc:
         f.do_step(0.0, 1e-3)
     assert exc.value.status == DISCARD

@@ -1,7 +1,8 @@
 """Load an FMI 2.0 or FMI 3.0 co-simulation FMU with fmpy and talk to it by variable name.
 
-fmpy does the work (unzip, read modelDescription.xml, load the binary, FMU2Slave / FMU3Slave);
-this module adds the name -> value reference map, a logger that keeps every message the FMU
+fmpy does the work (read modelDescription.xml, load the binary, FMU2Slave / FMU3Slave); this
+module adds the extraction of each FMU file once per process (``extracted``), the name -> value
+reference map, a logger that keeps every message the FMU
 sends, clear errors for a missing or unusable FMU file, and version-neutral methods for every
 call the harness makes (``Fmu.fmi`` is 2 or 3): initialisation, stepping, Float64 ("Real")
 access by value reference, FMU states and input derivatives. Nothing outside this module calls
@@ -26,16 +27,19 @@ What differs between the versions and is handled here:
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
+import os
 import re
 import shutil
+import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from functools import lru_cache
 from typing import Any, Callable, Iterable, Sequence
 
-from fmpy import extract, read_model_description
+from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
@@ -110,7 +114,6 @@ class Fmu:
     callbacks: Any = None            # FMI 2.0: the fmi2CallbackFunctions it was (or is to be) instantiated
     #                                  with; FMI 3.0: its fmi3LogMessageCallback
     keep_alive: list = field(default_factory=list)   # ctypes callbacks that must outlive the instance
-    owns_unzip_dir: bool = True
     instantiated: bool = False
     fmi: int = 2                     # the FMI major version: 2 or 3
     start_time: float = 0.0          # FMI 3.0: setup_experiment's times, for enter_initialization_mode
@@ -352,14 +355,10 @@ class Fmu:
             return False
 
     def free(self) -> None:
-        try:
-            if self.instantiated:
-                self.slave.freeInstance()   # unloads the library too
-            else:
-                self.slave.freeLibrary()
-        finally:
-            if self.owns_unzip_dir:
-                shutil.rmtree(self.unzip_dir, ignore_errors=True)
+        if self.instantiated:
+            self.slave.freeInstance()   # unloads the library too
+        else:
+            self.slave.freeLibrary()
 
 
 def check_fmu_file(path: Path) -> None:
@@ -405,6 +404,33 @@ def model_description(path: str | Path) -> Any:
     return _checked_description(str(p.resolve()), st.st_size, st.st_mtime_ns)
 
 
+@lru_cache(maxsize=8)
+def _extracted(path: str, size: int, mtime_ns: int) -> Path:
+    """One version of an FMU file, extracted once per process (a campaign's worker loads the
+    same two FMUs for every run: unzipping all five platforms' binaries was 26 ms a run). The
+    folder is removed when the process that made it exits (not by a forked child)."""
+    where = Path(tempfile.mkdtemp(prefix="harness-fmu-"))
+    try:
+        with zipfile.ZipFile(path) as z:
+            z.extractall(where)
+    except (OSError, zipfile.BadZipFile) as exc:
+        shutil.rmtree(where, ignore_errors=True)
+        raise FmuFileError(f"{path}: cannot extract ({exc})") from exc
+    owner = os.getpid()
+    atexit.register(lambda: os.getpid() == owner and shutil.rmtree(where, ignore_errors=True))
+    return where
+
+
+def extracted(path: str | Path) -> Path:
+    """The folder the FMU file at path is extracted to in this process (shared by its instances,
+    which then share one loaded library; our FMUs keep no global state). A changed file (size or
+    modification time) is extracted again."""
+    p = Path(path)
+    model_description(p)   # a missing or broken file: the clear error
+    st = p.stat()
+    return _extracted(str(p.resolve()), st.st_size, st.st_mtime_ns)
+
+
 def fmi_version(path: str | Path) -> str:
     """The fmiVersion of the FMU file at path: "2.0" or "3.0"."""
     return model_description(path).fmiVersion
@@ -448,31 +474,25 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
     """Extract, read, load and instantiate (the FMU is then in the 'instantiated' state); FMI 2.0
     or FMI 3.0, from the model description's fmiVersion.
 
-    unzip_dir: an FMU already extracted there (instances on one directory share one loaded
-    library; the directory is then the caller's, not removed by free()); guid: instantiate with
+    unzip_dir: an FMU already extracted there (the directory is then the caller's; default: the
+    process's own extraction of the file, extracted(); either way instances on one directory
+    share one loaded library and free() removes nothing); guid: instantiate with
     another GUID (instantiation token) than the model description's (a conformance test's wrong
     one); instantiate: False loads the binary only (then fmu.instantiate(), or a raw
     fmi2Instantiate / fmi3InstantiateCoSimulation with fmu.callbacks, is the caller's)."""
     path = Path(path)
     md = model_description(path)
     fmi = VERSIONS[md.fmiVersion]
-    owned = unzip_dir is None
-    where = Path(extract(str(path))) if owned else Path(unzip_dir)
-
-    def discard() -> None:
-        if owned:
-            shutil.rmtree(where, ignore_errors=True)
+    where = extracted(path) if unzip_dir is None else Path(unzip_dir)
 
     try:
         slave = (FMU3Slave if fmi == 3 else FMU2Slave)(
             guid=guid or md.guid, unzipDirectory=str(where), modelIdentifier=md.coSimulation.modelIdentifier,
             instanceName=instance_name)
     except Exception as exc:
-        discard()
         raise FmuFileError(f"{path}: cannot load the binary ({exc})") from exc
     fmu = Fmu(path=path, instance_name=instance_name, model_description=md, slave=slave,
-              vr={v.name: v.valueReference for v in md.modelVariables}, unzip_dir=where, owns_unzip_dir=owned,
-              fmi=fmi)
+              vr={v.name: v.valueReference for v in md.modelVariables}, unzip_dir=where, fmi=fmi)
     (_fmi3_callbacks if fmi == 3 else _fmi2_callbacks)(fmu, echo)
     if not instantiate:
         return fmu
@@ -481,6 +501,5 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
     except Exception as exc:
         msgs = "; ".join(fmu.messages()) or "no message"
         slave.freeLibrary()
-        discard()
         raise FmuFileError(f"{path}: {fmu.function_name('instantiate')} failed ({msgs})") from exc
     return fmu

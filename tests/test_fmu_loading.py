@@ -1,0 +1,65 @@
+"""harness.system.fmu's extraction: once per process and file version, shared by the instances,
+removed when the process exits."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from harness.system import fmu as fmu_mod
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_instances_share_one_extraction_and_run_independently(plant_path: Path) -> None:
+    a = fmu_mod.load(plant_path, "a")
+    b = fmu_mod.load(plant_path, "b")
+    try:
+        assert a.unzip_dir == b.unzip_dir == fmu_mod.extracted(plant_path)
+        for f in (a, b):
+            f.setup_experiment(0.0, None)
+            f.enter_initialization_mode()
+            f.exit_initialization_mode()
+        vr = a.vrs(["u_P[1]", "q_dot[1]"])
+        a.set_real(vr[:1], [50.0])
+        a.do_step(0.0, 1e-3, True)
+        b.do_step(0.0, 1e-3, True)
+        # the same library, two instances: a's input does not reach b
+        assert a.get_real(vr[1:])[0] != b.get_real(vr[1:])[0]
+    finally:
+        a.free()
+        b.free()
+    assert fmu_mod.extracted(plant_path).is_dir()   # free() removes nothing
+
+
+def test_a_changed_file_is_extracted_again(plant_path: Path, tmp_path: Path) -> None:
+    copy = tmp_path / "plant.fmu"
+    shutil.copy(plant_path, copy)
+    first = fmu_mod.extracted(copy)
+    copy.write_bytes(plant_path.read_bytes() + b"")
+    os.utime(copy, ns=(copy.stat().st_atime_ns, copy.stat().st_mtime_ns + 10**9))
+    second = fmu_mod.extracted(copy)
+    assert first != second and second.is_dir()
+
+
+def test_the_extraction_is_removed_when_the_process_exits(plant_path: Path) -> None:
+    code = ("import sys; from harness.system import fmu; "
+            "f = fmu.load(sys.argv[1], 'p'); print(f.unzip_dir); f.free()")
+    out = subprocess.run([sys.executable, "-c", code, str(plant_path)], cwd=ROOT, capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    where = Path(out.stdout.strip())
+    assert where.name.startswith("harness-fmu-")
+    assert not where.exists()
+
+
+def test_a_forked_child_leaves_the_parents_extraction(plant_path: Path) -> None:
+    """A child forked after the extraction that exits through its exit handlers (sys.exit) does
+    not remove the parent's folder."""
+    code = ("import os, sys; from harness.system import fmu; where = fmu.extracted(sys.argv[1]); pid = os.fork()\n"
+            "if pid == 0: sys.exit(0)\n"
+            "os.waitpid(pid, 0); print(where.is_dir())")
+    out = subprocess.run([sys.executable, "-c", code, str(plant_path)], cwd=ROOT, capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.stdout.strip() == "True"
