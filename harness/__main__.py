@@ -1,7 +1,13 @@
 """``python -m harness``: see harness/cli.py or ``python -m harness --help``."""
+import os
 import sys
 
-from harness.cli import main
+# numpy's OpenBLAS keeps a thread per core that spins between calls: the harness's linear algebra
+# is on 2x2 to 10x10 matrices, and its worker processes already use every core (a user's setting
+# wins)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from harness.cli import main  # noqa: E402 (after the environment it reads at import)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -33,13 +33,15 @@ from fmu_src.model import rled as model
 
 Reference = Callable[[float], tuple[np.ndarray, np.ndarray]]  # t -> (q_d, q_d_dot)
 
-# Self-convergence (against rtol 1e-12), max ||q_tilde|| error relative to its max: 2e-5 for
-# q_tilde(0) = 0 at beta = 10, 3e-6 at beta = 4, 1e-8 for q_tilde(0) = 5 deg (measured): far
-# inside the check's 1 %. Tighter costs more than the accuracy is worth: with q_tilde(0) = 5 deg
-# at beta = 10, rtol 1e-10 takes 10x, 1e-11 100x longer (the kilovolt transient of the first
-# milliseconds against round-off).
+# Self-convergence against rtol 1e-11, atol 1e-13 (measured on the paper's cases): max ||q_tilde||
+# error relative to its max 9e-5 for q_tilde(0) = 0 at beta = 10, 7e-6 at beta = 2, 1e-8 for
+# q_tilde(0) = 5 deg; u_P, I_P within 3e-5 of their largest |value| in every decade window: far
+# inside the checks' 1 % and 5 %. Tighter costs more than the accuracy is worth: atol 1e-11 gave
+# the same errors (2.8e-5 at the zero case) but took 8x the steps on q_tilde(0) = [5, -5] deg at
+# beta = 10 (82,000, in 1 to 10 ms: local error tests on components near zero, at the round-off
+# of their computation); rtol 1e-11 there takes 17 million steps.
 RTOL = 1e-9
-ATOL = 1e-11
+ATOL = 1e-9
 
 
 def initial_state(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray, ref: Reference):
