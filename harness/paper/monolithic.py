@@ -26,7 +26,6 @@ from typing import Callable
 
 import casadi as ca
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from harness.paper.oya_reference import OyaReference
 from fmu_src.model import rled as model
@@ -103,6 +102,8 @@ def cvodes(f: ca.Function, z0: np.ndarray, ref, t_eval: np.ndarray) -> np.ndarra
 
 
 def radau(f: ca.Function, z0: np.ndarray, ref: Reference, t_eval: np.ndarray) -> np.ndarray:
+    from scipy.integrate import solve_ivp   # here: scipy.integrate alone takes 0.3 s to import
+
     def rhs(t: float, z: np.ndarray) -> np.ndarray:
         q_d, q_d_dot = ref(t)
         return np.array(f(z, q_d, q_d_dot)).ravel()

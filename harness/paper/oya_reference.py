@@ -29,6 +29,7 @@ Parameter dictionaries use the controller FMU's variable names (`beta`, `gamma_s
 from __future__ import annotations
 
 import decimal
+import math
 from dataclasses import dataclass
 from decimal import Decimal
 from functools import lru_cache
@@ -36,8 +37,6 @@ from typing import Mapping, Sequence, TypeVar
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
-import scipy.optimize
 
 from fmu_src.model.rled import PARAM_NAMES, numeric_functions
 
@@ -103,9 +102,9 @@ def rho_Pm(params: Mapping[str, float], n_grid: int = 4096) -> float:
     """rho_Pm_hat = min over q of the smallest eigenvalue of M_P_hat(q).
 
     M_P of a two-link arm depends on q2 only; q1 is fixed at 0. Method: numpy's symmetric
-    eigenvalue solver on a dense grid of n_grid points over one turn of q2, then Brent's bounded
-    minimisation (scipy.optimize.minimize_scalar) on the two grid cells around the best point,
-    to |dq2| < 1e-11 rad. lambda_min is smooth near its minimum, so the value error is round-off.
+    eigenvalue solver on a dense grid of n_grid points over one turn of q2, then a golden-section
+    search on the two grid cells around the best point, to |dq2| < 1e-11 rad. lambda_min is
+    smooth near its minimum, so the value error is round-off.
     """
     return _rho_Pm(tuple(nominal_vector(params)), n_grid)
 
@@ -125,9 +124,27 @@ def _rho_Pm(p_hat: tuple[float, ...], n_grid: int) -> float:
     def lam_min(x: float) -> float:
         return float(np.linalg.eigvalsh(np.array(mass([0.0, x], p), dtype=float))[0])
 
-    res = scipy.optimize.minimize_scalar(lam_min, bounds=(q2[k] - dq, q2[k] + dq), method="bounded",
-                                         options={"xatol": 1e-11})
-    return float(min(res.fun, lam[k]))
+    return float(min(golden_min(lam_min, q2[k] - dq, q2[k] + dq, 1e-11), lam[k]))
+
+
+def golden_min(f, a: float, b: float, xtol: float) -> float:  # noqa: ANN001
+    """min of a unimodal f on [a, b] by golden-section search, to an interval below xtol (the
+    least value seen; scipy.optimize's import alone took 0.2 s of every paper run)."""
+    r = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - r * (b - a), a + r * (b - a)
+    fc, fd = f(c), f(d)
+    best = min(fc, fd)
+    while b - a > xtol:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - r * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + r * (b - a)
+            fd = f(d)
+        best = min(best, fc, fd)
+    return best
 
 
 @dataclass(frozen=True)
@@ -250,13 +267,14 @@ class OyaReference:
     def exact_step(self, state: np.ndarray, q_tilde_held: Sequence[float], h: float) -> np.ndarray:
         """x(t + h) for q_tilde held over [t, t + h]: expm of the augmented per-joint system
         d/dt [s_e, Z, 1] = [[-gamma_e, 0, -gamma_e c qt], [1, 0, (c + 1) qt], [0, 0, 0]] [s_e, Z, 1]."""
+        from scipy.linalg import expm   # here: only the tests' exact steps need it
         qt = np.asarray(q_tilde_held, dtype=float)
         out = np.empty(2 * N_JOINTS)
         for i in range(N_JOINTS):
             M = np.array([[-self.gamma_e, 0.0, -self.gamma_e * self.c * qt[i]],
                           [1.0, 0.0, (self.c + 1.0) * qt[i]],
                           [0.0, 0.0, 0.0]]) * h
-            y = scipy.linalg.expm(M) @ np.array([state[i], state[N_JOINTS + i], 1.0])
+            y = expm(M) @ np.array([state[i], state[N_JOINTS + i], 1.0])
             out[i], out[N_JOINTS + i] = y[0], y[1]
         return out
 
