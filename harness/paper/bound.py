@@ -87,11 +87,12 @@ def _symbolic() -> dict[str, ca.Function]:
     }
 
 
-def sup_periodic(fun: Callable[[np.ndarray], np.ndarray], axes: list[np.ndarray], rounds: int = 24) -> float:
+def sup_periodic(fun: Callable[[np.ndarray], np.ndarray], axes: list[np.ndarray], rounds: int = 16) -> float:
     """sup of a smooth periodic fun (points (n, d) -> values (n,)): the best point of the grid
     `axes`, refined by a shrinking grid around the best point so far (7 points per axis over
-    +- one spacing, then the spacing / 3; one vectorised call per round, 3^-24 of the grid's
-    spacing after 24 rounds: a local Nelder-Mead made hundreds of scalar calls for the same)."""
+    +- one spacing, then the spacing / 3; one vectorised call per round, 3^-16 of the grid's
+    spacing (about 1e-9 rad) after 16 rounds: the paper's constants are then the same to 1e-15
+    as after 24; a local Nelder-Mead made hundreds of scalar calls for the same)."""
     mesh = np.meshgrid(*axes, indexing="ij")
     pts = np.stack([m.ravel() for m in mesh], axis=1)
     vals = np.asarray(fun(pts), dtype=float)

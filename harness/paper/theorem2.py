@@ -131,6 +131,11 @@ def _diag(d: dict[str, float], base: str) -> np.ndarray:
 
 
 
+def _difference(g: tuple[np.ndarray, np.ndarray], c: np.ndarray) -> np.ndarray:
+    """dg/dq - K_N K_N_hat^-1 dg_hat/dq at each point (the matrix of rho_gg1, (A2))."""
+    return g[0] - c[None, :, None] * g[1]
+
+
 @lru_cache(maxsize=16)
 def _model_bounds(p: tuple[float, ...], p_hat: tuple[float, ...]) -> ModelBounds:
     fn = _functions()
@@ -151,7 +156,7 @@ def _model_bounds(p: tuple[float, ...], p_hat: tuple[float, ...]) -> ModelBounds
         sups["rho_g1"][nm] = bound.sup_periodic(lambda q: matrix_norm(dg(q)[0], nm), joints)      # (P5)
         sups["rho_gg"][nm] = bound.sup_periodic(lambda q: matrix_norm(dg(q)[1], nm), joints)      # (A2)
         sups["rho_gg1"][nm] = bound.sup_periodic(                                  # (A2)
-            lambda q: matrix_norm(dg(q)[0] - c[None, :, None] * dg(q)[1], nm), joints)
+            lambda q: matrix_norm(_difference(dg(q), c), nm), joints)
         sups["rho_m1"][nm] = bound.sup_periodic(                                   # (P5)
             lambda z: matrix_norm(bound.evaluate(fn["Mdot"], z[:, :2], bound.units(z[:, 2]), np.array(p)), nm) / rho_Pm,
             bound.joint_axes(fn["Mdot"], list(p), bound.GRID // 4) + [np.linspace(0.0, np.pi, bound.ANGLE_GRID)])
