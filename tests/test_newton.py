@@ -3,6 +3,7 @@ agreement with the monolithic solution at macro steps hundreds of times h_lim.""
 from __future__ import annotations
 
 import ctypes
+import math
 from pathlib import Path
 
 import numpy as np
@@ -87,13 +88,48 @@ def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) ->
         keep = newton.FmuState(nm.P), newton.FmuState(nm.C)
         for s in keep:
             s.save()
+        jac = list(nm.jac)   # the master's own memory of the step: its Jacobians
         first = nm.macro_step(0.0, H, u.copy(), y)
         for s in keep:
             s.restore()
+        nm.jac = list(jac)
         second = nm.macro_step(0.0, H, u.copy(), y)
         assert first is not None and second is not None
         for a, b in zip(first, second):
             assert np.array_equal(a, b)
+        for s in keep:
+            s.free()
+    finally:
+        nm.free()
+        cp.free()
+
+
+def test_a_stale_jacobian_is_refreshed_and_the_step_converges_to_the_same_u(tmp_path: Path) -> None:
+    """A macro step starting from a wrong Jacobian (the last converged one is only a guess) still
+    converges, to the u of a start from finite differences within the Newton tolerance: the
+    residual stalls, the Jacobian is refreshed."""
+    plan = plans(tmp_path, 0.05, [10.0], ["caption"])[0]
+    cp = pair.initialise(plan, "_stale")
+    nm = newton.NewtonMaster(cp, plan.make_trajectory())
+    try:
+        y = nm.plant_outputs()
+        qd, qdd = nm.traj(0.0)
+        nm.C.slave.setReal(nm.c_in, [*y[2:4], *y[4:6], *qd, *qdd])
+        u = list(nm.C.slave.getReal(nm.c_out))[:2]
+        H = 20 * plan.h_lim
+        keep = newton.FmuState(nm.P), newton.FmuState(nm.C)
+        for s in keep:
+            s.save()
+        fresh = nm.macro_step(0.0, H, u, y)
+        evaluations = nm.counts.plant_steps
+        for s in keep:
+            s.restore()
+        nm.jac = [[[-5.0, 3.0], [2.0, 40.0]], None]   # nothing like I - dC/du
+        stale = nm.macro_step(0.0, H, u, y)
+        assert fresh is not None and stale is not None
+        assert nm.counts.plant_steps - evaluations > 3   # it had to refresh (2 evaluations) after stalling
+        scale = 1.0 + math.hypot(*fresh[0])
+        assert math.hypot(stale[0][0] - fresh[0][0], stale[0][1] - fresh[0][1]) <= 10 * newton.NEWTON_TOL * scale
         for s in keep:
             s.free()
     finally:
@@ -454,6 +490,7 @@ def test_the_rollback_of_an_attempt_restores_both_fmus_bitwise(tmp_path: Path) -
         first = nm.attempt(0.0, H, out[:2], y, M, ref, tol)
         assert first is not None and first[0] > 1.0    # 200 h_lim at beta = 10: far above the tolerance
         nm.restore_attempt()
+        nm.forget_attempt()   # the rejection's rollback of the master: its Jacobians as before the attempt
         redo = nm.attempt(0.0, H / 8, out[:2], y, M, ref, tol)
         again = nm2.attempt(0.0, H / 8, out2[:2], y2, newton.magnitudes(y2, out2, ref2), ref2, tol)
         assert redo is not None and redo == again
@@ -495,7 +532,6 @@ def _stiff_run(rtol: float, lam: float = 1e4, T: float = 1.0):  # noqa: ANN202
     return ts, ys, float(np.max(np.abs(ys - exact) / (1 + np.abs(exact)))), len(hs), rejections, np.array(hs)
 
 
-import math  # noqa: E402
 
 
 def test_the_step_controller_on_a_stiff_scalar_problem() -> None:

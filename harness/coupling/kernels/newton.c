@@ -22,6 +22,7 @@
 #include "newton.h"
 
 #include <math.h>
+#include <string.h>
 
 #include "layout.h"  /* generated from harness/system/layout.py: the columns of a row */
 #define NW_COLS LAYOUT_COLS
@@ -223,21 +224,27 @@ static int evaluate(const nw_config *c, nw_state *s, double t, double H, const d
 
 enum { MS_REJECTED = 0, MS_ACCEPTED = 1, MS_STATE = 2 };
 
-/* Newton on r(u) = u - C(u) over [t, t + H] from u_start, the plant's outputs y0 and the
- * reference ref0 at t; accepted: u, out, y1 of the converged u (both FMUs at t + H); rejected:
- * both FMUs back at t */
-static int macro_step(const nw_config *c, nw_state *s, double t, double H, const double u_start[2],
+/* Newton on r(u) = u - C(u) over [t, t + H] from the guess u_start, the plant's outputs y0 and
+ * the reference ref0 at t, with the last converged Jacobian of its kind (0 full step, 1 half
+ * step; Broyden-updated, refreshed by finite differences when missing or when the residual fell
+ * by less than c->refresh); accepted: u, out, y1 of the converged u (both FMUs at t + H);
+ * rejected: both FMUs back at t */
+static int macro_step(const nw_config *c, nw_state *s, int kind, double t, double H, const double u_start[2],
                       const double y0[6], const double ref0[4], const double ref1[4],
                       double u[2], double out[4], double y1[6])
 {
-    int rollback = 0, it, j, ev;
-    double scratch_out[4], scratch_y[6];
+    int rollback = 0, it, j, ev, valid = s->jac_valid[kind], have_step = 0;
+    double scratch_out[4], scratch_y[6], J[2][2], r_prev = -1.0, s0 = 0.0, s1 = 0.0;
+    for (j = 0; j < 2; j++) {
+        J[j][0] = s->jac[kind][j][0];
+        J[j][1] = s->jac[kind][j][1];
+    }
     u[0] = u_start[0];
     u[1] = u_start[1];
     if (state_save(c, s))
         return MS_STATE;
     for (it = 0; it < c->max_iter; it++) {
-        double r[2], J[2][2], det, st0, st1;
+        double r[2], rn, det, st0, st1;
         int failed = 0;
         s->newton_iterations++;
         ev = evaluate(c, s, t, H, u, y0, ref0, ref1, rollback, out, y1);
@@ -250,26 +257,44 @@ static int macro_step(const nw_config *c, nw_state *s, double t, double H, const
         r[1] = u[1] - out[1];
         if (!(isfinite(r[0]) && isfinite(r[1])))
             break;
-        if (norm2(r[0], r[1]) <= c->tol * (1.0 + norm2(u[0], u[1])))
-            return MS_ACCEPTED;
-        for (j = 0; j < 2; j++) {
-            const double du = c->fd_rel * (1.0 + fabs(u[j]));
-            double up[2];
-            up[0] = u[0];
-            up[1] = u[1];
-            up[j] = up[j] + du;
-            ev = evaluate(c, s, t, H, up, y0, ref0, ref1, 1, scratch_out, scratch_y);
-            if (ev == EV_STATE)
-                return MS_STATE;
-            if (ev == EV_FMU) {
-                failed = 1;
-                break;
+        rn = norm2(r[0], r[1]);
+        if (rn <= c->tol * (1.0 + norm2(u[0], u[1]))) {
+            for (j = 0; j < 2; j++) {
+                s->jac[kind][j][0] = J[j][0];
+                s->jac[kind][j][1] = J[j][1];
             }
-            J[0][j] = ((up[0] - scratch_out[0]) - r[0]) / du;
-            J[1][j] = ((up[1] - scratch_out[1]) - r[1]) / du;
+            s->jac_valid[kind] = valid;
+            return MS_ACCEPTED;
         }
-        if (failed)
-            break;
+        if (valid && have_step && s0 * s0 + s1 * s1 > 0.0) {  /* Broyden: J += r s^T / (s^T s), s the last step */
+            const double ss = s0 * s0 + s1 * s1;
+            J[0][0] = J[0][0] + r[0] * s0 / ss;
+            J[0][1] = J[0][1] + r[0] * s1 / ss;
+            J[1][0] = J[1][0] + r[1] * s0 / ss;
+            J[1][1] = J[1][1] + r[1] * s1 / ss;
+        }
+        if (!valid || (r_prev >= 0.0 && rn > c->refresh * r_prev)) {
+            for (j = 0; j < 2; j++) {
+                const double du = c->fd_rel * (1.0 + fabs(u[j]));
+                double up[2];
+                up[0] = u[0];
+                up[1] = u[1];
+                up[j] = up[j] + du;
+                ev = evaluate(c, s, t, H, up, y0, ref0, ref1, 1, scratch_out, scratch_y);
+                if (ev == EV_STATE)
+                    return MS_STATE;
+                if (ev == EV_FMU) {
+                    failed = 1;
+                    break;
+                }
+                J[0][j] = ((up[0] - scratch_out[0]) - r[0]) / du;
+                J[1][j] = ((up[1] - scratch_out[1]) - r[1]) / du;
+            }
+            if (failed)
+                break;
+            valid = 1;
+        }
+        r_prev = rn;
         det = J[0][0] * J[1][1] - J[0][1] * J[1][0];
         if (det == 0.0)
             break;
@@ -277,9 +302,13 @@ static int macro_step(const nw_config *c, nw_state *s, double t, double H, const
         st1 = (J[0][0] * r[1] - J[1][0] * r[0]) / det;
         if (!(isfinite(st0) && isfinite(st1)))
             break;
+        s0 = -st0;
+        s1 = -st1;
+        have_step = 1;
         u[0] = u[0] - st0;
         u[1] = u[1] - st1;
     }
+    s->jac_valid[kind] = 0;
     if (state_restore(c, s))
         return MS_STATE;
     s->rollbacks++;
@@ -389,6 +418,14 @@ static int control(const nw_config *c, nw_state *s, double H, double err, double
 
 enum { AT_FAILED = 0, AT_DONE = 1, AT_STATE = 2, AT_REF = 3 };
 
+/* the Jacobians back to the start of the attempt (a rejected or failed attempt leaves none of
+ * its own behind: the redone step is that of a run that never tried it) */
+static void forget_attempt(nw_state *s)
+{
+    memcpy(s->jac, s->jac_attempt, sizeof s->jac);
+    memcpy(s->jac_valid, s->jac_valid_attempt, sizeof s->jac_valid);
+}
+
 /* one error-controlled attempt over [t, t + H] (NewtonMaster.attempt): *err, the halves' ends
  * (u, out, y, ref) in um/om/ym/rm (t + H/2) and u1/o1/y1/r1 (t + H), both FMUs at t + H */
 static int attempt(const nw_config *c, nw_state *s, double t, double H, double *err,
@@ -397,32 +434,49 @@ static int attempt(const nw_config *c, nw_state *s, double t, double H, double *
 {
     const double t1 = t + H;
     const double t_mid = t + H / 2.0;
-    double ub[2], ob[4], yb[6];
+    double ub[2], ob[4], yb[6], g[2];
     int rc;
     if (ref_at2(c, t_mid, t1, rm, r1))
         return AT_REF;
     if (states_save(c, s, &s->attempt_plant, &s->attempt_ctrl))
         return AT_STATE;
-    rc = macro_step(c, s, t, H, s->u, s->y, s->ref, r1, ub, ob, yb);
+    memcpy(s->jac_attempt, s->jac, sizeof s->jac);
+    memcpy(s->jac_valid_attempt, s->jac_valid, sizeof s->jac_valid);
+    /* the guesses: u extrapolated from the accepted point before t; the halves from the full
+     * step's u (its midpoint with u(t), and itself) */
+    g[0] = s->u[0];
+    g[1] = s->u[1];
+    if (s->have_prev) {
+        g[0] = s->u[0] + H * ((s->u[0] - s->u_prev[0]) / (t - s->t_prev));
+        g[1] = s->u[1] + H * ((s->u[1] - s->u_prev[1]) / (t - s->t_prev));
+    }
+    rc = macro_step(c, s, 0, t, H, g, s->y, s->ref, r1, ub, ob, yb);
     if (rc == MS_STATE)
         return AT_STATE;
-    if (rc == MS_REJECTED)
+    if (rc == MS_REJECTED) {
+        forget_attempt(s);
         return AT_FAILED;
+    }
     if (states_restore(c, s, s->attempt_plant, s->attempt_ctrl))
         return AT_STATE;
     s->rollbacks++;
-    rc = macro_step(c, s, t, H / 2.0, s->u, s->y, s->ref, rm, um, om, ym);
+    g[0] = (s->u[0] + ub[0]) / 2.0;
+    g[1] = (s->u[1] + ub[1]) / 2.0;
+    rc = macro_step(c, s, 1, t, H / 2.0, g, s->y, s->ref, rm, um, om, ym);
     if (rc == MS_STATE)
         return AT_STATE;
-    if (rc == MS_REJECTED)
+    if (rc == MS_REJECTED) {
+        forget_attempt(s);
         return AT_FAILED;
-    rc = macro_step(c, s, t_mid, t1 - t_mid, um, ym, rm, r1, u1, o1, y1);
+    }
+    rc = macro_step(c, s, 1, t_mid, t1 - t_mid, ub, ym, rm, r1, u1, o1, y1);
     if (rc == MS_STATE)
         return AT_STATE;
     if (rc == MS_REJECTED) {
         if (states_restore(c, s, s->attempt_plant, s->attempt_ctrl))
             return AT_STATE;
         s->rollbacks++;
+        forget_attempt(s);
         return AT_FAILED;
     }
     *err = error_norm(c, s, yb, ob, y1, o1, r1);
@@ -491,7 +545,7 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             if (ref_at(c, t + Hs, r1))
                 rc = AT_REF;
             else {
-                rc = macro_step(c, s, t, Hs, s->u, s->y, s->ref, r1, u1, o1, y1);
+                rc = macro_step(c, s, 0, t, Hs, s->u, s->y, s->ref, r1, u1, o1, y1);
                 rc = rc == MS_STATE ? AT_STATE : rc == MS_REJECTED ? AT_FAILED : AT_DONE;
             }
         } else
@@ -540,6 +594,7 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             }
             s->rollbacks++;
             s->rejections++;
+            forget_attempt(s);
             if (s->rejections_in_a_row >= c->max_rejections) {
                 s->err_t = t;
                 s->err_H = Hs;
@@ -560,6 +615,10 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             }
             n++;
             fade(s, ym, om, rm, t, t_mid);
+            s->have_prev = 1;
+            s->t_prev = t_mid;
+            s->u_prev[0] = um[0];
+            s->u_prev[1] = um[1];
             if (accept(s, t_mid, t1 - t_mid, t1, u1, o1, y1, r1, rows + (size_t)n * NW_COLS)) {
                 n++;
                 s->err_t = s->t;

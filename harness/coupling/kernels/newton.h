@@ -70,6 +70,10 @@ typedef struct {
     double safety, fac_min, fac_max;
     int max_rejections;
     long long force_reject;    /* the attempt whose error estimate is taken as infinite (-1: none) */
+    /* Jacobian reuse: a macro step starts from the last converged Jacobian of its kind (full
+     * step, half step), Broyden-updated; refreshed by finite differences when it has none or
+     * the residual fell by less than this factor in an iteration */
+    double refresh;
 } nw_config;
 
 /* nw_run's status (and nw_state.error) */
@@ -106,6 +110,14 @@ typedef struct {
     /* the failure (status >= 2) */
     int error, err_fmu, err_call;   /* err_fmu: 0 plant, 1 controller */
     double err_t, err_H;
+    /* the last converged Jacobians of r(u) (kind 0: a full step, 1: a half step) and whether
+     * they are there; the accepted point before t (t_prev, u_prev), for the predictor */
+    double jac[2][2][2];
+    int jac_valid[2];
+    double jac_attempt[2][2][2];   /* the Jacobians at the start of the attempt: a rejected or failed */
+    int jac_valid_attempt[2];      /* attempt leaves nothing behind */
+    int have_prev;
+    double t_prev, u_prev[2];
 } nw_state;
 
 /* Continue the run: accepted macro steps as rows of 16 doubles (harness.results.COLUMNS) into

@@ -44,7 +44,7 @@ class nw_config(ctypes.Structure):
                 ("ref", _V), ("ref_cap", ctypes.c_longlong), ("ref_eval", _V),
                 ("controlled", ctypes.c_int), ("rtol", ctypes.c_double), ("atol", ctypes.c_double * 8),
                 ("safety", ctypes.c_double), ("fac_min", ctypes.c_double), ("fac_max", ctypes.c_double),
-                ("max_rejections", ctypes.c_int), ("force_reject", ctypes.c_longlong)]
+                ("max_rejections", ctypes.c_int), ("force_reject", ctypes.c_longlong), ("refresh", ctypes.c_double)]
 
 
 D, LL = ctypes.c_double, ctypes.c_longlong
@@ -58,7 +58,9 @@ class nw_state(ctypes.Structure):
                 ("plant_steps", LL), ("controller_steps", LL), ("rollbacks", LL), ("newton_iterations", LL),
                 ("macro_steps", LL), ("halvings_total", LL), ("rejections", LL), ("peak", D), ("t_peak", D),
                 ("error", ctypes.c_int), ("err_fmu", ctypes.c_int), ("err_call", ctypes.c_int),
-                ("err_t", D), ("err_H", D)]
+                ("err_t", D), ("err_H", D), ("jac", D * 8), ("jac_valid", ctypes.c_int * 2),
+                ("jac_attempt", D * 8), ("jac_valid_attempt", ctypes.c_int * 2),
+                ("have_prev", ctypes.c_int), ("t_prev", D), ("u_prev", D * 2)]
 
 
 ROLES = ("get", "set", "step", "get_state", "set_state", "free_state")   # harness.system.fmu.FMI_FUNCTIONS
@@ -89,10 +91,11 @@ class Kernel:
 
     def __init__(self, plant: Any, ctrl: Any, vrs: dict[str, list[int]], T: float, h_max: float,
                  tol: float, fd_rel: float, max_iter: int, max_halvings: int, ref_table: Any,
-                 ref_eval: Any, control: dict[str, Any] | None = None) -> None:
+                 ref_eval: Any, control: dict[str, Any] | None = None, refresh: float = 0.25) -> None:
         """plant, ctrl: harness.system.fmu.Fmu (FMI 2.0 or 3.0); vrs: vr_pout, vr_pu, vr_cin, vr_cout,
         vr_cder (the controller's Fmu.input_derivative_vrs), der_order;
         ref_table: a C-contiguous float64 array (cap >= 2, 5); ref_eval(n) -> 0 (a REF_EVAL);
+        refresh: the Jacobian is refreshed when the residual fell by less than this factor;
         control: the error control (rtol, atol (8), safety, fac_min, fac_max, max_rejections,
         force_reject), None for fixed steps."""
         self.lib = library()
@@ -100,7 +103,7 @@ class Kernel:
         c.plant, c.ctrl = fmu_functions(plant), fmu_functions(ctrl)
         for k, v in vrs.items():
             getattr(c, k)[:] = v
-        c.T, c.h_max, c.tol, c.fd_rel = T, h_max, tol, fd_rel
+        c.T, c.h_max, c.tol, c.fd_rel, c.refresh = T, h_max, tol, fd_rel, refresh
         c.max_iter, c.max_halvings = max_iter, max_halvings
         if not (ref_table.flags["C_CONTIGUOUS"] and ref_table.dtype == "float64" and ref_table.ndim == 2
                 and ref_table.shape[0] >= 2 and ref_table.shape[1] == 5):
