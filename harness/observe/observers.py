@@ -231,8 +231,7 @@ class TimeRecorder(Recorder):
             elif tk - self.last >= self.dt or tk >= self.grow * self.last:
                 keep = True
             else:
-                keep = xs is not None and prev is not None and any(
-                    abs(a - b) > MOVE * max(abs(a), abs(b)) for a, b in zip(xs[j], prev))
+                keep = xs is not None and prev is not None and _moved(xs[j], prev)
             if keep:
                 sel.append(j)
                 self.last = tk
@@ -246,6 +245,18 @@ class TimeRecorder(Recorder):
 
 
 MOVING = ("u_P[1]", "u_P[2]", "I_P[1]", "I_P[2]")   # the signals of TimeRecorder's MOVE rule
+
+
+def _moved(x: list[float], last: list[float]) -> bool:
+    """Whether a signal of x differs from last by more than MOVE times the larger |value| (a
+    plain loop: this runs for every macro step of a Newton run, a generator cost 5 % of it)."""
+    for a, b in zip(x, last):
+        d = a - b
+        m = a if a >= 0.0 else -a
+        mb = b if b >= 0.0 else -b
+        if (d if d >= 0.0 else -d) > MOVE * (m if m >= mb else mb):
+            return True
+    return False
 
 
 def time_rule(t: np.ndarray, T: float, max_rows: int, max_dt: float, log_per_decade: int,
