@@ -161,7 +161,7 @@ def test_joint_dependence_leaves_out_only_the_angles_a_function_does_not_depend_
     """M, B and dM/dq of the two-link arm are invariant under q1, its gravity Jacobian is not; a
     function that changes with q1 by a part in 1e9 keeps its q1 grid (the sup would miss it)."""
     p = model.param_vector(dict(PAPER_TRUE))
-    fn = bound._symbolic()
+    fn = bound.model_functions()
     assert bound.joint_dependence(fn["M"], p) == (False, True)
     assert bound.joint_dependence(fn["Bxy"], p) == (False, True)
     assert bound.joint_dependence(fn["f"], p) == (False, True)

@@ -185,7 +185,8 @@ def run_loop(d: Path, target: str, fmi: int) -> list[list[float]]:
             missing_tool("the aarch64 C library (/usr/aarch64-linux-gnu)")
         cmd = ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu", str(d / "loop_aarch64")]
     else:
-        wine = shutil.which("wine") or shutil.which("wine64")
+        # Debian's wine64 package puts its loader in /usr/lib/wine (/usr/bin/wine comes with "wine")
+        wine = shutil.which("wine") or shutil.which("wine64") or shutil.which("wine64", path="/usr/lib/wine")
         if wine is None:
             missing_tool("wine64")
         env |= {"WINEPREFIX": str(d / "wineprefix"), "WINEDEBUG": "-all"}

@@ -226,14 +226,14 @@ def test_legal_parameters_never_give_unstable_integration(make_fmu: Callable[...
                                                           "K_PN[1]": 500.0, "K_e[2]": 500.0, "K_PN[2]": 500.0}],
                          ids=["paper", "paper_largest_h_max", "fast_motors"])
 def test_the_substep_bound_by_hand(make_fmu: Callable[..., FmuLike], params: dict[str, float]) -> None:
-    """h_substep = min(h_max, 0.05 / max_i(R/L, sqrt(K_e K_PN / (L rho_Pm)))), rho_Pm of the
+    """h_substep = min(h_max, 0.1 / max_i(R/L, sqrt(K_e K_PN / (L rho_Pm)))), rho_Pm of the
     textbook arm's inertia matrix on a dense q2 grid."""
     p = dict(PAPER_TRUE, **{k: v for k, v in params.items() if k in PAPER_TRUE})
     arm = TextbookArm(p)
     rho = min(np.linalg.eigvalsh(arm.mass(np.array([0.0, q2])))[0] for q2 in np.linspace(0, 2 * np.pi, 3601))
     rate = max(max(p[f"R[{i}]"] / p[f"L[{i}]"], np.sqrt(p[f"K_e[{i}]"] * p[f"K_PN[{i}]"] / (p[f"L[{i}]"] * rho)))
                for i in (1, 2))
-    want = min(params.get("h_max", 1e-4), 0.05 / rate)
+    want = min(params.get("h_max", 1e-3), 0.1 / rate)
     f = make_fmu("plant")
     initialize(f, params)
     assert f.get(["h_substep"])[0] == pytest.approx(want, rel=1e-4)

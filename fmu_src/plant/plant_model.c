@@ -20,9 +20,10 @@
 /* RK4 is stable for |lambda h| < 2.78. With the inputs held, each motor's armature and its joint
  * form lambda^2 + (R/L) lambda + K_e K_PN / (L m) = 0 (m >= rho_Pm, the least eigenvalue of M_P
  * over q), so |lambda| <= max(R/L, sqrt(K_e K_PN / (L rho_Pm))): a sub-step never exceeds this
- * fraction of 1/|lambda| whatever h_max says (accuracy, not only stability). For the paper's arm
- * R/L binds (385 /s against 121 /s). */
-#define RK4_STEP_PER_TAU 0.05
+ * fraction of 1/|lambda| whatever h_max says (accuracy, not only stability: RK4's local error is
+ * about (lambda h)^5 / 120, 1e-7 of the mode at 0.1). For the paper's arm R/L binds (385 /s
+ * against 121 /s): 2.6e-4 s. */
+#define RK4_STEP_PER_TAU 0.1
 /* q2 points of the sweep for M_P (it depends on q2 only) */
 #define MASS_SWEEP 720
 /* How often the sub-step loop looks for a non-finite state, so a blow-up stops early. */

@@ -106,19 +106,24 @@ def map_tasks(c: Any, fn: Callable[..., Any], tasks: list[Any], shared: tuple[An
     A worker that dies usually has its tasks rescheduled by the scheduler (retries=2). When the
     scheduler instead gives a task up (the client's future cancelled, "already forgotten", seen
     when a worker is killed just as its result was ready; or KilledWorker), the task is
-    submitted again under a new key, RESUBMITS times at most: tasks are pure functions of their
-    arguments and on_result runs once per task, so nothing is lost or written twice."""
+    submitted again under a new key, RESUBMITS times at most, with the shared data scattered
+    again (once per loss): tasks are pure functions of their arguments and on_result runs once
+    per task, so nothing is lost or written twice."""
     from distributed import KilledWorker, as_completed
     from distributed.client import FutureCancelledError
     if not tasks:
         return
-    scattered = [c.scatter(x, broadcast=True, hash=False) for x in shared]
-    futures: dict[Any, tuple[Any, int]] = {}
+    # the shared data, scattered again (a new generation) when a task was given up: the workers
+    # that held it may be gone with it ("lost dependencies": the scatter reached only the
+    # workers connected at that moment, and the one that was killed held the only copy)
+    scattered: list[Any] = [c.scatter(x, broadcast=True, hash=False) for x in shared]
+    generation = 0
+    futures: dict[Any, tuple[Any, int, int]] = {}
 
     def submit(t: Any, attempt: int) -> Any:
         k = key(t) if attempt == 0 else f"{key(t)}-again{attempt}"
         f = c.submit(fn, t, *scattered, key=k, pure=False, retries=2)
-        futures[f] = (t, attempt)
+        futures[f] = (t, attempt, generation)
         return f
 
     for t in tasks:
@@ -126,12 +131,15 @@ def map_tasks(c: Any, fn: Callable[..., Any], tasks: list[Any], shared: tuple[An
     ac = as_completed(list(futures))
     try:
         for f in ac:
-            t, attempt = futures.pop(f)
+            t, attempt, gen = futures.pop(f)
             try:
                 res = f.result()
             except (FutureCancelledError, KilledWorker):
                 if attempt >= RESUBMITS:
                     raise
+                if gen == generation:
+                    scattered = [c.scatter(x, broadcast=True, hash=False) for x in shared]
+                    generation += 1
                 ac.add(submit(t, attempt + 1))
                 continue
             finally:

@@ -62,10 +62,12 @@ class Task:
     theorem2: bool
 
 
-def plan_of(spec: Any, values: list[float] | tuple[float, ...], beta: float, plant: Path, controller: Path) -> Any:
+def plan_of(spec: Any, values: list[float] | tuple[float, ...], beta: float, plant: Path, controller: Path,
+            prepared: bool = True) -> Any:
     d = spec.scenario(list(values), beta)
     scen = from_dict(d, "campaign", Path(spec.base_dir) if spec.base_dir else None)
-    return planning.make_plans(scen, Path(tempfile.gettempdir()), plant, controller, coupling=spec.coupling)[0]
+    return planning.make_plans(scen, Path(tempfile.gettempdir()), plant, controller, coupling=spec.coupling,
+                               prepared=prepared)[0]
 
 
 def metrics(sim: Simulated) -> dict[str, Any]:
@@ -125,8 +127,8 @@ def one_run(spec: Any, values: tuple[float, ...], beta: float, plant: Path, cont
     """(record, simulated or None, plan or None): status ok, diverged or failed with its reason."""
     plan = None
     try:
-        plan = plan_of(spec, values, beta, plant, controller)
-        sim = simulate(plan)
+        plan = plan_of(spec, values, beta, plant, controller, prepared=False)
+        sim = simulate(plan, pair=planning.prepare_pair(plan))   # one initialisation for both
     except DivergenceError as exc:
         return {"status": "diverged", "reason": one_line(exc)}, None, plan
     except (MasterError, ScenarioError) as exc:

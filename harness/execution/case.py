@@ -44,12 +44,13 @@ def observers(plan: CasePlan, cp: Coupled, progress: Callable[[float], None] | N
 
 
 def simulate(plan: CasePlan, progress: Callable[[float], None] | None = None,
-             record_every_step: bool = False, **run_options: Any) -> Simulated:
+             record_every_step: bool = False, pair: Coupled | None = None, **run_options: Any) -> Simulated:
     """Run one case; the recorded rows and the summary entry (without writing anything).
-    run_options: passed to the scheme's run (a test's block_hook)."""
+    pair: the pair planning.prepare_pair initialised for this plan (run from it and freed),
+    else a new one; run_options: passed to the scheme's run (a test's block_hook)."""
     sch = coupling.scheme(plan.coupling)
     t_wall = time.perf_counter()
-    cp = initialise(plan, f"_{plan.index}")
+    cp = initialise(plan, f"_{plan.index}") if pair is None else pair
     try:
         h_lim = sch.limit(cp)
         if abs(h_lim - plan.h_lim) > 1e-12 * plan.h_lim:

@@ -13,7 +13,7 @@ from harness import coupling as registry
 from harness.execution.scenario import Scenario, case_name
 from harness.system import trajectory as trajmod
 from harness.system.errors import InputError
-from harness.system.pair import initialise
+from harness.system.pair import Coupled, initialise
 from harness.system.plan import CasePlan
 
 DEG = math.pi / 180.0
@@ -21,9 +21,10 @@ DEG = math.pi / 180.0
 
 def make_plans(scenario: Scenario, out_dir: Path, plant_path: str | Path, controller_path: str | Path,
                trajectory_file: str | None = None, coupling: str | None = None,
-               loop: str | None = None) -> list[CasePlan]:
+               loop: str | None = None, prepared: bool = True) -> list[CasePlan]:
     """coupling: a registered scheme (else the scenario's step.coupling, else the default);
-    loop: "c" (default: the C kernel) or "python" (the reference loop); else $HARNESS_LOOP."""
+    loop: "c" (default: the C kernel) or "python" (the reference loop); else $HARNESS_LOOP;
+    prepared False: the plans without their step policy (prepare_pair() of each is the caller's)."""
     d = scenario.data
     name = coupling or d["step"].get("coupling") or registry.DEFAULT
     registry.scheme(name)
@@ -64,17 +65,27 @@ def make_plans(scenario: Scenario, out_dir: Path, plant_path: str | Path, contro
                 allow_unstable=d["step"]["allow_unstable"], max_rows=d["recording"]["max_rows"],
                 max_dt=d["recording"]["max_dt"], log_per_decade=d["recording"]["log_per_decade"],
                 csv=str(Path(out_dir) / f"{cname}.csv"), coupling=name, loop=loop, step=dict(d["step"])))
-    for plan in plans:
-        prepare(plan)
+    if prepared:
+        for plan in plans:
+            prepare(plan)
     return plans
 
 
 def prepare(plan: CasePlan) -> CasePlan:
     """The scheme's step policy for the plan (initialises the FMUs once)."""
+    prepare_pair(plan).free()
+    return plan
+
+
+def prepare_pair(plan: CasePlan) -> Coupled:
+    """The scheme's step policy for the plan, and the initialised pair it was computed on (the
+    caller's: a run in the same process can start from it, case.simulate(plan, pair=...), instead
+    of initialising the FMUs a second time)."""
     cp = initialise(plan, "_plan")
     try:
         plan.gamma_I, plan.warnings = cp.gamma_I, list(cp.warnings)
         registry.scheme(plan.coupling).plan(plan, cp)
-    finally:
+    except BaseException:
         cp.free()
-    return plan
+        raise
+    return cp

@@ -64,7 +64,9 @@ class BoundConstants:
 
 
 @lru_cache(maxsize=1)
-def _symbolic() -> dict[str, ca.Function]:
+def model_functions() -> dict[str, ca.Function]:
+    """The model's functions the sups are taken of: M(q, p), dg/dq(q, p), B(q, x) y and
+    f(q, a, b) (the module docstring)."""
     s = model.make_symbols()
     M = model.mass_matrix(s)
     g = model.gravity(s)
@@ -182,7 +184,7 @@ def _bilinear_norms(f: ca.Function, p: list[float], pts: np.ndarray) -> np.ndarr
 
 def min_eig_mass(p: list[float]) -> float:
     """rho_Pm = min over q of lambda_min(M_P(q))."""
-    M = _symbolic()["M"]
+    M = model_functions()["M"]
     return -sup_periodic(lambda pts: -np.linalg.eigvalsh(_batch(M, p, pts))[:, 0], joint_axes(M, p, GRID))
 
 
@@ -190,7 +192,7 @@ def min_eig_mass(p: list[float]) -> float:
 def _model_sups(p: tuple[float, ...]) -> tuple[float, float, float, float, float]:
     """(rho_Pm, rho_m, rho_b, rho_f, rho_g1) of the model at parameter vector p: all but rho_d1,
     which comes from the trajectory (the cache serves every case of one plant)."""
-    fn = _symbolic()
+    fn = model_functions()
     pl = list(p)
     rho_Pm = min_eig_mass(pl)
     rho_m = sup_periodic(lambda pts: np.linalg.eigvalsh(_batch(fn["M"], pl, pts))[:, -1],
@@ -221,7 +223,7 @@ def initial_lyapunov(plant: dict[str, float], q0: np.ndarray, q_tilde0: np.ndarr
     that does not start at rest, s(0) = q_tilde(0) - q_d_dot(0)/beta (8) and
     s_tilde(0) = -q_d_dot(0)/beta (s_hat(0) = q_tilde(0) still)."""
     p = model.param_vector(plant)
-    M = np.array(_symbolic()["M"](q0, p)) / consts.rho_Pm
+    M = np.array(model_functions()["M"](q0, p)) / consts.rho_Pm
     L = np.diag([plant["L[1]"], plant["L[2]"]])
     qt = np.asarray(q_tilde0, dtype=float)
     s0 = qt - np.asarray(q_d_dot0, dtype=float) / beta
