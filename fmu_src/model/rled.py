@@ -13,6 +13,7 @@ actuator inertia J is added on the diagonal of M_P; the end-effector is a point 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import casadi as ca
 
@@ -151,7 +152,14 @@ def functions(merged: bool = True) -> dict[str, ca.Function]:
 
 
 def numeric_functions() -> dict[str, ca.Function]:
-    """The model for Python users (harness, tests), plus the Coriolis matrix."""
+    """The model for Python users (harness, tests), plus the Coriolis matrix (built once per
+    process: a monolithic reference asked for it twice a case, 0.08 s each; a new dict of the
+    same immutable functions each call)."""
+    return dict(_numeric_functions())
+
+
+@lru_cache(maxsize=1)
+def _numeric_functions() -> dict[str, ca.Function]:
     fs = functions()
     s = make_symbols()
     fs["rled_coriolis"] = ca.Function("rled_coriolis", [s.q, s.q_dot, s.p], [coriolis_matrix(s)],
