@@ -63,3 +63,21 @@ def test_a_forked_child_leaves_the_parents_extraction(plant_path: Path) -> None:
     out = subprocess.run([sys.executable, "-c", code, str(plant_path)], cwd=ROOT, capture_output=True, text=True,
                          check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert out.stdout.strip() == "True"
+
+
+def test_a_killed_process_extraction_is_swept_by_the_next_process(plant_path: Path) -> None:
+    """A process killed after its extraction leaves its folder; the next process that extracts an
+    FMU removes it, and keeps the folder of a process still running (this one's)."""
+    code = ("import os, sys; from harness.system import fmu; print(fmu.extracted(sys.argv[1]), flush=True); "
+            "os.kill(os.getpid(), 9)")
+    out = subprocess.run([sys.executable, "-c", code, str(plant_path)], cwd=ROOT, capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    stale = Path(out.stdout.strip())
+    assert out.returncode == -9 and stale.is_dir()
+    mine = fmu_mod.extracted(plant_path)
+    code = ("import sys; from harness.system import fmu; print(fmu.sweep_stale_extractions())")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert int(out.stdout) >= 1
+    assert not stale.exists()
+    assert mine.is_dir()

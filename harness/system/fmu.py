@@ -404,12 +404,39 @@ def model_description(path: str | Path) -> Any:
     return _checked_description(str(p.resolve()), st.st_size, st.st_mtime_ns)
 
 
+EXTRACT_PREFIX = "harness-fmu-"   # + the extracting process's pid + "-"
+
+
+@lru_cache(maxsize=1)
+def sweep_stale_extractions() -> int:
+    """Remove the extraction folders of processes that no longer run (a killed worker's: a normal
+    exit removes its own); once per process, before its first extraction. The number removed."""
+    n = 0
+    for d in Path(tempfile.gettempdir()).glob(EXTRACT_PREFIX + "*-*"):
+        try:
+            pid = int(d.name[len(EXTRACT_PREFIX):].split("-", 1)[0])
+        except ValueError:
+            continue
+        try:
+            os.kill(pid, 0)
+            continue            # alive (or another user's: PermissionError below)
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        n += 1
+    return n
+
+
 @lru_cache(maxsize=8)
 def _extracted(path: str, size: int, mtime_ns: int) -> Path:
     """One version of an FMU file, extracted once per process (a campaign's worker loads the
     same two FMUs for every run: unzipping all five platforms' binaries was 26 ms a run). The
-    folder is removed when the process that made it exits (not by a forked child)."""
-    where = Path(tempfile.mkdtemp(prefix="harness-fmu-"))
+    folder is removed when the process that made it exits (not by a forked child), or by a later
+    process when it was killed (sweep_stale_extractions)."""
+    sweep_stale_extractions()
+    where = Path(tempfile.mkdtemp(prefix=f"{EXTRACT_PREFIX}{os.getpid()}-"))
     try:
         with zipfile.ZipFile(path) as z:
             z.extractall(where)
