@@ -67,7 +67,8 @@ def test_a_forked_child_leaves_the_parents_extraction(plant_path: Path) -> None:
 
 def test_a_killed_process_extraction_is_swept_by_the_next_process(plant_path: Path) -> None:
     """A process killed after its extraction leaves its folder; the next process that extracts an
-    FMU removes it, and keeps the folder of a process still running (this one's)."""
+    FMU removes it (the folder's lock died with its process), and keeps the folder of a process
+    still running (this one's, whose lock is held)."""
     code = ("import os, sys; from harness.system import fmu; print(fmu.extracted(sys.argv[1]), flush=True); "
             "os.kill(os.getpid(), 9)")
     out = subprocess.run([sys.executable, "-c", code, str(plant_path)], cwd=ROOT, capture_output=True, text=True,

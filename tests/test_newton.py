@@ -2,6 +2,7 @@
 agreement with the monolithic solution at macro steps hundreds of times h_lim."""
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import math
 from pathlib import Path
@@ -75,33 +76,41 @@ def test_the_newton_master_matches_the_monolithic_solution(tmp_path: Path) -> No
         assert c["plant_steps"] * 5 < plan.n_steps, c
 
 
-def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) -> None:
-    plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
-    cp = pair.initialise(plan, "_rb")
+@contextlib.contextmanager
+def at_start(plan: CasePlan, suffix: str):  # noqa: ANN201
+    """A Newton master on a fresh pair at t = 0: (master, plant outputs, controller u_P, the FMU
+    states saved there), freed afterwards."""
+    cp = pair.initialise(plan, suffix)
     nm = newton.NewtonMaster(cp, plan.make_trajectory())
+    keep = newton.FmuState(nm.P), newton.FmuState(nm.C)
     try:
         y = nm.plant_outputs()
         qd, qdd = nm.traj(0.0)
         nm.C.slave.setReal(nm.c_in, [*y[2:4], *y[4:6], *qd, *qdd])
-        u = np.array(nm.C.slave.getReal(nm.c_out))[:2]
-        H = 20 * plan.h_lim
-        keep = newton.FmuState(nm.P), newton.FmuState(nm.C)
+        u = list(nm.C.slave.getReal(nm.c_out))[:2]
         for s in keep:
             s.save()
+        yield nm, y, u, keep
+    finally:
+        for s in keep:
+            s.free()
+        nm.free()
+        cp.free()
+
+
+def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) -> None:
+    plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
+    with at_start(plan, "_rb") as (nm, y, u, keep):
+        H = 20 * plan.h_lim
         jac = list(nm.jac)   # the master's own memory of the step: its Jacobians
-        first = nm.macro_step(0.0, H, u.copy(), y)
+        first = nm.macro_step(0.0, H, u, y)
         for s in keep:
             s.restore()
         nm.jac = list(jac)
-        second = nm.macro_step(0.0, H, u.copy(), y)
+        second = nm.macro_step(0.0, H, u, y)
         assert first is not None and second is not None
         for a, b in zip(first, second):
             assert np.array_equal(a, b)
-        for s in keep:
-            s.free()
-    finally:
-        nm.free()
-        cp.free()
 
 
 def test_a_stale_jacobian_is_refreshed_and_the_step_converges_to_the_same_u(tmp_path: Path) -> None:
@@ -109,17 +118,8 @@ def test_a_stale_jacobian_is_refreshed_and_the_step_converges_to_the_same_u(tmp_
     converges, to the u of a start from finite differences within the Newton tolerance: the
     residual stalls, the Jacobian is refreshed."""
     plan = plans(tmp_path, 0.05, [10.0], ["caption"])[0]
-    cp = pair.initialise(plan, "_stale")
-    nm = newton.NewtonMaster(cp, plan.make_trajectory())
-    try:
-        y = nm.plant_outputs()
-        qd, qdd = nm.traj(0.0)
-        nm.C.slave.setReal(nm.c_in, [*y[2:4], *y[4:6], *qd, *qdd])
-        u = list(nm.C.slave.getReal(nm.c_out))[:2]
+    with at_start(plan, "_stale") as (nm, y, u, keep):
         H = 20 * plan.h_lim
-        keep = newton.FmuState(nm.P), newton.FmuState(nm.C)
-        for s in keep:
-            s.save()
         fresh = nm.macro_step(0.0, H, u, y)
         evaluations = nm.counts.plant_steps
         for s in keep:
@@ -130,11 +130,6 @@ def test_a_stale_jacobian_is_refreshed_and_the_step_converges_to_the_same_u(tmp_
         assert nm.counts.plant_steps - evaluations > 3   # it had to refresh (2 evaluations) after stalling
         scale = 1.0 + math.hypot(*fresh[0])
         assert math.hypot(stale[0][0] - fresh[0][0], stale[0][1] - fresh[0][1]) <= 10 * newton.NEWTON_TOL * scale
-        for s in keep:
-            s.free()
-    finally:
-        nm.free()
-        cp.free()
 
 
 def test_the_step_policy_recovers_from_a_non_convergence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -39,6 +39,11 @@ from pathlib import Path
 from functools import lru_cache
 from typing import Any, Callable, Iterable, Sequence
 
+try:
+    import fcntl
+except ImportError:  # Windows
+    fcntl = None  # type: ignore[assignment]
+
 from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
@@ -404,26 +409,32 @@ def model_description(path: str | Path) -> Any:
     return _checked_description(str(p.resolve()), st.st_size, st.st_mtime_ns)
 
 
-EXTRACT_PREFIX = "harness-fmu-"   # + the extracting process's pid + "-"
+EXTRACT_PREFIX = "harness-fmu-"
+LOCK_NAME = ".harness-lock"   # in each extraction folder, locked (flock) by the process that made it
+_HELD_LOCKS: list[int] = []    # this process's lock file descriptors: released when it ends, however
 
 
 @lru_cache(maxsize=1)
 def sweep_stale_extractions() -> int:
-    """Remove the extraction folders of processes that no longer run (a killed worker's: a normal
-    exit removes its own); once per process, before its first extraction. The number removed."""
+    """Remove the extraction folders no running process holds (a killed worker's: a normal exit
+    removes its own); once per process, before its first extraction. A folder's lock is released
+    by the kernel when its process dies (and held by a forked child still running), so this
+    needs no process ids, which another container sharing the temp directory would not see. Not
+    on Windows (no flock): the folders of killed processes stay there. The number removed."""
+    if fcntl is None:
+        return 0
     n = 0
-    for d in Path(tempfile.gettempdir()).glob(EXTRACT_PREFIX + "*-*"):
+    for d in Path(tempfile.gettempdir()).glob(EXTRACT_PREFIX + "*"):
         try:
-            pid = int(d.name[len(EXTRACT_PREFIX):].split("-", 1)[0])
-        except ValueError:
-            continue
+            fd = os.open(d / LOCK_NAME, os.O_RDWR)
+        except OSError:
+            continue            # no lock file: not (yet) an extraction
         try:
-            os.kill(pid, 0)
-            continue            # alive (or another user's: PermissionError below)
-        except ProcessLookupError:
-            pass
-        except PermissionError:
-            continue
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            continue            # held: its process runs
+        finally:
+            os.close(fd)
         shutil.rmtree(d, ignore_errors=True)
         n += 1
     return n
@@ -436,8 +447,12 @@ def _extracted(path: str, size: int, mtime_ns: int) -> Path:
     folder is removed when the process that made it exits (not by a forked child), or by a later
     process when it was killed (sweep_stale_extractions)."""
     sweep_stale_extractions()
-    where = Path(tempfile.mkdtemp(prefix=f"{EXTRACT_PREFIX}{os.getpid()}-"))
+    where = Path(tempfile.mkdtemp(prefix=EXTRACT_PREFIX))
     try:
+        if fcntl is not None:
+            fd = os.open(where / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o600)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            _HELD_LOCKS.append(fd)
         with zipfile.ZipFile(path) as z:
             z.extractall(where)
     except (OSError, zipfile.BadZipFile) as exc:
