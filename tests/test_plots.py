@@ -16,3 +16,49 @@ def test_plots_come_in_the_reports_order() -> None:
     got = in_report_order([Plot("i", "", "", "inputs"), Plot("b", "", "", "bound"), Plot("t", "", "", "trajectory"),
                            Plot("q", "", "", "q_tilde")])
     assert [p.file for p in got] == ["t", "q", "b", "i"]
+
+
+def test_power_ticks_keep_every_sth_decade_and_zero() -> None:
+    from harness.output.plots import power_ticks
+    assert power_ticks(1e-3, 1e2) == [1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0]
+    got = power_ticks(1e-10, 10.0, max_ticks=6)  # 12 decades: every other one
+    assert got == [1e-10, 1e-8, 1e-6, 1e-4, 1e-2, 1.0]
+    sym = power_ticks(-2e8, 2e8, linthresh=10.0)  # 0 and +-10^1 .. +-10^8: 17, every 2nd decade
+    assert sym == [-1e8, -1e6, -1e4, -1e2, 0.0, 1e2, 1e4, 1e6, 1e8]
+    assert power_ticks(0.5, 3.0, linthresh=1.0) == [1.0]
+    assert len(power_ticks(1e-300, 1e300)) <= 9
+
+
+def _render(draws: list) -> bytes:  # noqa: ANN001 (a list of (x, y) curves per figure drawn)
+    """Draw each data set in turn on one Reused figure (log x, symlog y); the last image's pixels."""
+    import numpy as np
+    from harness.output import plots
+
+    figs = plots.Reused()
+
+    def make():  # noqa: ANN202
+        fig = plots._figure(5, 3)
+        ax = fig.subplots(1, 1)
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_xscale("log")
+        plots._log_ticks(ax, x=True, y=True)
+        return fig, np.array([ax])
+
+    for curves in draws:
+        fig, axs = figs.get("k", make)
+        for x, y in curves:
+            axs[0].plot(x, y, label="a")
+        figs.rescale(axs)
+        axs[0].legend()
+        fig.canvas.draw()
+    return bytes(fig.canvas.buffer_rgba())
+
+
+def test_a_reused_figure_draws_the_same_pixels_as_a_fresh_one() -> None:
+    import numpy as np
+    t = np.logspace(-9, 0, 400)
+    first = [(t, 1e6 * np.sin(40 * np.log(t))), (t, -3e3 * t)]   # other limits, two lines
+    second = [(t[100:], np.cos(t[100:]) * 50.0)]
+    fresh = _render([second])
+    assert _render([first, second]) == fresh
+    assert _render([first]) != fresh   # the comparison sees a difference

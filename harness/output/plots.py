@@ -25,6 +25,8 @@ from harness.output.results import Case, Results, atomic_write_bytes
 
 DEG = 180.0 / math.pi
 PARTS = ("trajectory", "q_tilde", "bound", "inputs")  # in the report's order
+MAX_TICKS = 9        # major ticks on a log axis (every other decade or sparser beyond)
+PNG_COMPRESSION = 1  # zlib level: 6 (PIL's default) took 0.03 s a figure for files 15 % smaller
 
 
 @dataclass
@@ -60,8 +62,39 @@ def _figure(w: float, h: float, top: float = 0.45, hspace: float = 0.12, wspace:
 
 def _save(fig, path: Path) -> None:  # noqa: ANN001
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    fig.savefig(buf, format="png", pil_kwargs={"compress_level": PNG_COMPRESSION})
     atomic_write_bytes(path, buf.getvalue())
+
+
+class Reused:
+    """One figure of a given layout, redrawn for each group: the axes, their ticks and the
+    text layouts are made once (for a figure with 4 axes, making them was a third of its time).
+    ``get(key, make)`` returns the figure and its axes for the layout key, made by make() the
+    first time and cleared of the previous group's lines and legends (the colour cycle restarted)
+    after that; ``rescale(axes)`` after drawing fits the limits to the new lines, as a fresh
+    figure's autoscaling does (test_plots: the same pixels as a fresh figure)."""
+
+    def __init__(self) -> None:
+        self._made: dict[object, tuple] = {}
+
+    def get(self, key: object, make):  # noqa: ANN001, ANN201 (make: () -> (Figure, axes array))
+        if key not in self._made:
+            self._made[key] = make()
+            return self._made[key]
+        fig, axs = self._made[key]
+        for a in np.atleast_1d(axs).flat:
+            for artist in list(a.lines):
+                artist.remove()
+            if a.legend_ is not None:
+                a.legend_.remove()
+            a.set_prop_cycle(None)
+        return fig, axs
+
+    @staticmethod
+    def rescale(axs) -> None:  # noqa: ANN001
+        for a in np.atleast_1d(axs).flat:
+            a.relim()
+            a.autoscale_view()
 
 
 _SUPERSCRIPT = str.maketrans("-0123456789", "\u207b\u2070\u00b9\u00b2\u00b3\u2074\u2075\u2076\u2077\u2078\u2079")
@@ -79,12 +112,53 @@ def power_label(v: float, _pos: object = None) -> str:
     return ("-" if v < 0 else "") + "10" + str(int(round(k))).translate(_SUPERSCRIPT)
 
 
+def power_ticks(vmin: float, vmax: float, linthresh: float | None = None, max_ticks: int = MAX_TICKS) -> list[float]:
+    """Tick positions of a log axis (linthresh None) or a symmetric-log one: the powers of ten
+    in [vmin, vmax] (and 0 on a symlog axis, the powers from linthresh up on either side), every
+    s-th decade (k a multiple of s) with the smallest s that leaves at most max_ticks."""
+    lo, hi = min(vmin, vmax), max(vmin, vmax)
+    if linthresh is None:
+        if not (hi > 0 and math.isfinite(hi)):
+            return []
+        lo = lo if lo > 0 and math.isfinite(lo) else hi / 10
+        ks = [(1, k) for k in range(math.floor(math.log10(lo)), math.ceil(math.log10(hi)) + 1)]
+        zero = False
+    else:
+        k0 = round(math.log10(linthresh))
+        top = max(abs(lo), abs(hi), linthresh)
+        k1 = math.ceil(math.log10(top)) if math.isfinite(top) else k0
+        ks = [(sg, k) for sg in (-1, 1) for k in range(k0, k1 + 1)]
+        zero = lo <= 0 <= hi
+    ks = [(sg, k) for sg, k in ks if lo <= sg * 10.0 ** k <= hi]
+    for s in range(1, 400):
+        kept = [sg * 10.0 ** k for sg, k in ks if k % s == 0]
+        if len(kept) + zero <= max_ticks:
+            break
+    return sorted(kept + ([0.0] if zero else []))
+
+
 def _log_ticks(a, x: bool = False, y: bool = False) -> None:  # noqa: ANN001 (matplotlib Axes)
-    """Major ticks only, labelled by power_label: on log/symlog axes matplotlib otherwise makes
-    hundreds of minor ticks (most of a figure's time) and mathtext labels."""
-    from matplotlib.ticker import FuncFormatter, NullLocator
+    """Major ticks only, at most MAX_TICKS of them (power_ticks), labelled by power_label: on
+    log/symlog axes matplotlib otherwise makes hundreds of minor ticks and a tick (label, grid
+    line) per decade, the most of a figure's time, and mathtext labels."""
+    from matplotlib.ticker import FuncFormatter, Locator, NullLocator
+
+    class PowerLocator(Locator):
+        def __init__(self, axis_) -> None:  # noqa: ANN001
+            self._of = axis_
+
+        def __call__(self) -> list[float]:
+            vmin, vmax = self._of.get_view_interval()
+            return self.tick_values(vmin, vmax)
+
+        def tick_values(self, vmin: float, vmax: float) -> list[float]:
+            scale = self._of.get_scale()
+            th = self._of.get_transform().linthresh if scale == "symlog" else None
+            return power_ticks(vmin, vmax, th) if scale in ("log", "symlog") else []
+
     for on, axis in ((x, a.xaxis), (y, a.yaxis)):
         if on:
+            axis.set_major_locator(PowerLocator(axis))
             axis.set_minor_locator(NullLocator())
             axis.set_major_formatter(FuncFormatter(power_label))
 
@@ -166,18 +240,25 @@ def _trajectory(results: Results, out: Path, checks: list | None) -> list[Plot]:
 def _q_tilde(results: Results, out: Path, checks: list | None) -> list[Plot]:
     """Figs. 4 and 5: q_tilde per beta."""
     plots = []
-    for g, cases in results.groups().items():
+    figs = Reused()
+
+    def make():  # noqa: ANN202
         fig = _figure(7, 5.5)
         axs = fig.subplots(2, 1, sharex=True)
+        for i, a in enumerate(axs):
+            a.set_ylabel(f"q_tilde{i + 1} [deg]")
+            a.grid(True, alpha=0.3)
+        axs[1].set_xlabel("t [s]")
+        return fig, axs
+
+    for g, cases in results.groups().items():
+        fig, axs = figs.get("q_tilde", make)
         for c in cases:
             d = c.data
             for i, a in enumerate(axs):
                 a.plot(d["t"], (d[f"q[{i + 1}]"] - d[f"q_d[{i + 1}]"]) * DEG, label=f"beta = {c.beta:g}", lw=1.0)
-        for i, a in enumerate(axs):
-            a.set_ylabel(f"q_tilde{i + 1} [deg]")
-            a.grid(True, alpha=0.3)
-            a.legend()
-        axs[1].set_xlabel("t [s]")
+        figs.rescale(axs)
+        axs[0].legend()  # one legend: the same lines in both axes
         lab = _fig_label(cases[0].q_tilde0_deg)
         axs[0].set_title(f"Tracking error, case {g}: q_tilde(0) = {_qt0(cases[0])} ({lab})", fontsize=10)
         f = f"q_tilde_{g}.png"
@@ -191,28 +272,40 @@ def _bound(results: Results, out: Path, checks: list | None) -> list[Plot]:
     """||q_tilde||^2 against the bound (40)."""
     plots = []
     curves = bound_curves(results, checks)
+    figs = Reused()
+
+    def make(n: int):  # noqa: ANN202
+        fig = _figure(4 * n + 1, 3.8, top=0.6)
+        axs = np.atleast_1d(fig.subplots(1, n))
+        for a in axs:
+            a.set_yscale("log")
+            a.set_xlabel("t [s]")
+            _log_ticks(a, y=True)
+            a.grid(True, alpha=0.3)
+        axs[0].set_ylabel("rad^2")
+        return fig, axs
+
     for g, cases in results.groups().items():
         have = [c for c in cases if c.name in curves]
         if not have:
             continue
-        fig = _figure(4 * len(have) + 1, 3.8, top=0.6)
-        axs = np.atleast_1d(fig.subplots(1, len(have)))
+        fig, axs = figs.get(len(have), lambda: make(len(have)))
         for a, c in zip(axs, have):
             d = c.data
             tb, b = curves[c.name]
             n2 = np.asarray(d["q_tilde_norm"]) ** 2
-            a.semilogy(d["t"], np.maximum(n2, 1e-300), label="||q_tilde||^2", lw=1.0)
-            a.semilogy(tb, b, "--", label="bound (40)", lw=1.0)
+            a.plot(d["t"], np.maximum(n2, 1e-300), label="||q_tilde||^2", lw=1.0)
+            a.plot(tb, b, "--", label="bound (40)", lw=1.0)
             a.set_title(f"beta = {c.beta:g}", fontsize=10)
-            a.set_xlabel("t [s]")
-            _log_ticks(a, y=True)
-            a.grid(True, alpha=0.3)
+        figs.rescale(axs)
+        for a, c in zip(axs, have):
+            n2 = np.asarray(c.data["q_tilde_norm"]) ** 2
+            b = curves[c.name][1]
             lo = max(float(np.min(n2[n2 > 0])) if np.any(n2 > 0) else 1e-12, 1e-14)
             fin = b[np.isfinite(b)]
             hi = max(float(n2.max()), float(fin.max()) if fin.size else 0.0, lo)
             a.set_ylim(lo / 10, hi * 10)
-            a.legend(fontsize=8)
-        axs[0].set_ylabel("rad^2")
+        axs[0].legend(fontsize=8)  # one legend: the same two lines in every axes
         fig.suptitle(f"||q_tilde||^2 and the bound (40), case {g}: q_tilde(0) = {_qt0(cases[0])}", fontsize=10)
         f = f"bound_{g}.png"
         _save(fig, out / f)
@@ -224,15 +317,11 @@ def _bound(results: Results, out: Path, checks: list | None) -> list[Plot]:
 def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
     """u_P and I_P: log time axis (the current transient lives in the first microseconds)."""
     plots = []
-    for g, cases in results.groups().items():
+    figs = Reused()
+
+    def make():  # noqa: ANN202
         fig = _figure(9, 6, top=0.6, wspace=0.3)
         axs = fig.subplots(2, 2, sharex=True)
-        for c in cases:
-            d = c.data
-            pos = d["t"] > 0
-            for i in range(2):
-                axs[0, i].plot(d["t"][pos], d[f"u_P[{i + 1}]"][pos], label=f"beta = {c.beta:g}", lw=0.9)
-                axs[1, i].plot(d["t"][pos], d[f"I_P[{i + 1}]"][pos], label=f"beta = {c.beta:g}", lw=0.9)
         for i in range(2):
             axs[0, i].set_ylabel(f"u_P{i + 1} [V]")
             axs[1, i].set_ylabel(f"I_P{i + 1} [A]")
@@ -243,7 +332,18 @@ def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
             a.set_xscale("log")
             _log_ticks(a, x=True, y=True)
             a.grid(True, alpha=0.3)
-            a.legend(fontsize=8)
+        return fig, axs
+
+    for g, cases in results.groups().items():
+        fig, axs = figs.get("inputs", make)
+        for c in cases:
+            d = c.data
+            pos = d["t"] > 0
+            for i in range(2):
+                axs[0, i].plot(d["t"][pos], d[f"u_P[{i + 1}]"][pos], label=f"beta = {c.beta:g}", lw=0.9)
+                axs[1, i].plot(d["t"][pos], d[f"I_P[{i + 1}]"][pos], label=f"beta = {c.beta:g}", lw=0.9)
+        figs.rescale(axs)
+        axs[0, 0].legend(fontsize=8)  # one legend: the same lines in the four axes
         fig.suptitle(f"Armature voltages and currents, case {g}: q_tilde(0) = {_qt0(cases[0])}\n"
                      f"(log time, symmetric-log values; u_P(0) is in the cases table){tolerance_text(cases[0])}",
                      fontsize=10)
