@@ -215,9 +215,11 @@ def load_checks() -> Any:
     return checks
 
 
-def run_checks(results: Any, workers: int = 1, executor: Any = None) -> tuple[Any, list | None, str | None]:
+def run_checks(results: Any, workers: int = 1, executor: Any = None,
+               ready: Any = None) -> tuple[Any, list | None, str | None]:
     """(module, checks, note): checks None and a note when they are unavailable or crash.
-    executor: a process pool the checks may use (for the monolithic solves)."""
+    executor: a process pool the checks may use (for the monolithic solves); ready: called with
+    a check computed ahead of the others (the bound's), if the checks module offers it."""
     try:
         mod = load_checks()
     except ChecksUnavailable as exc:
@@ -232,6 +234,8 @@ def run_checks(results: Any, workers: int = 1, executor: Any = None) -> tuple[An
         kwargs["workers"] = workers
     if "executor" in params and executor is not None:
         kwargs["executor"] = executor
+    if "ready" in params and ready is not None:
+        kwargs["ready"] = ready
     try:
         checks = fn(results, **kwargs)
     except (ResultsError, MasterError):
@@ -306,18 +310,21 @@ def _plots(results: Any, out: Path, checks: list | None, parts: tuple[str, ...])
         return [], f"harness: plots failed: {type(exc).__name__}: {exc}\n"
 
 
-# figures that need no check result: drawn in a worker while the checks run
-EARLY_PARTS = ("trajectory", "q_tilde", "inputs")
+# figures that need no check result: drawn in the workers while the checks run, one task each,
+# the longest first
+EARLY_PARTS = (("inputs",), ("q_tilde",), ("trajectory",))
 
 
-def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool = False) -> int:
+def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool = False,
+           recorded: dict[str, Any] | None = None) -> int:
     """Checks (and, with write, plots and report) of a results folder; the exit status.
 
     With workers > 1 the checks' monolithic solves and the figures that need no check result
-    run in a pool of forked workers while this process computes the bound (40): the data are
-    read once, before the fork."""
+    run in a pool of forked workers while this process computes the bound (40), draws its
+    figures and checks Theorem 2's hypotheses: the data are read once, before the fork.
+    recorded: the rows the run has just written to the CSVs, by case name (not read back)."""
     from harness.output.results import read_results
-    results = read_results(out)
+    results = read_results(out, recorded)
     errors: list[str] = []
     plots: list = []
     if workers > 1:
@@ -326,27 +333,31 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
         for c in results.cases:
             c.data  # noqa: B018 (loaded here, inherited by the workers)
         # imported before the fork (this process needs CasADi for the bound anyway), so that the
-        # workers inherit them; matplotlib is imported by the workers that draw
+        # workers inherit them (and matplotlib, which warm_up imported while the cases ran)
         try:
             load_checks()
             importlib.import_module("harness.paper.monolithic")
         except Exception:  # noqa: BLE001 (run_checks reports an unavailable checks module)
             pass
+        drawn: list[tuple[list, str | None]] = []
+
+        def draw_bound(check: Any) -> None:  # here, while the workers solve and draw
+            drawn.append(_plots(results, out, [check], ("bound",)))
+
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as ex:
-            early = [ex.submit(_plots, results, out, None, EARLY_PARTS)] if write else []
-            mod, checks, note = run_checks(results, workers, executor=ex)
+            early = [ex.submit(_plots, results, out, None, parts) for parts in EARLY_PARTS] if write else []
+            mod, checks, note = run_checks(results, workers, executor=ex, ready=draw_bound if write else None)
             print_checks(checks, note)
             if write:
-                # in a worker too: one that drew the early figures has matplotlib loaded
-                try:
-                    late = [ex.submit(_plots, results, out, checks, ("bound",))]
-                except Exception as exc:  # noqa: BLE001 (a broken pool: no figures, the verdict stands)
-                    late, errors = [], [f"harness: plots failed: {type(exc).__name__}: {exc}\n"]
-                for f in early + late:
+                if checks is not None and not drawn:  # a checks module without the ready hook
+                    drawn.append(_plots(results, out, checks, ("bound",)))
+                for f in early:
                     try:
                         got = f.result()
                     except Exception as exc:  # noqa: BLE001 (e.g. a worker killed)
                         got = ([], f"harness: plots failed: {type(exc).__name__}: {exc}\n")
+                    drawn.append(got)
+                for got in drawn:
                     plots += got[0]
                     errors += [got[1]] if got[1] else []
     else:
@@ -438,9 +449,11 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
         sys.stderr.write(f"harness: warning: {msg}\n")
     t0 = time.perf_counter()
     warm: list[threading.Thread] = []
+    recorded: dict[str, Any] | None = None if args.no_check else {}
     try:
         summaries = run_sweep(plans, jobs, args.progress,
-                              on_started=None if args.no_check or jobs < 2 else lambda: warm.append(warm_up(True)))
+                              on_started=None if args.no_check or jobs < 2 else lambda: warm.append(warm_up(True)),
+                              rows=recorded)
     finally:
         remove_temp(out)  # a terminated worker may leave a temporary file behind
         for th in warm:
@@ -457,7 +470,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     sys.stdout.flush()
     if args.no_check:
         return EXIT_OK
-    return finish(out, args.checks_workers or jobs, require_guarantee=args.require_guarantee)
+    return finish(out, args.checks_workers or jobs, require_guarantee=args.require_guarantee, recorded=recorded)
 
 
 _DEBUG = False

@@ -329,6 +329,25 @@ def test_parallel_sweep_equals_serial_bitwise(tmp_path):
         assert a["controller_parameters"] == b["controller_parameters"]
 
 
+def test_rows_handed_over_by_the_sweep_are_the_csvs_numbers_bitwise(tmp_path):
+    from harness.output.results import read_csv
+    from harness.system.layout import COLUMNS
+    for jobs in (1, 2):
+        out = tmp_path / f"j{jobs}"
+        out.mkdir()
+        plans = planning.make_plans(_scen(T=0.004, betas=[2.0, 4.0]), out, paths.DEFAULT_PLANT,
+                                    paths.DEFAULT_CONTROLLER)
+        rows: dict = {}
+        summ = sweep.run_sweep(plans, jobs=jobs, progress=False, rows=rows)
+        assert sorted(rows) == sorted(s["name"] for s in summ)
+        for s in summ:
+            on_disk = read_csv(out / s["csv"])
+            got = rows[s["name"]]
+            assert got.shape == (s["rows"], len(COLUMNS))
+            for i, name in enumerate(COLUMNS):
+                assert got[:, i].tobytes() == on_disk[name].tobytes(), (s["name"], name)
+
+
 def test_interrupt_names_what_finished(tmp_path, monkeypatch, capsys):
     calls = []
     real = sweep.run_case

@@ -80,8 +80,12 @@ def simulate(plan: CasePlan, progress: Callable[[float], None] | None = None,
     return Simulated(summary, rows)
 
 
-def run_case(plan: CasePlan, progress: Callable[[float], None] | None = None) -> dict[str, Any]:
-    """Simulate one case and write its CSV (atomically); the summary entry."""
+def run_case(plan: CasePlan, progress: Callable[[float], None] | None = None,
+             rows: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Simulate one case and write its CSV (atomically); the summary entry. rows: a mapping
+    that gets the recorded rows too, by case name (the CSV's numbers: repr round-trips)."""
     sim = simulate(plan, progress)
     write_csv(plan.csv, sim.rows)
+    if rows is not None:
+        rows[plan.name] = sim.rows
     return sim.summary

@@ -7,7 +7,8 @@ on_started hook, e.g. the checks' warm-up, starts after the fork). Every worker 
 instantiates its own FMUs. (Fork, not spawn: a spawned worker first re-imports numpy, fmpy and
 the harness, about 0.2 s each, which was a tenth of a Newton paper run.) Cases are handed out
 longest first (most steps) so the cores finish together.
-Each worker writes its case's CSV itself (atomically) and returns the summary entry; the parent
+Each worker writes its case's CSV itself (atomically) and returns the summary entry (and, when
+asked, the recorded rows, so that the checks start without reading the CSVs back); the parent
 writes summary.json once every case has finished. A case computes exactly the same numbers in a
 worker as in the parent process (same code, same FMU binary): the results are bitwise equal.
 
@@ -57,7 +58,7 @@ def _worker_init(q: Any) -> None:
     _QUEUE = q
 
 
-def _worker_run(plan: CasePlan) -> dict[str, Any]:
+def _worker_run(plan: CasePlan, keep_rows: bool) -> tuple[dict[str, Any], Any]:
     pending = [0]
     last = [time.perf_counter()]
 
@@ -69,22 +70,26 @@ def _worker_run(plan: CasePlan) -> dict[str, Any]:
             pending[0] = 0
             last[0] = now
 
+    kept: dict[str, Any] | None = {} if keep_rows else None
     try:
-        out = run_case(plan, progress)
+        out = run_case(plan, progress, kept) if keep_rows else run_case(plan, progress)
     except MasterError:
         raise
     except Exception as exc:  # anything else: one picklable line
         raise RunError(f"{plan.name}: {type(exc).__name__}: {exc}") from None
     if pending[0]:
         _QUEUE.put((plan.index, pending[0]))
-    return out
+    return out, (kept or {}).get(plan.name)
 
 
 def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None,
               on_case_done: Callable[[dict[str, Any]], None] | None = None,
-              on_started: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+              on_started: Callable[[], None] | None = None,
+              rows: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Run every plan; the summary entries in plan order. jobs > 1: in parallel worker processes.
-    on_started: called once the workers exist (after the fork; before the first case when serial)."""
+    on_started: called once the workers exist (after the fork; before the first case when serial);
+    rows: a mapping that gets each case's recorded rows by name (what its CSV holds), so that the
+    checks need not read the CSVs back."""
     prog = Progress(sum(p.n_steps for p in plans), len(plans), progress)
     results: dict[int, dict[str, Any]] = {}
     jobs = max(1, min(jobs, len(plans)))
@@ -94,7 +99,7 @@ def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None
                 on_started()
             for p in plans:
                 try:
-                    results[p.index] = run_case(p, prog.add)
+                    results[p.index] = run_case(p, prog.add, rows) if rows is not None else run_case(p, prog.add)
                 except KeyboardInterrupt:
                     raise Interrupted([plans_by(plans, i).name for i in sorted(results)],
                                       [q.name for q in plans if q.index not in results]) from None
@@ -102,7 +107,7 @@ def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None
                 if on_case_done:
                     on_case_done(results[p.index])
         else:
-            _run_parallel(plans, jobs, prog, results, on_case_done, on_started)
+            _run_parallel(plans, jobs, prog, results, on_case_done, on_started, rows)
     finally:
         prog.close()
     return [results[p.index] for p in plans]
@@ -114,7 +119,7 @@ def plans_by(plans: list[CasePlan], index: int) -> CasePlan:
 
 def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dict[int, dict[str, Any]],
                   on_case_done: Callable[[dict[str, Any]], None] | None,
-                  on_started: Callable[[], None] | None = None) -> None:
+                  on_started: Callable[[], None] | None = None, rows: dict[str, Any] | None = None) -> None:
     ctx = mp.get_context("fork")
     q = ctx.Queue()
     pool = ctx.Pool(processes=jobs, initializer=_worker_init, initargs=(q,))
@@ -123,7 +128,7 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
         if on_started:
             on_started()
         order = sorted(plans, key=lambda p: -p.n_steps)
-        pending = {p.index: pool.apply_async(_worker_run, (p,)) for p in order}
+        pending = {p.index: pool.apply_async(_worker_run, (p, rows is not None)) for p in order}
         pool.close()
         while pending:
             try:
@@ -134,8 +139,10 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
                 pass
             for i in [i for i, a in pending.items() if a.ready()]:
                 a = pending.pop(i)
-                out = a.get()  # re-raises the worker's exception
+                out, got = a.get()  # re-raises the worker's exception
                 results[i] = out
+                if rows is not None:
+                    rows[out["name"]] = got
                 prog.case_done(out["name"], out["wall_s"])
                 if on_case_done:
                     on_case_done(out)
@@ -144,7 +151,7 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
         # a case whose worker has already returned is finished, even if not yet collected
         for i, a in list(pending.items()):
             if a.ready() and a.successful():
-                results[i] = a.get()
+                results[i] = a.get()[0]
         pool.terminate()
         pool.join()
         raise Interrupted([plans_by(plans, i).name for i in sorted(results)],

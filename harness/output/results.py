@@ -218,6 +218,14 @@ class Case:
             self._data = d
         return self._data
 
+    def use_rows(self, rows: np.ndarray) -> None:
+        """Take the recorded columns from the rows the run wrote to the CSV (layout COLUMNS)
+        instead of reading the file: the same numbers, since every value was written with repr."""
+        rows = np.asarray(rows, dtype=float)
+        if rows.ndim != 2 or rows.shape[1] != len(COLUMNS):
+            raise ResultsError(f"{self.name}: expected rows of {len(COLUMNS)} columns, got shape {rows.shape}")
+        self._data = {name: rows[:, i].copy() for i, name in enumerate(COLUMNS)}
+
     def reference(self):  # noqa: ANN201 (harness.trajectory.Trajectory)
         """The case's desired trajectory, callable ``ref(t) -> (q_d, q_d_dot)`` and vectorised
         ``ref.evaluate(t_array)``: exactly what the master sampled."""
@@ -251,8 +259,10 @@ class Results:
         return {k: sorted(v, key=lambda c: c.beta) for k, v in out.items()}
 
 
-def read_results(path: str | Path) -> Results:
-    """Read a results folder (or its summary.json); ResultsError if it is not a complete result."""
+def read_results(path: str | Path, recorded: dict[str, np.ndarray] | None = None) -> Results:
+    """Read a results folder (or its summary.json); ResultsError if it is not a complete result.
+    recorded: the rows of the cases that the caller has just written to their CSVs, by case
+    name (Case.use_rows; the others are read from the files)."""
     p = Path(path)
     folder = p.parent if p.name == SUMMARY else p
     spath = folder / SUMMARY
@@ -285,4 +295,7 @@ def read_results(path: str | Path) -> Results:
             known["h_lim"] = math.inf
         cases.append(Case(**known, group=c.get("group", ""), folder=folder,
                           extra={k: v for k, v in c.items() if k not in CASE_KEYS and k != "group"}))
+    for c in cases:
+        if recorded and c.name in recorded and recorded[c.name] is not None:
+            c.use_rows(recorded[c.name])
     return Results(path=folder, scenario=doc["scenario"], cases=cases, summary=doc)

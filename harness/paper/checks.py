@@ -273,13 +273,21 @@ def qualify(checks: list[Check], hyp: Check) -> None:
             c.detail = pre + c.detail
 
 
-def run_checks(results, workers: int = 1, executor=None) -> list[Check]:  # noqa: ANN001
+def run_checks(results, workers: int = 1, executor=None, ready=None) -> list[Check]:  # noqa: ANN001
     """Every check; executor: a process pool that solves the monolithic references while this
-    process does the rest (else they use `workers` processes of their own)."""
+    process does the rest (else they use `workers` processes of their own); ready: called with
+    the bound check as soon as it is computed, before the others (the caller draws its figure
+    meanwhile; its detail is qualified later, by the hypotheses)."""
     if not results.cases:
         return [Check("cases", False, "the results hold no case: nothing to check")]
-    mono = [executor.submit(_mono_case, c) for c in results.cases] if executor is not None else None
+    # the stiffest (largest beta) first: they take the longest
+    order = sorted(results.cases, key=lambda c: -c.beta)
+    mono_of = {c.name: executor.submit(_mono_case, c) for c in order} if executor is not None else None
+    mono = [mono_of[c.name] for c in results.cases] if mono_of is not None else None
     table = bound_table(results)
+    bound_check = check_bound(results, table)
+    if ready is not None:
+        ready(bound_check)
     hyp = check_hypotheses(results)
     if mono is not None:
         mono_rows = [f.result() for f in mono]
@@ -290,7 +298,7 @@ def run_checks(results, workers: int = 1, executor=None) -> list[Check]:  # noqa
         mono_rows = [_mono_case(c) for c in results.cases]
     out = [
         check_preconditions(results),
-        check_bound(results, table),
+        bound_check,
         hyp,
         check_remark2(results),
         check_corollary1(results),
