@@ -37,11 +37,11 @@ def _render(draws: list) -> bytes:  # noqa: ANN001 (a list of (x, y) curves per 
     figs = plots.Reused()
 
     def make():  # noqa: ANN202
-        fig = plots._figure(5, 3)
+        fig = plots.figure(5, 3)
         ax = fig.subplots(1, 1)
         ax.set_yscale("symlog", linthresh=1.0)
         ax.set_xscale("log")
-        plots._log_ticks(ax, x=True, y=True)
+        plots.log_ticks(ax, x=True, y=True)
         return fig, np.array([ax])
 
     for curves in draws:

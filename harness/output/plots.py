@@ -48,7 +48,7 @@ def preload() -> None:
     import matplotlib.ticker  # noqa: F401
 
 
-def _figure(w: float, h: float, top: float = 0.45, hspace: float = 0.12, wspace: float = 0.25):  # noqa: ANN202
+def figure(w: float, h: float, top: float = 0.45, hspace: float = 0.12, wspace: float = 0.25):  # noqa: ANN202
     """A w x h inch figure with fixed margins (top: inches for the title). Fixed, not
     matplotlib's constrained layout: that measured every tick label and took half of the time."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -137,7 +137,7 @@ def power_ticks(vmin: float, vmax: float, linthresh: float | None = None, max_ti
     return sorted(kept + ([0.0] if zero else []))
 
 
-def _log_ticks(a, x: bool = False, y: bool = False) -> None:  # noqa: ANN001 (matplotlib Axes)
+def log_ticks(a, x: bool = False, y: bool = False) -> None:  # noqa: ANN001 (matplotlib Axes)
     """Major ticks only, at most MAX_TICKS of them (power_ticks), labelled by power_label: on
     log/symlog axes matplotlib otherwise makes hundreds of minor ticks and a tick (label, grid
     line) per decade, the most of a figure's time, and mathtext labels."""
@@ -215,7 +215,7 @@ def _trajectory(results: Results, out: Path, checks: list | None) -> list[Plot]:
         t = c0.data["t"]
         qd = np.column_stack([c0.data["q_d[1]"], c0.data["q_d[2]"]])
         qdd = np.column_stack([c0.data["q_d_dot[1]"], c0.data["q_d_dot[2]"]])
-    fig = _figure(7, 5, top=0.55)
+    fig = figure(7, 5, top=0.55)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     for i in range(2):
         ax1.plot(t, qd[:, i] * DEG, label=f"q_d{i + 1}")
@@ -243,7 +243,7 @@ def _q_tilde(results: Results, out: Path, checks: list | None) -> list[Plot]:
     figs = Reused()
 
     def make():  # noqa: ANN202
-        fig = _figure(7, 5.5)
+        fig = figure(7, 5.5)
         axs = fig.subplots(2, 1, sharex=True)
         for i, a in enumerate(axs):
             a.set_ylabel(f"q_tilde{i + 1} [deg]")
@@ -275,12 +275,12 @@ def _bound(results: Results, out: Path, checks: list | None) -> list[Plot]:
     figs = Reused()
 
     def make(n: int):  # noqa: ANN202
-        fig = _figure(4 * n + 1, 3.8, top=0.6)
+        fig = figure(4 * n + 1, 3.8, top=0.6)
         axs = np.atleast_1d(fig.subplots(1, n))
         for a in axs:
             a.set_yscale("log")
             a.set_xlabel("t [s]")
-            _log_ticks(a, y=True)
+            log_ticks(a, y=True)
             a.grid(True, alpha=0.3)
         axs[0].set_ylabel("rad^2")
         return fig, axs
@@ -320,7 +320,7 @@ def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
     figs = Reused()
 
     def make():  # noqa: ANN202
-        fig = _figure(9, 6, top=0.6, wspace=0.3)
+        fig = figure(9, 6, top=0.6, wspace=0.3)
         axs = fig.subplots(2, 2, sharex=True)
         for i in range(2):
             axs[0, i].set_ylabel(f"u_P{i + 1} [V]")
@@ -330,7 +330,7 @@ def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
             axs[1, i].set_yscale("symlog", linthresh=1.0)
         for a in axs.flat:
             a.set_xscale("log")
-            _log_ticks(a, x=True, y=True)
+            log_ticks(a, x=True, y=True)
             a.grid(True, alpha=0.3)
         return fig, axs
 
