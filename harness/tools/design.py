@@ -26,7 +26,6 @@ from typing import Any, Callable
 import numpy as np
 
 from harness import coupling
-from harness.paper import theorem2
 
 MARGIN = 0.1
 DEG = math.pi / 180.0
@@ -61,6 +60,7 @@ def scenario_inputs(scen: Any, plant_fmu: str | Path, controller_fmu: str | Path
 def design_gains(inputs: dict[str, Any], margin: float = MARGIN) -> tuple[dict[str, float], list[dict[str, Any]]]:
     """(gains, the rows of the given design): each gain kept where it satisfies its largest
     requirement over every reading and initial error, else that requirement x (1 + margin)."""
+    from harness.paper import theorem2  # CasADi: not at the parser's import
     consts = theorem2.all_constants(inputs["plant"], inputs["controller"], inputs["trajectory"], inputs["T"])
     rows = theorem2.hypothesis_rows(consts, inputs["controller"], inputs["errors"])
     need = theorem2.required_max(rows)
@@ -75,6 +75,7 @@ def design_gains(inputs: dict[str, Any], margin: float = MARGIN) -> tuple[dict[s
 
 def check_design(inputs: dict[str, Any], gains: dict[str, float]) -> list[dict[str, Any]]:
     """The rows of (35)-(38) with the designed gains (every one must hold)."""
+    from harness.paper import theorem2  # CasADi: not at the parser's import
     controller = {**inputs["controller"], **gains}
     consts = theorem2.all_constants(inputs["plant"], controller, inputs["trajectory"], inputs["T"])
     return theorem2.hypothesis_rows(consts, controller, inputs["errors"])
@@ -92,6 +93,7 @@ def _by_beta(results: Any) -> dict[float, Any]:
 def comparison_md(given: Any, designed: Any, gains: dict[str, float], margin: float) -> str:
     """The two designs side by side: gains, gamma_s, gamma_e, gamma_I and h_lim per beta,
     max ||q_tilde|| and peak |u_P| per case."""
+    from harness.paper import theorem2  # CasADi: not at the parser's import
     from harness.output.report import fmt, md_table
     cg, cd = given.cases[0].controller_parameters, designed.cases[0].controller_parameters
     g_rows = [{"gain": g, "given": theorem2.gain_value(cg, g), "designed": theorem2.gain_value(cd, g),
@@ -154,6 +156,7 @@ def _run(scenario: dict[str, Any], path: Path, out: Path, args: Any, require: bo
 
 def cli_main(args: Any, harness_main: Callable[[list[str]], int]) -> int:
     """The design command; harness_main runs a harness command line (the CLI's main, for --run)."""
+    from harness.paper import theorem2  # CasADi: not at the parser's import
     from harness.system.errors import InputError
     from harness.system.pair import check_fmus
     from harness.output.results import atomic_write_text, read_results

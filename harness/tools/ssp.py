@@ -37,7 +37,6 @@ import io
 import math
 import zipfile
 from pathlib import Path
-from xml.sax.saxutils import quoteattr
 
 from harness.tools import interop
 from harness.system.plan import CasePlan
@@ -54,6 +53,13 @@ NS_SSV = "http://ssp-standard.org/SSP1/SystemStructureParameterValues"
 NS_OSP = "http://opensimulationplatform.com/SSP/OSPAnnotations"
 FMU_MIME = "application/x-fmu-sharedlibrary"
 SSP_H_FRACTION = 0.25
+
+
+def quoteattr(text: str) -> str:
+    """xml.sax.saxutils.quoteattr, imported here: it pulls in urllib.request and http.client,
+    a third of the command-line parser's start-up."""
+    from xml.sax.saxutils import quoteattr as quote
+    return quote(text)
 
 
 class SspError(errors.InputError):
