@@ -224,6 +224,7 @@ def test_the_c_kernel_equals_the_python_reference_with_halvings(tmp_path: Path,
 def test_the_c_kernel_continues_across_row_buffers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     plan = plans(tmp_path, 0.05, [2.0], ["caption"], loop="c")[0]
     ref = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
+    monkeypatch.setattr(newton, "EXPONENTIAL_IN_C", False)   # the reference through the table
     monkeypatch.setattr(newton, "ROWS_BLOCK", 3)
     monkeypatch.setattr(newton, "REF_CAP", 2)
     fills: list[int] = []
@@ -232,6 +233,22 @@ def test_the_c_kernel_continues_across_row_buffers(tmp_path: Path, monkeypatch: 
     sim = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     assert np.array_equal(sim.rows, ref.rows) and sim.summary["counts"] == ref.summary["counts"]
     assert len(fills) >= sim.summary["counts"]["macro_steps"] // 2 and max(fills) == 2
+
+
+def test_the_kernels_own_exponential_reference_is_the_callbacks_bitwise(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """The C kernel computes the exponential reference itself (no callback) with the same
+    values as Reference.evaluate through the table: the same rows and counts, bitwise."""
+    plan = plans(tmp_path, 0.05, [10.0], ["caption"], coupling="newton")[0]   # error-controlled
+    fills: list[int] = []
+    real_evaluate = newton.Reference.evaluate
+    monkeypatch.setattr(newton.Reference, "evaluate", lambda self, n: (fills.append(n), real_evaluate(self, n)))
+    own = case_run.simulate(plan)
+    assert fills == []
+    monkeypatch.setattr(newton, "EXPONENTIAL_IN_C", False)
+    through = case_run.simulate(plan)
+    assert len(fills) >= through.summary["counts"]["macro_steps"] // 2   # an attempt: two macro steps
+    assert own.rows.tobytes() == through.rows.tobytes() and own.summary["counts"] == through.summary["counts"]
 
 
 def test_no_convergence_gives_the_same_clear_error_from_the_c_kernel(tmp_path: Path,

@@ -80,6 +80,7 @@ MAX_ITER = 8
 MAX_HALVINGS = 12
 FD_REL = 1e-3
 REFRESH = 0.25      # the Jacobian is refreshed when an iteration reduced the residual by less than this
+EXPONENTIAL_IN_C = True  # the C kernel computes an exponential reference itself (False: through ref_eval)
 REF_CAP = 4         # entries of the reference table (the ends of one attempt: at most 2 are used)
 ROWS_BLOCK = 4096   # macro steps per call of the C kernel (rows buffer, progress)
 
@@ -572,8 +573,9 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
     control = None if tol is None else {
         "rtol": tol.rtol, "atol": list(tol.atol), "safety": SAFETY, "fac_min": FAC_MIN, "fac_max": FAC_MAX,
         "max_rejections": MAX_REJECTIONS, "force_reject": force_reject}
+    closed = getattr(nm.ref.traj, "closed_form", None)
     k = nk.Kernel(nm.P, nm.C, vrs, T, h_max, NEWTON_TOL, FD_REL, MAX_ITER, MAX_HALVINGS, nm.ref.table, cb,
-                  control, REFRESH)
+                  control, REFRESH, exponential=closed() if closed is not None and EXPONENTIAL_IN_C else None)
     st = k.st
     st.t, st.H = 0.0, h_first
     st.u[:] = out[:2]

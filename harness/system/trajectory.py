@@ -65,6 +65,10 @@ class Trajectory:
         qd, qdd = self.evaluate(t)
         return qd.T, qdd.T
 
+    def closed_form(self) -> tuple[float, tuple[float, float], tuple[float, float]]:
+        """(a, q_f, d = q_d(0) - q_f) as point() uses them (for a compiled copy of point())."""
+        return self.a, self._qf, self._d
+
     def point(self, t: float) -> tuple[float, float, float, float]:
         """q_d[1], q_d[2], q_d_dot[1], q_d_dot[2] at one time, as Python floats: what a master
         that picks its times one step at a time asks for (harness/coupling/newton.py). A
@@ -112,6 +116,10 @@ class ExponentialTrajectory(Trajectory):
         runs with an inner loop of 2 (about 5x slower)."""
         return self.formula(np.asarray(t, dtype=float).reshape(1, -1), np.exp, self._q0.reshape(2, 1),
                              self.q_f.reshape(2, 1))
+
+    def closed_form(self) -> tuple[float, tuple[float, float], tuple[float, float]]:
+        """(a, q_f, d = q_d(0) - q_f) as point() uses them (for a compiled copy of point())."""
+        return self.a, self._qf, self._d
 
     def point(self, t: float) -> tuple[float, float, float, float]:
         """The formula on Python floats with math.exp (a few us where evaluate() takes tens:

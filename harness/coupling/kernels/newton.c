@@ -152,13 +152,35 @@ static void ref_entry(const nw_config *c, int i, double ref[4])
         ref[k] = c->ref[5 * i + k + 1];
 }
 
+/* q_d, q_d_dot at the first n times of the table (Reference.evaluate): here for the exponential
+ * reference, the operations of ExponentialTrajectory.point in its order (no contraction:
+ * bitwise the Python values, libm's exp), else through the caller's ref_eval */
+static int ref_eval_n(const nw_config *c, int n)
+{
+    int i;
+    if (!(c->ref_exp_a > 0.0))
+        return c->ref_eval(n);
+    for (i = 0; i < n; i++) {
+        double *row = c->ref + 5 * i;
+        const double a = c->ref_exp_a, t = row[0];
+        const double e = exp(-a * t);
+        const double p = (1.0 + a * t) * e;
+        const double v = (a * a) * t * e;
+        row[1] = c->ref_exp_qf[0] + c->ref_exp_d[0] * p;
+        row[2] = c->ref_exp_qf[1] + c->ref_exp_d[1] * p;
+        row[3] = -c->ref_exp_d[0] * v;
+        row[4] = -c->ref_exp_d[1] * v;
+    }
+    return 0;
+}
+
 /* q_d, q_d_dot at t1 (Reference.at) */
 static int ref_at(const nw_config *c, double t1, double ref1[4])
 {
     if (c->ref_cap < 2)
         return 1;
     c->ref[0] = t1;
-    if (c->ref_eval(1) != 0)
+    if (ref_eval_n(c, 1) != 0)
         return 1;
     ref_entry(c, 0, ref1);
     return 0;
@@ -171,7 +193,7 @@ static int ref_at2(const nw_config *c, double t_mid, double t1, double ref_mid[4
         return 1;
     c->ref[0] = t_mid;
     c->ref[5] = t1;
-    if (c->ref_eval(2) != 0)
+    if (ref_eval_n(c, 2) != 0)
         return 1;
     ref_entry(c, 0, ref_mid);
     ref_entry(c, 1, ref1);

@@ -74,6 +74,10 @@ typedef struct {
      * step, half step), Broyden-updated; refreshed by finite differences when it has none or
      * the residual fell by less than this factor in an iteration */
     double refresh;
+    /* the exponential reference of harness/system/trajectory.py (ExponentialTrajectory.point:
+     * q_d = q_f + d (1 + a t) e^(-a t), q_d_dot = -d a^2 t e^(-a t), d = q_d(0) - q_f), computed
+     * here with the same operations when ref_exp_a > 0: ref_eval is then not called */
+    double ref_exp_a, ref_exp_qf[2], ref_exp_d[2];
 } nw_config;
 
 /* nw_run's status (and nw_state.error) */

@@ -5,10 +5,12 @@ the description): it calls the FMUs' own fmi2GetReal / fmi2SetReal / fmi2DoStep 
 fmi2GetFMUstate / fmi2SetFMUstate / fmi2SetRealInputDerivatives (FMI 3.0: fmi3GetFloat64 /
 fmi3SetFloat64 / fmi3DoStep / fmi3GetFMUState / fmi3SetFMUState, the input derivatives as
 fmi3SetFloat64 of the derivative inputs), the function pointers of the libraries fmpy loaded,
-with the components fmpy instantiated. The reference trajectory stays in
-Python: the kernel writes the times the step policy will ask for into a table and calls back
-(``ref_eval``) for q_d, q_d_dot there, through the same harness.coupling.newton.Reference code the Python
-path uses.
+with the components fmpy instantiated. The reference trajectory: the kernel writes the times the
+step policy will ask for into a table and calls back (``ref_eval``) for q_d, q_d_dot there,
+through the same harness.coupling.newton.Reference code the Python path uses; or, for the
+exponential trajectory (``exponential=(a, q_f, d)``), computes them itself with the operations of
+ExponentialTrajectory.point (bitwise the same values; a callback per attempt was a tenth of the
+kernel's time).
 
 Built and loaded by harness/coupling/kernels/build.py (build/kernel/libnewton.so).
 """
@@ -44,7 +46,8 @@ class nw_config(ctypes.Structure):
                 ("ref", _V), ("ref_cap", ctypes.c_longlong), ("ref_eval", _V),
                 ("controlled", ctypes.c_int), ("rtol", ctypes.c_double), ("atol", ctypes.c_double * 8),
                 ("safety", ctypes.c_double), ("fac_min", ctypes.c_double), ("fac_max", ctypes.c_double),
-                ("max_rejections", ctypes.c_int), ("force_reject", ctypes.c_longlong), ("refresh", ctypes.c_double)]
+                ("max_rejections", ctypes.c_int), ("force_reject", ctypes.c_longlong), ("refresh", ctypes.c_double),
+                ("ref_exp_a", ctypes.c_double), ("ref_exp_qf", ctypes.c_double * 2), ("ref_exp_d", ctypes.c_double * 2)]
 
 
 D, LL = ctypes.c_double, ctypes.c_longlong
@@ -91,11 +94,13 @@ class Kernel:
 
     def __init__(self, plant: Any, ctrl: Any, vrs: dict[str, list[int]], T: float, h_max: float,
                  tol: float, fd_rel: float, max_iter: int, max_halvings: int, ref_table: Any,
-                 ref_eval: Any, control: dict[str, Any] | None = None, refresh: float = 0.25) -> None:
+                 ref_eval: Any, control: dict[str, Any] | None = None, refresh: float = 0.25,
+                 exponential: tuple[float, tuple[float, float], tuple[float, float]] | None = None) -> None:
         """plant, ctrl: harness.system.fmu.Fmu (FMI 2.0 or 3.0); vrs: vr_pout, vr_pu, vr_cin, vr_cout,
         vr_cder (the controller's Fmu.input_derivative_vrs), der_order;
         ref_table: a C-contiguous float64 array (cap >= 2, 5); ref_eval(n) -> 0 (a REF_EVAL);
         refresh: the Jacobian is refreshed when the residual fell by less than this factor;
+        exponential: (a, q_f, d) of an exponential reference, computed in the kernel (ref_eval unused);
         control: the error control (rtol, atol (8), safety, fac_min, fac_max, max_rejections,
         force_reject), None for fixed steps."""
         self.lib = library()
@@ -113,6 +118,13 @@ class Kernel:
         self._ref_eval = ref_eval
         c.ref_eval = ctypes.cast(ref_eval, ctypes.c_void_p).value
         c.force_reject = -1
+        if exponential is not None:
+            a, qf, d = exponential
+            if not (a > 0.0):
+                raise ValueError(f"exponential reference: a must be > 0, got {a!r}")
+            c.ref_exp_a = a
+            c.ref_exp_qf[:] = qf
+            c.ref_exp_d[:] = d
         if control is not None:
             c.controlled = 1
             c.atol[:] = control.pop("atol")
