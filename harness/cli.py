@@ -288,7 +288,7 @@ def warm_up(figures: bool) -> threading.Thread:
     def work() -> None:
         try:
             load_checks()
-            importlib.import_module("harness.paper.monolithic")
+            importlib.import_module("harness.paper.monolithic").warm()
             if figures:
                 importlib.import_module("harness.output.plots").preload()
         except Exception:  # noqa: BLE001
@@ -336,7 +336,7 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
         # workers inherit them (and matplotlib, which warm_up imported while the cases ran)
         try:
             load_checks()
-            importlib.import_module("harness.paper.monolithic")
+            importlib.import_module("harness.paper.monolithic").warm()
         except Exception:  # noqa: BLE001 (run_checks reports an unavailable checks module)
             pass
         drawn: list[tuple[list, str | None]] = []

@@ -43,6 +43,12 @@ RTOL = 1e-9
 ATOL = 1e-9
 
 
+def warm() -> None:
+    """Build what every solve shares (the plant model's numeric CasADi functions, once per
+    process): before a fork, the workers inherit them."""
+    model.numeric_functions()
+
+
 def initial_state(plant: dict[str, float], controller: dict[str, float], q0: np.ndarray, ref: Reference):
     """The controller transcription set up as the harness sets up the FMU: u_bar from the
     holding voltage, latched at rest at q0. Returns (ctrl, plant p vector, z0)."""
