@@ -180,7 +180,7 @@ def test_no_leaks(sanitized: dict[str, Path]) -> None:
 
 # ------------------------------------------------------------------ the harness's own C kernels
 
-KERNELS = {"HARNESS_FASTLOOP_LIB": "fastloop.c", "HARNESS_NEWTON_LIB": "newton.c"}
+KERNELS = {"HARNESS_FASTLOOP_LIB": "fastloop.c", "HARNESS_NEWTON_LIB": "newton.c", "HARNESS_CSVTEXT_LIB": "csvtext.c"}
 CANARY = """#include <stdlib.h>
 int canary(void) { int *p = malloc(4 * sizeof *p); volatile int x = p[4]; free(p); return x; }
 """
@@ -209,8 +209,9 @@ KERNEL_TESTS = ("c_kernel or kernel_builds or failing_state_save or failing_refe
 
 
 def test_the_harness_kernels_under_asan_and_ubsan(tmp_path: Path) -> None:
-    """The C stepping kernel and the Newton kernel, sanitized, run the tests that drive them
-    (tests/test_fastpath.py; of tests/test_newton.py those that run the C kernel: KERNEL_TESTS,
+    """The C stepping kernel, the Newton kernel and the CSV text kernel, sanitized, run the tests
+    that drive them (tests/test_fastpath.py, tests/test_csv_text.py; of tests/test_newton.py those
+    that run the C kernel: KERNEL_TESTS,
     not those of the Python loop alone, nor the monolithic comparison: CasADi's plugin loader
     uses RTLD_DEEPBIND, which the sanitizer runtime refuses). A canary library with a heap
     overflow, loaded the same way, first proves that a report would show."""
@@ -223,7 +224,7 @@ def test_the_harness_kernels_under_asan_and_ubsan(tmp_path: Path) -> None:
                        env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "ERROR: AddressSanitizer" in r.stderr, "the sanitizer canary did not report"
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_fastpath.py",
-                        "tests/test_newton.py", "-k", f"not test_newton.py or {KERNEL_TESTS}"], cwd=ROOT, env=env, capture_output=True,
+                        "tests/test_csv_text.py", "tests/test_newton.py", "-k", f"not test_newton.py or {KERNEL_TESTS}"], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=900)
     out = r.stdout + r.stderr
     assert r.returncode == 0 and not any(s in out for s in SAN_REPORTS), out[-3000:]

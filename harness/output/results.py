@@ -92,7 +92,24 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 
 def csv_text(rows: np.ndarray, columns: tuple[str, ...] = COLUMNS) -> str:
-    """The CSV text of a (n, len(columns)) float array, every value as repr(float)."""
+    """The CSV text of a (n, len(columns)) float array, every value as repr(float): the body
+    written by the C kernel (harness/coupling/kernels/csvtext.c, the same text byte for byte,
+    several times faster), or by csv_text_python when the kernel cannot be built or loaded."""
+    # imported here: reading results needs neither harness.coupling nor the FMU wrapper's fmpy
+    from harness.coupling.kernels import csvtext
+    from harness.coupling.kernels.build import KernelError
+    rows = np.asarray(rows, dtype=float)
+    if rows.ndim != 2 or rows.shape[1] != len(columns):
+        raise ValueError(f"expected {len(columns)} columns, got shape {rows.shape}")
+    try:
+        body = csvtext.rows_text(rows)
+    except KernelError:
+        return csv_text_python(rows, columns)
+    return ",".join(columns) + "\n" + body
+
+
+def csv_text_python(rows: np.ndarray, columns: tuple[str, ...] = COLUMNS) -> str:
+    """csv_text in Python (the reference, and the fallback without the C kernel)."""
     rows = np.asarray(rows, dtype=float)
     if rows.ndim != 2 or rows.shape[1] != len(columns):
         raise ValueError(f"expected {len(columns)} columns, got shape {rows.shape}")

@@ -1,4 +1,5 @@
-"""The one builder and loader of the harness's C kernels (fastloop.c, newton.c).
+"""The one builder and loader of the harness's C kernels (fastloop.c, newton.c, and csvtext.c: the
+results CSVs' text, see csvtext.py).
 
 Each kernel is one C file compiled into a shared library under build/kernel/ with
 ``gcc -O2 -Wall -Wextra -Werror -ffp-contract=off`` (no fused multiply-add: the kernels' arithmetic
@@ -27,7 +28,8 @@ SRC_DIR = Path(__file__).resolve().parent
 LAYOUT_SOURCE = Path(layout.__file__)
 CFLAGS = ["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-shared", "-fPIC"]
 LDLIBS = ["-lm"]   # sqrt (its errno path)
-KERNELS = {"fastloop": ("fastloop.c", "fastloop.h"), "newton": ("newton.c", "newton.h")}
+KERNELS = {"fastloop": ("fastloop.c", "fastloop.h"), "newton": ("newton.c", "newton.h"),
+           "csvtext": ("csvtext.c", "csvtext_tables.h")}
 FMI_HEADERS = ("fmi2FunctionTypes.h", "fmi2TypesPlatform.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")
 
 
