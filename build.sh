@@ -33,6 +33,9 @@ export PATH="$PWD/$VENV/bin:$PATH"
 
 "$VENV/bin/python" -m fmu_src.tools.build_fmus
 "$VENV/bin/python" -m harness.coupling.kernels   # the coupling schemes' C kernels -> build/kernel/
+# byte-code ahead of time: under PYTHONDONTWRITEBYTECODE=1 every run would compile the harness's
+# modules again (0.1-0.2 s before a run's first case)
+"$VENV/bin/python" -m compileall -q harness fmu_src >/dev/null
 
 case "$cmd" in
   build) ;;
