@@ -153,9 +153,13 @@ def test_csv_rows_too_small_a_buffer() -> None:
     assert csvtext.library().csv_rows(a.ctypes.data, -1, 5, None, 0) == -1
 
 
-def test_csv_text_the_kernel_and_python_agree() -> None:
+def test_csv_text_the_kernel_and_python_agree(monkeypatch: pytest.MonkeyPatch) -> None:
     rows = simulation_rows(5000, np.random.default_rng(5))
+    used = []
+    real = csvtext.rows_text
+    monkeypatch.setattr(csvtext, "rows_text", lambda a: (used.append(a.shape), real(a))[1])
     text = results.csv_text(rows)
+    assert used == [rows.shape]   # the kernel wrote it, not the fallback
     assert text == results.csv_text_python(rows)
     assert text.startswith(",".join(COLUMNS) + "\n") and text.count("\n") == 5001
     with pytest.raises(ValueError):

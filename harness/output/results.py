@@ -98,9 +98,7 @@ def csv_text(rows: np.ndarray, columns: tuple[str, ...] = COLUMNS) -> str:
     # imported here: reading results needs neither harness.coupling nor the FMU wrapper's fmpy
     from harness.coupling.kernels import csvtext
     from harness.coupling.kernels.build import KernelError
-    rows = np.asarray(rows, dtype=float)
-    if rows.ndim != 2 or rows.shape[1] != len(columns):
-        raise ValueError(f"expected {len(columns)} columns, got shape {rows.shape}")
+    rows = _table(rows, columns)
     try:
         body = csvtext.rows_text(rows)
     except KernelError:
@@ -108,11 +106,16 @@ def csv_text(rows: np.ndarray, columns: tuple[str, ...] = COLUMNS) -> str:
     return ",".join(columns) + "\n" + body
 
 
-def csv_text_python(rows: np.ndarray, columns: tuple[str, ...] = COLUMNS) -> str:
-    """csv_text in Python (the reference, and the fallback without the C kernel)."""
+def _table(rows: np.ndarray, columns: tuple[str, ...]) -> np.ndarray:
     rows = np.asarray(rows, dtype=float)
     if rows.ndim != 2 or rows.shape[1] != len(columns):
         raise ValueError(f"expected {len(columns)} columns, got shape {rows.shape}")
+    return rows
+
+
+def csv_text_python(rows: np.ndarray, columns: tuple[str, ...] = COLUMNS) -> str:
+    """csv_text in Python (the reference, and the fallback without the C kernel)."""
+    rows = _table(rows, columns)
     lines = [",".join(columns)]
     lines.extend(",".join(map(repr, r)) for r in rows.tolist())
     return "\n".join(lines) + "\n"

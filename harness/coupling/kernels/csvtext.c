@@ -59,6 +59,19 @@ static inline uint32_t pow5_factor(uint64_t v) /* v > 0 */
     }
 }
 
+/* *v without its trailing decimal zeros (*v > 0); how many there were */
+static inline int32_t strip_zeros(uint64_t *v)
+{
+    int32_t n = 0;
+    for (;;) {
+        const uint64_t q = *v / 10;
+        if (*v - 10 * q != 0)
+            return n;
+        *v = q;
+        ++n;
+    }
+}
+
 static inline int multiple_of_pow5(uint64_t v, uint32_t p) { return pow5_factor(v) >= p; }
 static inline int multiple_of_pow2(uint64_t v, uint32_t p) { return (v & ((1ull << p) - 1)) == 0; }
 
@@ -87,16 +100,8 @@ static void shortest(uint64_t ieee_mantissa, uint32_t ieee_exponent, uint64_t *d
         uint32_t sh = (uint32_t)(-(e2 + 2));
         if ((m2 & ((1ull << sh) - 1)) == 0) {
             uint64_t d = m2 >> sh;
-            int32_t e = 0;
-            for (;;) {
-                uint64_t q = d / 10;
-                if (d - 10 * q != 0)
-                    break;
-                d = q;
-                ++e;
-            }
+            *exp10 = strip_zeros(&d);
             *digits = d;
-            *exp10 = e;
             return;
         }
     }
@@ -214,17 +219,9 @@ static void shortest(uint64_t ieee_mantissa, uint32_t ieee_exponent, uint64_t *d
         }
         output = vr + (vr == vm || round_up);
     }
-    int32_t e = e10 + removed;
     /* Python's digit strings have no trailing zeros (the value is the same) */
-    for (;;) {
-        uint64_t q = output / 10;
-        if (output - 10 * q != 0)
-            break;
-        output = q;
-        ++e;
-    }
+    *exp10 = e10 + removed + strip_zeros(&output);
     *digits = output;
-    *exp10 = e;
 }
 
 static const char DIGIT_PAIRS[201] =
