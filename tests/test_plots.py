@@ -9,7 +9,10 @@ def test_power_labels_are_plain_text_powers_of_ten() -> None:
     assert power_label(-1000.0) == "-10\u00b3"
     assert power_label(1.0) == "10\u2070" and power_label(10.0) == "10\u00b9"
     assert power_label(0.0) == "0"
-    assert power_label(2.0) == "" and power_label(float("nan")) == ""
+    assert power_label(float("nan")) == ""
+    # the 2 and 5 between the powers (an axis within a decade): plain, or times a power of ten
+    assert power_label(2.0) == "2" and power_label(-0.05) == "-0.05" and power_label(500.0) == "500"
+    assert power_label(5e6) == "5\u00d710\u2076" and power_label(-2e-4) == "-2\u00d710\u207b\u2074"
 
 
 def test_plots_come_in_the_reports_order() -> None:
@@ -25,8 +28,14 @@ def test_power_ticks_keep_every_sth_decade_and_zero() -> None:
     assert got == [1e-10, 1e-8, 1e-6, 1e-4, 1e-2, 1.0]
     sym = power_ticks(-2e8, 2e8, linthresh=10.0)  # 0 and +-10^1 .. +-10^8: 17, every 2nd decade
     assert sym == [-1e8, -1e6, -1e4, -1e2, 0.0, 1e2, 1e4, 1e6, 1e8]
-    assert power_ticks(0.5, 3.0, linthresh=1.0) == [1.0]
+    assert power_ticks(0.4, 3.0, linthresh=1.0) == [0.5, 1.0, 2.0]
+    assert power_ticks(-3e7, 3e7, linthresh=10.0, max_ticks=9) == [-1e6, -1e4, -1e2, 0.0, 1e2, 1e4, 1e6]
     assert len(power_ticks(1e-300, 1e300)) <= 9
+    # within a decade: 2 and 5 times the powers as well
+    assert power_ticks(1.5, 8.0) == [2.0, 5.0]
+    assert power_ticks(0.8, 30.0) == [1.0, 10.0]   # two powers: enough
+    assert power_ticks(-0.5, 8.0, linthresh=1.0) == [-0.5, 0.0, 0.5, 1.0, 2.0, 5.0]
+    assert power_ticks(-6e6, -1.5e6, linthresh=10.0) == [-5e6, -2e6]
 
 
 def _render(draws: list) -> bytes:  # noqa: ANN001 (a list of (x, y) curves per figure drawn)

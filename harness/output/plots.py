@@ -102,20 +102,27 @@ _SUPERSCRIPT = str.maketrans("-0123456789", "\u207b\u2070\u00b9\u00b2\u00b3\u207
 
 def power_label(v: float, _pos: object = None) -> str:
     """A log-axis tick label as plain text, 10 with a Unicode superscript exponent ("10\u207b\u2076",
-    "-10\u00b3", "0"): matplotlib's default ($10^{-6}$) goes through mathtext, whose parser and
-    layout were a third of the figures' time."""
+    "-10\u00b3", "0"; the 2 and 5 between powers, on an axis spanning less than two decades:
+    "2", "0.05", "5\u00d710\u2076"): matplotlib's default ($10^{-6}$) goes through mathtext,
+    whose parser and layout were a third of the figures' time."""
     if v == 0 or not math.isfinite(v):
         return "0" if v == 0 else ""
-    k = math.log10(abs(v))
-    if abs(k - round(k)) > 1e-9:
-        return ""  # not a power of ten (minor positions): no label
-    return ("-" if v < 0 else "") + "10" + str(int(round(k))).translate(_SUPERSCRIPT)
+    k = math.floor(math.log10(abs(v)) + 1e-9)
+    m = abs(v) / 10.0 ** k
+    sign = "-" if v < 0 else ""
+    if abs(m - 1.0) < 1e-9:
+        return sign + "10" + str(k).translate(_SUPERSCRIPT)
+    if -2 <= k <= 2:
+        return f"{v:g}"
+    return f"{sign}{m:g}\u00d710" + str(k).translate(_SUPERSCRIPT)
 
 
 def power_ticks(vmin: float, vmax: float, linthresh: float | None = None, max_ticks: int = MAX_TICKS) -> list[float]:
     """Tick positions of a log axis (linthresh None) or a symmetric-log one: the powers of ten
     in [vmin, vmax] (and 0 on a symlog axis, the powers from linthresh up on either side), every
-    s-th decade (k a multiple of s) with the smallest s that leaves at most max_ticks."""
+    s-th decade (k a multiple of s) with the smallest s that leaves at most max_ticks. When fewer
+    than two powers fall in the range, 2 and 5 times the powers too (an axis within one decade
+    would otherwise have one label or none)."""
     lo, hi = min(vmin, vmax), max(vmin, vmax)
     if linthresh is None:
         if not (hi > 0 and math.isfinite(hi)):
@@ -129,7 +136,16 @@ def power_ticks(vmin: float, vmax: float, linthresh: float | None = None, max_ti
         k1 = math.ceil(math.log10(top)) if math.isfinite(top) else k0
         ks = [(sg, k) for sg in (-1, 1) for k in range(k0, k1 + 1)]
         zero = lo <= 0 <= hi
+    # (on a symlog axis also +-5 linthresh / 10, in its linear part: 1 and 2 would crowd 0 there)
+    below = [sg * 0.5 * linthresh for sg in (-1, 1)] if linthresh is not None else []
+    fills = [[v for v in below if lo <= v <= hi]
+             + [sg * m * 10.0 ** k for sg, k in ks for m in ms if lo <= sg * m * 10.0 ** k <= hi]
+             for ms in ((1.0, 2.0, 5.0), (1.0, 5.0))]
     ks = [(sg, k) for sg, k in ks if lo <= sg * 10.0 ** k <= hi]
+    if len(ks) < 2:
+        for fill in fills:
+            if len(fill) + zero <= max_ticks:
+                return sorted(fill + ([0.0] if zero else []))
     for s in range(1, 400):
         kept = [sg * 10.0 ** k for sg, k in ks if k % s == 0]
         if len(kept) + zero <= max_ticks:
