@@ -290,3 +290,51 @@ def test_a_worker_dying_in_the_checks_is_one_line_and_exit_1(tmp_path, capsys, m
     rc, _, err = run(capsys, "paper", *SHORT, "--checks-workers", "2", "-o", str(out))
     assert rc == 1
     assert "plots failed: BrokenProcessPool" in err and (out / "report.md").is_file()
+
+
+def test_the_parallel_finish_checks_what_the_serial_one_does(tmp_path, capsys, monkeypatch):
+    """With check workers the run hands its rows over (no CSV read back), draws the figures in
+    the workers and the bound figures here, as soon as the bound check is computed (before the
+    hypotheses): the same checks.json and the same figure files as `report` with one process,
+    which reads everything from the folder."""
+    from harness.output import plots
+    from harness.paper import checks as real_checks
+    events: list[str] = []
+    real_plots, real_hyp = plots.make_plots, real_checks.check_hypotheses
+
+    def plots_spy(results, out, checks=None, parts=plots.PARTS):  # noqa: ANN001, ANN202 (records here only)
+        events.append("plots " + ",".join(parts))
+        return real_plots(results, out, checks, parts)
+
+    def hyp_spy(results):  # noqa: ANN001, ANN202
+        events.append("hypotheses")
+        return real_hyp(results)
+
+    monkeypatch.setattr(plots, "make_plots", plots_spy)
+    monkeypatch.setattr(real_checks, "check_hypotheses", hyp_spy)
+    out = tmp_path / "par"
+    # T = 3 ms: Corollary 1 fails (exit 1) on both paths alike
+    rc, _, err = run(capsys, "paper", *SHORT, "--betas", "2,4", "--checks-workers", "2", "-o", str(out))
+    assert "plots failed" not in err and "checks crashed" not in err, err
+    assert events == ["plots bound", "hypotheses"]   # the early figures: in the workers
+    serial = tmp_path / "ser"
+    shutil.copytree(out, serial)
+    for f in serial.glob("*.png"):
+        f.unlink()
+    (serial / "checks.json").unlink()
+    rc_serial, _, err = run(capsys, "report", str(serial), "--checks-workers", "1")
+    assert rc_serial == rc and "plots failed" not in err, err
+    assert (out / "checks.json").read_bytes() == (serial / "checks.json").read_bytes()
+    pngs = sorted(f.name for f in out.glob("*.png"))
+    assert pngs == sorted(f.name for f in serial.glob("*.png"))
+    assert {"fig3_trajectory.png", "q_tilde_caption.png", "bound_caption.png", "inputs_caption.png"} <= set(pngs)
+    rep = (out / "report.md").read_text()
+    assert all(f"]({f})" in rep for f in pngs)
+
+
+def test_a_checks_module_without_the_ready_hook_still_gets_its_bound_figures(tmp_path, capsys, monkeypatch):
+    fake_checks(monkeypatch, True, with_bound=True)   # run_checks(results, workers): no ready
+    out = tmp_path / "p"
+    rc, _, err = run(capsys, "paper", *SHORT, "--checks-workers", "2", "-o", str(out))
+    assert rc == 0, err
+    assert (out / "bound_caption.png").is_file() and "](bound_caption.png)" in (out / "report.md").read_text()
