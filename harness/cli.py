@@ -280,17 +280,15 @@ def verdict(checks: list | None, note: str | None, require_guarantee: bool = Fal
     return EXIT_FAIL
 
 
-def warm_up(figures: bool) -> threading.Thread:
-    """Start importing what the checks and the figures need (CasADi, scipy, matplotlib: about
-    0.8 s) in a thread of this process while the workers simulate; cmd_run joins it before
-    finish() forks its own workers, which then inherit the modules. Failures are ignored here:
-    the checks report them."""
+def warm_up() -> threading.Thread:
+    """Start importing what the checks need (CasADi, scipy: about 0.5 s) and building the
+    monolithic model's functions in a thread of this process while the workers simulate;
+    cmd_run joins it before finish() forks its own workers, which then inherit them. Failures
+    are ignored here: the checks report them."""
     def work() -> None:
         try:
             load_checks()
             importlib.import_module("harness.paper.monolithic").warm()
-            if figures:
-                importlib.import_module("harness.output.plots").preload()
         except Exception:  # noqa: BLE001
             pass
 
@@ -325,6 +323,9 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
     recorded: the rows the run has just written to the CSVs, by case name (not read back)."""
     from harness.output.results import read_results
     results = read_results(out, recorded)
+    if write:
+        from harness.output.plots import remove_figures
+        remove_figures(out)
     errors: list[str] = []
     plots: list = []
     if workers > 1:
@@ -333,7 +334,7 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
         for c in results.cases:
             c.data  # noqa: B018 (loaded here, inherited by the workers)
         # imported before the fork (this process needs CasADi for the bound anyway), so that the
-        # workers inherit them (and matplotlib, which warm_up imported while the cases ran)
+        # workers inherit them
         try:
             load_checks()
             importlib.import_module("harness.paper.monolithic").warm()
@@ -452,7 +453,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     recorded: dict[str, Any] | None = None if args.no_check else {}
     try:
         summaries = run_sweep(plans, jobs, args.progress,
-                              on_started=None if args.no_check or jobs < 2 else lambda: warm.append(warm_up(True)),
+                              on_started=None if args.no_check or jobs < 2 else lambda: warm.append(warm_up()),
                               rows=recorded)
     finally:
         remove_temp(out)  # a terminated worker may leave a temporary file behind

@@ -57,6 +57,10 @@ def test_the_contracts_catch_an_upward_import_and_a_cycle(tmp_path: Path) -> Non
     _append(tools / "harness/output/results.py", "from fmu_src.tools import mdgen  # noqa")
     r = _lint(tools)
     assert r.returncode != 0 and "never the FMU build tools" in r.stdout
+    mpl = _copy(tmp_path / "mpl")
+    _append(mpl / "harness/output/plots.py", "import matplotlib.figure  # noqa")
+    r = _lint(mpl)
+    assert r.returncode != 0 and "harness.output is not allowed to import matplotlib" in r.stdout
 
 
 def private(name: str) -> bool:

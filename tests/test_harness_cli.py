@@ -6,6 +6,7 @@ import json
 import shutil
 import sys
 import types
+import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -123,15 +124,21 @@ def test_report_renders_the_checks_and_plots(results_dir, tmp_path, capsys, monk
     out = tmp_path / "copy"
     shutil.copytree(results_dir, out)
     fake_checks(monkeypatch, False, with_bound=True)
+    (out / "q_tilde_caption.png").write_bytes(b"an older version's figure")
+    (out / "q_tilde_gone.svg").write_bytes(b"a case no longer in the folder")
+    (out / "photo.png").write_bytes(b"the user's")
     rc, _, _ = run(capsys, "report", str(out))
     assert rc == 1
+    assert not (out / "q_tilde_caption.png").exists() and not (out / "q_tilde_gone.svg").exists()
+    assert (out / "photo.png").read_bytes() == b"the user's"
     rep = (out / "report.md").read_text()
     assert "**FAIL**: 1 of 2 checks pass" in rep
     assert "| bound (40) | **FAIL** |" in rep and "eps_q" in rep and "delta_beta" in rep
     assert "| caption_beta2 | 2 |" in rep and "h_lim [us]" in rep and "Wall time" in rep
-    for f in ("fig3_trajectory.png", "q_tilde_caption.png", "bound_caption.png", "inputs_caption.png"):
+    for f in ("fig3_trajectory.svg", "q_tilde_caption.svg", "bound_caption.svg", "inputs_caption.svg"):
         assert (out / f).is_file() and f"]({f})" in rep
-        assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        ET.fromstring((out / f).read_bytes())   # well-formed XML
+        assert (out / f).read_bytes().startswith(b'<svg xmlns="http://www.w3.org/2000/svg"')
 
 
 def test_paper_run_end_to_end_exit_0(tmp_path, capsys, monkeypatch):
@@ -319,17 +326,18 @@ def test_the_parallel_finish_checks_what_the_serial_one_does(tmp_path, capsys, m
     assert events == ["plots bound", "hypotheses"]   # the early figures: in the workers
     serial = tmp_path / "ser"
     shutil.copytree(out, serial)
-    for f in serial.glob("*.png"):
+    for f in serial.glob("*.svg"):
         f.unlink()
     (serial / "checks.json").unlink()
     rc_serial, _, err = run(capsys, "report", str(serial), "--checks-workers", "1")
     assert rc_serial == rc and "plots failed" not in err, err
     assert (out / "checks.json").read_bytes() == (serial / "checks.json").read_bytes()
-    pngs = sorted(f.name for f in out.glob("*.png"))
-    assert pngs == sorted(f.name for f in serial.glob("*.png"))
-    assert {"fig3_trajectory.png", "q_tilde_caption.png", "bound_caption.png", "inputs_caption.png"} <= set(pngs)
+    figs = sorted(f.name for f in out.glob("*.svg"))
+    assert figs == sorted(f.name for f in serial.glob("*.svg"))
+    assert {"fig3_trajectory.svg", "q_tilde_caption.svg", "bound_caption.svg", "inputs_caption.svg"} <= set(figs)
+    assert all((out / f).read_bytes() == (serial / f).read_bytes() for f in figs)   # the same drawing
     rep = (out / "report.md").read_text()
-    assert all(f"]({f})" in rep for f in pngs)
+    assert all(f"]({f})" in rep for f in figs)
 
 
 def test_a_checks_module_without_the_ready_hook_still_gets_its_bound_figures(tmp_path, capsys, monkeypatch):
@@ -337,4 +345,4 @@ def test_a_checks_module_without_the_ready_hook_still_gets_its_bound_figures(tmp
     out = tmp_path / "p"
     rc, _, err = run(capsys, "paper", *SHORT, "--checks-workers", "2", "-o", str(out))
     assert rc == 0, err
-    assert (out / "bound_caption.png").is_file() and "](bound_caption.png)" in (out / "report.md").read_text()
+    assert (out / "bound_caption.svg").is_file() and "](bound_caption.svg)" in (out / "report.md").read_text()

@@ -1,7 +1,8 @@
-"""Figure helpers: the plain-text log-axis labels."""
+"""Figure helpers: the plain-text log-axis labels and ticks, the report's order."""
 from __future__ import annotations
 
-from harness.output.plots import in_report_order, Plot, power_label
+from harness.output.plots import in_report_order, Plot
+from harness.output.svg import power_label, power_ticks
 
 
 def test_power_labels_are_plain_text_powers_of_ten() -> None:
@@ -22,7 +23,6 @@ def test_plots_come_in_the_reports_order() -> None:
 
 
 def test_power_ticks_keep_every_sth_decade_and_zero() -> None:
-    from harness.output.plots import power_ticks
     assert power_ticks(1e-3, 1e2) == [1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0]
     got = power_ticks(1e-10, 10.0, max_ticks=6)  # 12 decades: every other one
     assert got == [1e-10, 1e-8, 1e-6, 1e-4, 1e-2, 1.0]
@@ -36,38 +36,3 @@ def test_power_ticks_keep_every_sth_decade_and_zero() -> None:
     assert power_ticks(0.8, 30.0) == [1.0, 10.0]   # two powers: enough
     assert power_ticks(-0.5, 8.0, linthresh=1.0) == [-0.5, 0.0, 0.5, 1.0, 2.0, 5.0]
     assert power_ticks(-6e6, -1.5e6, linthresh=10.0) == [-5e6, -2e6]
-
-
-def _render(draws: list) -> bytes:  # noqa: ANN001 (a list of (x, y) curves per figure drawn)
-    """Draw each data set in turn on one Reused figure (log x, symlog y); the last image's pixels."""
-    import numpy as np
-    from harness.output import plots
-
-    figs = plots.Reused()
-
-    def make():  # noqa: ANN202
-        fig = plots.figure(5, 3)
-        ax = fig.subplots(1, 1)
-        ax.set_yscale("symlog", linthresh=1.0)
-        ax.set_xscale("log")
-        plots.log_ticks(ax, x=True, y=True)
-        return fig, np.array([ax])
-
-    for curves in draws:
-        fig, axs = figs.get("k", make)
-        for x, y in curves:
-            axs[0].plot(x, y, label="a")
-        figs.rescale(axs)
-        axs[0].legend()
-        fig.canvas.draw()
-    return bytes(fig.canvas.buffer_rgba())
-
-
-def test_a_reused_figure_draws_the_same_pixels_as_a_fresh_one() -> None:
-    import numpy as np
-    t = np.logspace(-9, 0, 400)
-    first = [(t, 1e6 * np.sin(40 * np.log(t))), (t, -3e3 * t)]   # other limits, two lines
-    second = [(t[100:], np.cos(t[100:]) * 50.0)]
-    fresh = _render([second])
-    assert _render([first, second]) == fresh
-    assert _render([first]) != fresh   # the comparison sees a difference

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from harness.campaign.spec import METRICS, Spec
-from harness.output.plots import power_label
+from harness.output.svg import power_label
 from harness.output.results import atomic_write_bytes, atomic_write_text
 from harness.system.layout import COLUMNS
 

@@ -1,0 +1,448 @@
+"""Line figures written as SVG text: axes with linear, log and symmetric-log scales, ticks, grid,
+lines, legends and titles, and nothing else.
+
+Why not matplotlib: the paper's ten figures took about 2.3 s of CPU in matplotlib (text layout,
+glyph rasterisation, transforms, PNG encoding), plus 0.8 s to import it, the larger part of
+``harness paper``. Written directly, they take a few hundredths of a second, and a viewer (any
+browser, GitHub, VS Code) draws them sharp at every zoom.
+
+What a line keeps: its points in pixel coordinates, reduced per column of half a pixel to the
+first, last, lowest and highest point of the column (M4 aggregation; Jugel et al., VLDB 2014).
+A line drawn through those covers exactly the pixels the full line covers, so a transient of one
+step is drawn, not skipped, whatever the number of rows (``m4_keep``; tests/test_svg.py).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from xml.sax.saxutils import escape
+
+import numpy as np
+
+PX_PER_IN = 96.0            # SVG user units (CSS pixels) per inch
+PX_PER_PT = PX_PER_IN / 72.0
+COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",   # the usual tab10 cycle
+           "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
+FONT = "DejaVu Sans, Verdana, Arial, Helvetica, sans-serif"
+CHAR_EM = 0.62              # a label character's mean advance in em (DejaVu Sans digits: 0.636)
+COLUMNS_PER_PX = 2          # M4 columns per pixel
+MAX_TICKS = 9               # major ticks on a log axis (every other decade or sparser beyond)
+X_TICK_PX, Y_TICK_PX = 60.0, 30.0   # the least room between tick labels along x, along y
+MARGIN = 0.05               # autoscale margin, a fraction of the data span (matplotlib's too)
+
+
+# --------------------------------------------------------------------------------- tick labels
+
+_SUPERSCRIPT = str.maketrans("-0123456789", "\u207b\u2070\u00b9\u00b2\u00b3\u2074\u2075\u2076\u2077\u2078\u2079")
+
+
+def power_label(v: float, _pos: object = None) -> str:
+    """A log-axis tick label as plain text, 10 with a Unicode superscript exponent ("10\u207b\u2076",
+    "-10\u00b3", "0"; the 2 and 5 between powers, on an axis spanning less than two decades:
+    "2", "0.05", "5\u00d710\u2076")."""
+    if v == 0 or not math.isfinite(v):
+        return "0" if v == 0 else ""
+    k = math.floor(math.log10(abs(v)) + 1e-9)
+    m = abs(v) / 10.0 ** k
+    sign = "-" if v < 0 else ""
+    if abs(m - 1.0) < 1e-9:
+        return sign + "10" + str(k).translate(_SUPERSCRIPT)
+    if -2 <= k <= 2:
+        return f"{v:g}"
+    return f"{sign}{m:g}\u00d710" + str(k).translate(_SUPERSCRIPT)
+
+
+def power_ticks(vmin: float, vmax: float, linthresh: float | None = None, max_ticks: int = MAX_TICKS) -> list[float]:
+    """Tick positions of a log axis (linthresh None) or a symmetric-log one: the powers of ten
+    in [vmin, vmax] (and 0 on a symlog axis, the powers from linthresh up on either side), every
+    s-th decade (k a multiple of s) with the smallest s that leaves at most max_ticks. When fewer
+    than two powers fall in the range, 2 and 5 times the powers too (an axis within one decade
+    would otherwise have one label or none)."""
+    lo, hi = min(vmin, vmax), max(vmin, vmax)
+    if linthresh is None:
+        if not (hi > 0 and math.isfinite(hi)):
+            return []
+        lo = lo if lo > 0 and math.isfinite(lo) else hi / 10
+        ks = [(1, k) for k in range(math.floor(math.log10(lo)), math.ceil(math.log10(hi)) + 1)]
+        zero = False
+    else:
+        k0 = round(math.log10(linthresh))
+        top = max(abs(lo), abs(hi), linthresh)
+        k1 = math.ceil(math.log10(top)) if math.isfinite(top) else k0
+        ks = [(sg, k) for sg in (-1, 1) for k in range(k0, k1 + 1)]
+        zero = lo <= 0 <= hi
+    # (on a symlog axis also +-5 linthresh / 10, in its linear part: 1 and 2 would crowd 0 there)
+    below = [sg * 0.5 * linthresh for sg in (-1, 1)] if linthresh is not None else []
+    fills = [[v for v in below if lo <= v <= hi]
+             + [sg * m * 10.0 ** k for sg, k in ks for m in ms if lo <= sg * m * 10.0 ** k <= hi]
+             for ms in ((1.0, 2.0, 5.0), (1.0, 5.0))]
+    ks = [(sg, k) for sg, k in ks if lo <= sg * 10.0 ** k <= hi]
+    if len(ks) < 2:
+        for fill in fills:
+            if len(fill) + zero <= max_ticks:
+                return sorted(fill + ([0.0] if zero else []))
+    for s in range(1, 400):
+        kept = [sg * 10.0 ** k for sg, k in ks if k % s == 0]
+        if len(kept) + zero <= max_ticks:
+            break
+    return sorted(kept + ([0.0] if zero else []))
+
+
+def linear_ticks(vmin: float, vmax: float, max_ticks: int) -> tuple[list[float], float]:
+    """(ticks, step): the multiples of the smallest step of 1, 2, 2.5 or 5 times a power of ten
+    that leaves at most max_ticks of them in [vmin, vmax]."""
+    lo, hi = min(vmin, vmax), max(vmin, vmax)
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+        return ([lo] if math.isfinite(lo) else []), 1.0
+    k = math.floor(math.log10((hi - lo) / max(max_ticks, 1)))
+    for kk in (k, k + 1, k + 2):
+        for m in (1.0, 2.0, 2.5, 5.0):
+            step = m * 10.0 ** kk
+            first, last = math.ceil(lo / step - 1e-9), math.floor(hi / step + 1e-9)
+            if last - first + 1 <= max_ticks:
+                return [i * step for i in range(first, last + 1)], step
+    step = 10.0 ** (k + 3)
+    return [math.ceil(lo / step) * step], step
+
+
+def linear_label(v: float, step: float) -> str:
+    """A linear tick label with the decimals the step needs ("0.25", "-4"); "3\u00d710\u207b\u2077"
+    when the values are very small or very large."""
+    if abs(v) < step * 1e-6:
+        v = 0.0            # (rounding noise, and no "-0")
+    big = max(abs(v), step) >= 1e5 or max(abs(v), step) < 1e-3
+    if big and v == 0.0:
+        return "0"
+    if big:
+        k = math.floor(math.log10(abs(v)) + 1e-9)
+        return f"{v / 10.0 ** k:.3g}\u00d710" + str(k).translate(_SUPERSCRIPT)
+    k = math.floor(math.log10(step) + 1e-9)
+    decimals = max(0, -k + (1 if round(step / 10.0 ** k, 6) == 2.5 else 0))
+    return f"{v:.{decimals}f}"
+
+
+# ------------------------------------------------------------------------------------- scales
+
+class Scale:
+    """Data values to a linear 'scale space' (forward) in which the axis is uniform."""
+    name = "linear"
+
+    def forward(self, v: np.ndarray) -> np.ndarray:
+        return np.asarray(v, dtype=float)
+
+    def ticks(self, lo: float, hi: float, room: int) -> list[tuple[float, str]]:
+        """(value, label) of the ticks in [lo, hi] (data values); room: how many labels fit."""
+        vals, step = linear_ticks(lo, hi, max(3, min(11, room)))
+        return [(v, linear_label(v, step)) for v in vals]
+
+
+class LogScale(Scale):
+    name = "log"
+
+    def forward(self, v: np.ndarray) -> np.ndarray:
+        v = np.asarray(v, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(v > 0, np.log10(np.where(v > 0, v, 1.0)), np.nan)
+
+    def ticks(self, lo: float, hi: float, room: int) -> list[tuple[float, str]]:
+        return [(v, power_label(v)) for v in power_ticks(lo, hi, max_ticks=max(3, min(MAX_TICKS, room)))]
+
+
+class SymLogScale(Scale):
+    """Linear within +-linthresh (one unit of scale space per linthresh), a decade per unit beyond."""
+    name = "symlog"
+
+    def __init__(self, linthresh: float) -> None:
+        self.linthresh = float(linthresh)
+
+    def forward(self, v: np.ndarray) -> np.ndarray:
+        v = np.asarray(v, dtype=float)
+        a = np.abs(v) / self.linthresh
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(a <= 1.0, v / self.linthresh, np.sign(v) * (1.0 + np.log10(np.maximum(a, 1.0))))
+
+    def ticks(self, lo: float, hi: float, room: int) -> list[tuple[float, str]]:
+        return [(v, power_label(v)) for v in power_ticks(lo, hi, self.linthresh, max(3, min(MAX_TICKS, room)))]
+
+
+def scale(name: str, linthresh: float | None = None) -> Scale:
+    if name == "linear":
+        return Scale()
+    if name == "log":
+        return LogScale()
+    if name == "symlog":
+        return SymLogScale(linthresh if linthresh is not None else 1.0)
+    raise ValueError(f"unknown axis scale {name!r}")
+
+
+def inverse(sc: Scale, u: float) -> float:
+    """The data value at scale-space u (for the limits of an autoscaled axis)."""
+    if isinstance(sc, LogScale):
+        return 10.0 ** u
+    if isinstance(sc, SymLogScale):
+        return u * sc.linthresh if abs(u) <= 1.0 else math.copysign(sc.linthresh * 10.0 ** (abs(u) - 1.0), u)
+    return u
+
+
+# ------------------------------------------------------------------------------ decimation (M4)
+
+def m4_keep(x: np.ndarray, y: np.ndarray, columns_per_px: float = COLUMNS_PER_PX) -> np.ndarray:
+    """Indices of the points to draw of a line with pixel coordinates x (non-decreasing), y: in
+    each column of 1/columns_per_px pixels its first, last, lowest and highest point. All
+    indices when x is not sorted."""
+    n = len(x)
+    if n <= 4 or np.any(np.diff(x) < 0):
+        return np.arange(n)
+    col = np.floor(np.asarray(x) * columns_per_px).astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]])
+    ends = np.r_[starts[1:], n] - 1
+    order = np.lexsort((y, col))     # by column, then y: a column's lowest y first, highest last
+    return np.unique(np.concatenate([starts, ends, order[starts], order[ends]]))
+
+
+# ---------------------------------------------------------------------------------- the figure
+
+@dataclass
+class Line:
+    x: np.ndarray
+    y: np.ndarray
+    label: str | None
+    colour: str
+    width: float
+    dashed: bool
+
+
+@dataclass
+class Axes:
+    """One plot area: box (left, top, width, height) in pixels."""
+    box: tuple[float, float, float, float]
+    xscale: Scale = field(default_factory=Scale)
+    yscale: Scale = field(default_factory=Scale)
+    lines: list[Line] = field(default_factory=list)
+    title: str = ""
+    title_pt: float = 10.0
+    xlabel: str = ""
+    ylabel: str = ""
+    ylim: tuple[float, float] | None = None
+    xlim: tuple[float, float] | None = None
+    legend_pt: float | None = None
+    show_xticklabels: bool = True
+    share_x: list["Axes"] | None = None
+
+    def set_xscale(self, name: str, linthresh: float | None = None) -> None:
+        self.xscale = scale(name, linthresh)
+
+    def set_yscale(self, name: str, linthresh: float | None = None) -> None:
+        self.yscale = scale(name, linthresh)
+
+    def plot(self, x, y, label: str | None = None, lw: float = 1.0, dashed: bool = False,  # noqa: ANN001
+             colour: str | None = None) -> None:
+        c = colour or COLOURS[len(self.lines) % len(COLOURS)]
+        self.lines.append(Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, lw, dashed))
+
+    def legend(self, fontsize: float = 10.0) -> None:
+        self.legend_pt = fontsize
+
+    # -- limits
+    def _data_range(self, axis: str) -> tuple[float, float] | None:
+        sc = self.xscale if axis == "x" else self.yscale
+        lo, hi = math.inf, -math.inf
+        for ln in self.lines:
+            u = sc.forward(ln.x if axis == "x" else ln.y)
+            if axis == "y":   # only the points whose x is on the axis
+                u = np.where(np.isfinite(self.xscale.forward(ln.x)), u, np.nan)
+            u = u[np.isfinite(u)]
+            if u.size:
+                lo, hi = min(lo, float(u.min())), max(hi, float(u.max()))
+        return (lo, hi) if lo <= hi else None
+
+    def limits(self, axis: str) -> tuple[float, float]:
+        """The axis limits in scale space: the set ones, or the data's with a 5 % margin."""
+        sc = self.xscale if axis == "x" else self.yscale
+        fixed = self.xlim if axis == "x" else self.ylim
+        if fixed is not None:
+            a, b = (float(sc.forward(np.array([v]))[0]) for v in fixed)
+            return (a, b) if a < b else (b, a)
+        group = (self.share_x or [self]) if axis == "x" else [self]
+        ranges = [r for r in (ax._data_range(axis) for ax in group) if r is not None]
+        if not ranges:
+            return (0.0, 1.0)
+        lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
+        if hi - lo <= 1e-300 * max(1.0, abs(lo)):
+            d = abs(lo) * 0.05 if lo != 0 else 1.0
+            return lo - d, hi + d
+        m = (hi - lo) * MARGIN
+        return lo - m, hi + m
+
+
+class Figure:
+    """A w x h inch figure; ``subplots`` lays out a grid of Axes with fixed margins (inches)."""
+
+    def __init__(self, w: float, h: float) -> None:
+        self.w, self.h = w * PX_PER_IN, h * PX_PER_IN
+        self.axes: list[Axes] = []
+        self.suptitle_text: str = ""
+        self.suptitle_pt = 10.0
+
+    def subplots(self, nrows: int, ncols: int, left: float = 0.85, right: float = 0.15,
+                 bottom: float = 0.55, top: float = 0.45, hspace: float = 0.12, wspace: float = 0.25,
+                 sharex: bool = False) -> np.ndarray:
+        """nrows x ncols Axes (an array of that shape); hspace and wspace as fractions of the
+        mean axes height and width (matplotlib's meaning)."""
+        L, R, B, T = (v * PX_PER_IN for v in (left, right, bottom, top))
+        aw_all, ah_all = self.w - L - R, self.h - T - B
+        aw = aw_all / (ncols + wspace * (ncols - 1))
+        ah = ah_all / (nrows + hspace * (nrows - 1))
+        grid = np.empty((nrows, ncols), dtype=object)
+        for i in range(nrows):
+            for j in range(ncols):
+                ax = Axes((L + j * aw * (1 + wspace), T + i * ah * (1 + hspace), aw, ah))
+                ax.show_xticklabels = not sharex or i == nrows - 1
+                grid[i, j] = ax
+                self.axes.append(ax)
+        if sharex:
+            for j in range(ncols):
+                col = list(grid[:, j])
+                for ax in col:
+                    ax.share_x = col
+        return grid
+
+    def suptitle(self, text: str, fontsize: float = 10.0) -> None:
+        self.suptitle_text, self.suptitle_pt = text, fontsize
+
+    def svg(self) -> str:
+        out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{self.w:.0f}" height="{self.h:.0f}" '
+               f'viewBox="0 0 {self.w:.0f} {self.h:.0f}" font-family="{FONT}">',
+               f'<rect width="{self.w:.0f}" height="{self.h:.0f}" fill="white"/>']
+        if self.suptitle_text:
+            fs = self.suptitle_pt * PX_PER_PT
+            for k, line in enumerate(self.suptitle_text.split("\n")):
+                out.append(_text(self.w / 2, 0.15 * PX_PER_IN + fs * (0.9 + 1.25 * k), line, fs, "middle"))
+        for n, ax in enumerate(self.axes):
+            out += _draw_axes(ax, f"clip{n}")
+        out.append("</svg>\n")
+        return "\n".join(out)
+
+
+def _text(x: float, y: float, s: str, fs: float, anchor: str = "start", rotate: bool = False) -> str:
+    pos = f'transform="translate({x:.2f},{y:.2f}) rotate(-90)"' if rotate else f'x="{x:.2f}" y="{y:.2f}"'
+    return f'<text {pos} font-size="{fs:.2f}" text-anchor="{anchor}">{escape(s)}</text>'
+
+
+def _dash(ln: Line) -> str:
+    """A dashed line's pattern: 3.7 on, 1.6 off, in line widths (matplotlib's)."""
+    u = ln.width * PX_PER_PT
+    return f' stroke-dasharray="{3.7 * u:.2f},{1.6 * u:.2f}"' if ln.dashed else ""
+
+
+def _points(px: np.ndarray, py: np.ndarray) -> str:
+    return " ".join(f"{a:.2f},{b:.2f}" for a, b in zip(px.tolist(), py.tolist()))
+
+
+def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
+    x0, y0, w, h = ax.box
+    xl, yl = ax.limits("x"), ax.limits("y")
+
+    def to_px(ux: np.ndarray, uy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return x0 + (ux - xl[0]) / (xl[1] - xl[0]) * w, y0 + h - (uy - yl[0]) / (yl[1] - yl[0]) * h
+
+    fs = 10.0 * PX_PER_PT
+    out = [f'<clipPath id="{clip_id}"><rect x="{x0:.2f}" y="{y0:.2f}" width="{w:.2f}" height="{h:.2f}"/></clipPath>']
+    # ticks, grid, tick labels
+    xt = ax.xscale.ticks(inverse(ax.xscale, xl[0]), inverse(ax.xscale, xl[1]), int(w / X_TICK_PX) + 1)
+    yt = ax.yscale.ticks(inverse(ax.yscale, yl[0]), inverse(ax.yscale, yl[1]), int(h / Y_TICK_PX) + 1)
+    grid, marks, labels = [], [], []
+    widest = 0.0
+    for v, s in xt:
+        u = float(ax.xscale.forward(np.array([v]))[0])
+        if not (xl[0] - 1e-9 <= u <= xl[1] + 1e-9):
+            continue
+        px = x0 + (u - xl[0]) / (xl[1] - xl[0]) * w
+        grid.append(f"M{px:.2f} {y0:.2f}V{y0 + h:.2f}")
+        marks.append(f"M{px:.2f} {y0 + h:.2f}v3.5")
+        if ax.show_xticklabels:
+            labels.append(_text(px, y0 + h + 5.0 + 0.8 * fs, s, fs, "middle"))
+    for v, s in yt:
+        u = float(ax.yscale.forward(np.array([v]))[0])
+        if not (yl[0] - 1e-9 <= u <= yl[1] + 1e-9):
+            continue
+        py = y0 + h - (u - yl[0]) / (yl[1] - yl[0]) * h
+        grid.append(f"M{x0:.2f} {py:.2f}H{x0 + w:.2f}")
+        marks.append(f"M{x0:.2f} {py:.2f}h-3.5")
+        labels.append(_text(x0 - 6.0, py + 0.35 * fs, s, fs, "end"))
+        widest = max(widest, len(s) * CHAR_EM * fs)
+    out.append(f'<path d="{"".join(grid)}" stroke="#b0b0b0" stroke-opacity="0.3" stroke-width="0.8" fill="none"/>')
+    # the lines, clipped to the box
+    out.append(f'<g clip-path="url(#{clip_id})" fill="none" stroke-linejoin="round" stroke-linecap="round">')
+    drawn: list[tuple[np.ndarray, np.ndarray]] = []
+    for ln in ax.lines:
+        px, py = to_px(ax.xscale.forward(ln.x), ax.yscale.forward(ln.y))
+        ok = np.isfinite(px) & np.isfinite(py)
+        # a gap (a value the scale cannot show) breaks the line
+        breaks = np.flatnonzero(np.diff(ok.astype(np.int8)) != 0) + 1
+        dash = _dash(ln)
+        for seg in np.split(np.arange(len(px)), breaks):
+            if seg.size == 0 or not ok[seg[0]]:
+                continue
+            sx, sy = px[seg], py[seg]
+            keep = m4_keep(sx, sy)
+            sx, sy = sx[keep], sy[keep]
+            drawn.append((sx, sy))
+            out.append(f'<polyline points="{_points(sx, sy)}" stroke="{ln.colour}" '
+                       f'stroke-width="{ln.width * PX_PER_PT:.2f}"{dash}/>')
+    out.append("</g>")
+    out.append(f'<path d="{"".join(marks)}" stroke="black" stroke-width="0.8" fill="none"/>')
+    out.append(f'<rect x="{x0:.2f}" y="{y0:.2f}" width="{w:.2f}" height="{h:.2f}" fill="none" '
+               f'stroke="black" stroke-width="0.8"/>')
+    out += labels
+    if ax.title:
+        out.append(_text(x0 + w / 2, y0 - 6.0, ax.title, ax.title_pt * PX_PER_PT, "middle"))
+    if ax.xlabel and ax.show_xticklabels:
+        out.append(_text(x0 + w / 2, y0 + h + 8.0 + 1.9 * fs, ax.xlabel, fs, "middle"))
+    if ax.ylabel:
+        out.append(_text(x0 - 10.0 - widest - 0.3 * fs, y0 + h / 2, ax.ylabel, fs, "middle", rotate=True))
+    if ax.legend_pt is not None:
+        out += _legend(ax, drawn)
+    return out
+
+
+def _legend(ax: Axes, drawn: list[tuple[np.ndarray, np.ndarray]]) -> list[str]:
+    """A framed legend in the corner of the axes that hides the fewest drawn points."""
+    entries = [ln for ln in ax.lines if ln.label]
+    if not entries:
+        return []
+    x0, y0, w, h = ax.box
+    fs = ax.legend_pt * PX_PER_PT
+    row = 1.35 * fs
+    bw = 2.6 * fs + max(len(ln.label or "") for ln in entries) * CHAR_EM * fs + 0.8 * fs
+    bh = row * len(entries) + 0.6 * fs
+    pad = 6.0
+    xs = {"left": x0 + pad, "center": x0 + (w - bw) / 2, "right": x0 + w - pad - bw}
+    ys = {"upper": y0 + pad, "center": y0 + (h - bh) / 2, "lower": y0 + h - pad - bh}
+    # matplotlib's order of preference among equally good places
+    places = [("upper", "right"), ("upper", "left"), ("lower", "left"), ("lower", "right"), ("center", "right"),
+              ("center", "left"), ("lower", "center"), ("upper", "center"), ("center", "center")]
+
+    def hidden(c: tuple[float, float]) -> int:
+        """How much of the lines the box at c would hide: their points in it, and the columns
+        (every 2 px) where a line passes through it."""
+        n = 0
+        cols = np.arange(c[0], c[0] + bw, 2.0)
+        for sx, sy in drawn:
+            n += int(np.count_nonzero((sx >= c[0]) & (sx <= c[0] + bw) & (sy >= c[1]) & (sy <= c[1] + bh)))
+            if len(sx) > 1 and np.all(np.diff(sx) >= 0):
+                on = cols[(cols >= sx[0]) & (cols <= sx[-1])]
+                yi = np.interp(on, sx, sy)
+                n += int(np.count_nonzero((yi >= c[1]) & (yi <= c[1] + bh)))
+        return n
+
+    lx, ly = min(((xs[hx], ys[vy]) for vy, hx in places), key=hidden)   # the first of the least hidden
+    out = [f'<rect x="{lx:.2f}" y="{ly:.2f}" width="{bw:.2f}" height="{bh:.2f}" rx="3" fill="white" '
+           f'fill-opacity="0.8" stroke="#cccccc" stroke-width="0.8"/>']
+    for k, ln in enumerate(entries):
+        yk = ly + 0.3 * fs + row * (k + 0.5)
+        dash = _dash(ln)
+        out.append(f'<path d="M{lx + 0.5 * fs:.2f} {yk:.2f}h{1.6 * fs:.2f}" stroke="{ln.colour}" '
+                   f'stroke-width="{ln.width * PX_PER_PT:.2f}"{dash} fill="none"/>')
+        out.append(_text(lx + 2.6 * fs, yk + 0.35 * fs, ln.label or "", fs, "start"))
+    return out

@@ -1,0 +1,167 @@
+"""The SVG figure writer (harness/output/svg.py): what a line keeps of its points, where the
+points land, the scales, ticks and legend, and well-formed, deterministic files."""
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from harness.output import svg
+
+NS = {"s": "http://www.w3.org/2000/svg"}
+
+
+def _polylines(doc: str) -> list[np.ndarray]:
+    root = ET.fromstring(doc)
+    out = []
+    for pl in root.iter("{http://www.w3.org/2000/svg}polyline"):
+        pts = [tuple(map(float, p.split(","))) for p in pl.get("points").split()]
+        out.append(np.array(pts))
+    return out
+
+
+def _to_data(ax: svg.Axes, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates back to scale space, from the axes' box and limits."""
+    x0, y0, w, h = ax.box
+    (xa, xb), (ya, yb) = ax.limits("x"), ax.limits("y")
+    return xa + (pts[:, 0] - x0) / w * (xb - xa), ya + (y0 + h - pts[:, 1]) / h * (yb - ya)
+
+
+def test_m4_keeps_each_columns_first_last_lowest_and_highest_point() -> None:
+    rng = np.random.default_rng(7)
+    x = np.sort(rng.uniform(0.0, 300.0, 20_000))
+    y = np.cumsum(rng.normal(size=x.size))
+    keep = svg.m4_keep(x, y)
+    assert keep[0] == 0 and keep[-1] == x.size - 1 and np.all(np.diff(keep) > 0)
+    assert keep.size <= 4 * 600 and keep.size < x.size / 5
+    col = np.floor(x * svg.COLUMNS_PER_PX).astype(int)
+    for c in np.unique(col)[::37]:
+        inc = col == c
+        kept = np.zeros(x.size, bool)
+        kept[keep] = True
+        assert y[inc & kept].max() == y[inc].max() and y[inc & kept].min() == y[inc].min()
+        idx = np.flatnonzero(inc)
+        assert kept[idx[0]] and kept[idx[-1]]
+    # unsorted x (not a time axis): every point
+    assert svg.m4_keep(x[::-1], y).size == x.size
+
+
+def test_a_one_row_transient_is_drawn_and_every_point_lands_on_the_curve() -> None:
+    n = 4000                         # about ten rows a pixel
+    t = np.linspace(0.0, 1.0, n + 1)
+    y = np.sin(2 * np.pi * t)
+    y[1234] = 40.0                   # one row far above the rest
+    fig = svg.Figure(5, 3)
+    ax = fig.subplots(1, 1)[0, 0]
+    ax.plot(t, y)
+    (pts,) = _polylines(fig.svg())
+    assert len(pts) < n / 2
+    ux, uy = _to_data(ax, pts)
+    i = np.round(ux * n).astype(int)  # the row of each drawn point (0.01 px = 0.1 row)
+    assert 1234 in i and 0 in i and n in i
+    px_per_unit = ax.box[3] / (ax.limits("y")[1] - ax.limits("y")[0])
+    assert np.max(np.abs(y[i] - uy)) * px_per_unit <= 0.006   # on the data, to the file's 0.01 px
+
+
+def test_autoscale_covers_the_data_with_a_five_percent_margin() -> None:
+    fig = svg.Figure(5, 3)
+    ax = fig.subplots(1, 1)[0, 0]
+    ax.plot([0.0, 2.0], [1.0, 3.0])
+    assert ax.limits("x") == pytest.approx((-0.1, 2.1)) and ax.limits("y") == pytest.approx((0.9, 3.1))
+    ax.ylim = (0.0, 10.0)
+    assert ax.limits("y") == (0.0, 10.0)
+
+
+def test_log_axes_break_a_line_at_values_they_cannot_show() -> None:
+    fig = svg.Figure(5, 3)
+    ax = fig.subplots(1, 1)[0, 0]
+    ax.set_yscale("log")
+    ax.plot(np.arange(6.0), [1.0, 10.0, 0.0, -1.0, 100.0, 1000.0])
+    lines = _polylines(fig.svg())
+    assert [len(p) for p in lines] == [2, 2]
+    assert ax.limits("y") == pytest.approx((-0.15, 3.15))
+
+
+def test_the_symlog_scale_is_linear_inside_linthresh_and_a_decade_a_unit_beyond() -> None:
+    sc = svg.scale("symlog", linthresh=10.0)
+    v = np.array([-1e4, -10.0, -5.0, 0.0, 5.0, 10.0, 100.0, 1e4])
+    assert sc.forward(v) == pytest.approx([-4.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 4.0])
+    grid = np.linspace(-1e5, 1e5, 20001)
+    assert np.all(np.diff(sc.forward(grid)) > 0)
+    for u in (-3.5, -0.25, 0.0, 0.7, 2.0):
+        assert sc.forward(np.array([svg.inverse(sc, u)]))[0] == pytest.approx(u)
+
+
+def test_linear_ticks_and_labels() -> None:
+    assert svg.linear_ticks(0.0, 5.0, 9) == ([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], 1.0)
+    ticks, step = svg.linear_ticks(-52.0, 83.0, 6)   # (7 would take steps of 20)
+    assert step == 25.0 and ticks == [-50.0, -25.0, 0.0, 25.0, 50.0, 75.0]
+    assert [svg.linear_label(v, 25.0) for v in ticks] == ["-50", "-25", "0", "25", "50", "75"]
+    assert svg.linear_label(0.25, 0.25) == "0.25" and svg.linear_label(7.5, 2.5) == "7.5"
+    assert svg.linear_label(-0.015, 0.005) == "-0.015"
+    assert svg.linear_label(3e-7, 1e-7) == "3\u00d710\u207b\u2077" and svg.linear_label(2e5, 1e5) == "2\u00d710\u2075"
+    assert svg.linear_label(1e-18, 0.5) == "0.0" and svg.linear_label(-1e-20, 1e-7) == "0"   # rounding noise
+
+
+def test_every_tick_label_is_inside_its_axis_and_the_upper_axes_of_a_shared_column_have_none() -> None:
+    fig = svg.Figure(6, 5)
+    axs = fig.subplots(2, 1, sharex=True)[:, 0]
+    axs[0].plot([0.0, 1.0], [0.0, 1.0])
+    axs[1].plot([0.5, 3.0], [5.0, -5.0])
+    doc = fig.svg()
+    assert axs[0].limits("x") == axs[1].limits("x")
+    root = ET.fromstring(doc)
+    texts = [(float(t.get("x")), float(t.get("y")), t.text) for t in root.iter("{http://www.w3.org/2000/svg}text")
+             if t.get("x") is not None]
+    below = lambda ax, y: ax.box[1] + ax.box[3] < y < ax.box[1] + ax.box[3] + 30  # noqa: E731
+    assert not [t for t in texts if below(axs[0], t[1])]     # no x labels under the upper axes
+    xlabels = [t for t in texts if below(axs[1], t[1])]
+    assert [t[2] for t in xlabels] == ["0.0", "0.5", "1.0", "1.5", "2.0", "2.5", "3.0"]
+    x0, _, w, _ = axs[1].box
+    assert all(x0 - 0.01 <= t[0] <= x0 + w + 0.01 for t in xlabels)
+
+
+def test_the_legend_goes_where_it_hides_no_line() -> None:
+    fig = svg.Figure(5, 3)
+    ax = fig.subplots(1, 1)[0, 0]
+    t = np.linspace(0.0, 1.0, 200)
+    ax.plot(t, 1.0 - 0.0 * t, label="top")      # along the upper edge
+    ax.plot(t, t * 0.0 + 0.0, label="bottom")   # along the lower edge
+    ax.legend()
+    root = ET.fromstring(fig.svg())
+    rects = [r for r in root.iter("{http://www.w3.org/2000/svg}rect") if r.get("rx") == "3"]
+    assert len(rects) == 1
+    y = float(rects[0].get("y")) + float(rects[0].get("height")) / 2
+    x0, y0, w, h = ax.box
+    assert abs(y - (y0 + h / 2)) < 2.0   # the middle: the upper and lower places are taken
+    labels = [t.text for t in root.iter("{http://www.w3.org/2000/svg}text")]
+    assert "top" in labels and "bottom" in labels
+
+
+def test_text_is_escaped_and_the_file_is_deterministic() -> None:
+    def draw() -> str:
+        fig = svg.Figure(4, 3)
+        ax = fig.subplots(1, 1)[0, 0]
+        ax.plot([1.0, 2.0], [3.0, 4.0], label="a < b & c", dashed=True)
+        ax.legend()
+        ax.title = "<title>"
+        fig.suptitle("x & y\nsecond line")
+        return fig.svg()
+
+    doc = draw()
+    root = ET.fromstring(doc)
+    texts = [t.text for t in root.iter("{http://www.w3.org/2000/svg}text")]
+    assert "a < b & c" in texts and "<title>" in texts and "second line" in texts
+    assert doc == draw()
+    assert all(pl.get("stroke-dasharray") for pl in root.iter("{http://www.w3.org/2000/svg}polyline"))
+
+
+def test_an_empty_axes_and_a_constant_line_still_draw() -> None:
+    fig = svg.Figure(4, 3)
+    a, b = fig.subplots(1, 2)[0]
+    b.plot([0.0, 1.0], [2.0, 2.0])
+    ET.fromstring(fig.svg())
+    lo, hi = b.limits("y")
+    assert lo < 2.0 < hi and math.isfinite(lo) and a.limits("y") == (0.0, 1.0)
