@@ -60,7 +60,7 @@ def test_the_contracts_catch_an_upward_import_and_a_cycle(tmp_path: Path) -> Non
     mpl = _copy(tmp_path / "mpl")
     _append(mpl / "harness/output/plots.py", "import matplotlib.figure  # noqa")
     r = _lint(mpl)
-    assert r.returncode != 0 and "harness.output is not allowed to import matplotlib" in r.stdout
+    assert r.returncode != 0 and "harness.output.plots -> matplotlib" in r.stdout
 
 
 def private(name: str) -> bool:

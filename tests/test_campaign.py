@@ -229,8 +229,8 @@ def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     out = tmp_path / "out"
     r = campaign(spec, out, "--workers", "2")
     assert r.returncode == 0, r.stderr
-    for f in ("report.md", "summary.json", "worst_case.json", "histograms.png", "metrics_vs_parameters.png",
-              "worst_runs.png"):
+    for f in ("report.md", "summary.json", "worst_case.json", "histograms.svg", "metrics_vs_parameters.svg",
+              "worst_runs.svg"):
         assert (out / f).is_file(), f
     got = rows(out)
     assert all(r["bound_ok"] in ("true", "false") and float(r["delta"]) >= 0 for r in got)

@@ -1,14 +1,13 @@
-"""A campaign's figures and report.md (matplotlib, Agg, PNG written atomically).
+"""A campaign's figures (SVG, harness/output/svg.py) and report.md.
 
-- ``histograms.png``: each metric's distribution over the runs, one colour per beta.
-- ``metric_vs_<param>.png`` in one grid ``metrics_vs_parameters.png``: each metric against each
-  sampled quantity (rows: metrics, columns: parameters), one colour per beta.
-- ``worst_runs.png``: the worst runs (and the worst case found) re-run: ||q_tilde||(t), |u_P|, |I_P|
+- ``histograms.svg``: each metric's distribution over the runs, one colour per beta.
+- ``metrics_vs_parameters.svg``: each metric against each sampled quantity (rows: metrics,
+  columns: parameters), one colour per beta.
+- ``worst_runs.svg``: the worst runs (and the worst case found) re-run: ||q_tilde||(t), |u_P|, |I_P|
   on a log time axis.
 """
 from __future__ import annotations
 
-import io
 import math
 from pathlib import Path
 from typing import Any
@@ -16,29 +15,29 @@ from typing import Any
 import numpy as np
 
 from harness.campaign.spec import METRICS, Spec
-from harness.output.svg import power_label
-from harness.output.results import atomic_write_bytes, atomic_write_text
+from harness.output.results import atomic_write_text
+from harness.output.svg import Figure
 from harness.system.layout import COLUMNS
 
 LABELS = {"max_q_tilde_deg": "max ||q_tilde|| [deg]", "q_tilde_T_deg": "||q_tilde(T)|| [deg]",
           "peak_u_P_V": "peak |u_P| [V]", "peak_I_P_A": "peak |I_P| [A]"}
 LOG = {"peak_u_P_V", "peak_I_P_A", "q_tilde_T_deg"}
+FIGURES = ("histograms", "metrics_vs_parameters", "worst_runs")
 
 
-def _figure(w: float, h: float) -> Any:
-    """Fixed margins, not tight_layout (which measured every label: most of the time)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    fig = Figure(figsize=(w, h), dpi=90)
-    fig.subplots_adjust(left=0.9 / w, right=1 - 0.2 / w, bottom=0.6 / h, top=1 - 0.5 / h, hspace=0.35, wspace=0.3)
-    FigureCanvasAgg(fig)
-    return fig
+def _save(fig: Figure, path: Path) -> None:
+    atomic_write_text(path, fig.svg())
 
 
-def _save(fig: Any, path: Path) -> None:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    atomic_write_bytes(path, buf.getvalue())
+def remove_figures(out: Path) -> None:
+    """Delete the figures of an earlier analysis (and the PNGs of the versions that drew with
+    matplotlib) before they are drawn again."""
+    for stem in FIGURES:
+        for suffix in (".svg", ".png"):
+            try:
+                (out / (stem + suffix)).unlink()
+            except FileNotFoundError:
+                pass
 
 
 def _ok(records: list[dict[str, Any]], beta: float, key: str) -> np.ndarray:
@@ -47,8 +46,8 @@ def _ok(records: list[dict[str, Any]], beta: float, key: str) -> np.ndarray:
 
 
 def histograms(out: Path, spec: Spec, records: list[dict[str, Any]]) -> str:
-    fig = _figure(10, 6.5)
-    axes = fig.subplots(2, 2).ravel()
+    fig = Figure(10, 6.5)
+    axes = fig.subplots(2, 2, left=0.9, right=0.2, bottom=0.6, top=0.5, hspace=0.35, wspace=0.3).ravel()
     for a, m in zip(axes, METRICS):
         for beta in spec.betas:
             v = _ok(records, beta, m)
@@ -60,37 +59,38 @@ def histograms(out: Path, spec: Spec, records: list[dict[str, Any]]) -> str:
             else:
                 bins = 30
             a.hist(v, bins=bins, alpha=0.6, label=f"beta = {beta:g}")
-        a.set_xlabel(LABELS[m])
-        a.set_ylabel("runs")
+        a.xlabel = LABELS[m]
+        a.ylabel = "runs"
         a.legend(fontsize=8)
     fig.suptitle(f"{spec.samples} samples x {len(spec.betas)} betas: distribution of each metric")
-    _save(fig, out / "histograms.png")
-    return "histograms.png"
+    _save(fig, out / "histograms.svg")
+    return "histograms.svg"
 
 
 def scatter(out: Path, spec: Spec, records: list[dict[str, Any]]) -> str | None:
     cols = spec.columns
     if not cols:
         return None
-    fig = _figure(2.6 * len(cols) + 1, 2.3 * len(METRICS) + 0.6)
-    axes = np.atleast_2d(fig.subplots(len(METRICS), len(cols), squeeze=False))
+    fig = Figure(2.6 * len(cols) + 1, 2.3 * len(METRICS) + 0.6)
+    axes = fig.subplots(len(METRICS), len(cols), left=0.9, right=0.2, bottom=0.6, top=0.5, hspace=0.35, wspace=0.3)
     for i, m in enumerate(METRICS):
         for j, col in enumerate(cols):
             a = axes[i, j]
+            a.label_pt = 8.0
             for beta in spec.betas:
                 rs = [r for r in records if r["beta"] == beta and r.get("status") == "ok"]
-                a.scatter([r[col] for r in rs], [r[m] for r in rs], s=4, alpha=0.5, label=f"beta = {beta:g}")
+                a.scatter([r[col] for r in rs], [r[m] for r in rs], label=f"beta = {beta:g}")
             if m in LOG:
                 a.set_yscale("log")
             if i == len(METRICS) - 1:
-                a.set_xlabel(col)
+                a.xlabel = col
             if j == 0:
-                a.set_ylabel(LABELS[m], fontsize=8)
+                a.ylabel = LABELS[m]
             if i == 0 and j == 0:
                 a.legend(fontsize=7)
     fig.suptitle("each metric against each sampled quantity")
-    _save(fig, out / "metrics_vs_parameters.png")
-    return "metrics_vs_parameters.png"
+    _save(fig, out / "metrics_vs_parameters.svg")
+    return "metrics_vs_parameters.svg"
 
 
 def worst_figure(out: Path, worst: list[dict[str, Any]]) -> str | None:
@@ -98,8 +98,8 @@ def worst_figure(out: Path, worst: list[dict[str, Any]]) -> str | None:
     if not runs:
         return None
     col = {c: i for i, c in enumerate(COLUMNS)}
-    fig = _figure(11, 8)
-    axes = fig.subplots(3, 1, sharex=True)
+    fig = Figure(11, 8)
+    axes = fig.subplots(3, 1, left=0.9, right=0.2, bottom=0.6, top=0.5, hspace=0.35, sharex=True)[:, 0]
     for w in runs:
         r = np.asarray(w["rows"])
         t = r[:, col["t"]]
@@ -107,19 +107,18 @@ def worst_figure(out: Path, worst: list[dict[str, Any]]) -> str | None:
         axes[0].plot(t[keep], np.degrees(r[keep, col["q_tilde_norm"]]), label=w["label"])
         axes[1].plot(t[keep], np.max(np.abs(r[keep][:, [col["u_P[1]"], col["u_P[2]"]]]), axis=1))
         axes[2].plot(t[keep], np.max(np.abs(r[keep][:, [col["I_P[1]"], col["I_P[2]"]]]), axis=1))
-    axes[0].set_ylabel("||q_tilde|| [deg]")
-    axes[1].set_ylabel("max_i |u_P,i| [V]")
-    axes[2].set_ylabel("max_i |I_P,i| [A]")
+    axes[0].ylabel = "||q_tilde|| [deg]"
+    axes[1].ylabel = "max_i |u_P,i| [V]"
+    axes[2].ylabel = "max_i |I_P,i| [A]"
     for a in axes:
         a.set_xscale("log")
-        a.xaxis.set_major_formatter(power_label)
     axes[1].set_yscale("log")
     axes[2].set_yscale("log")
-    axes[2].set_xlabel("t [s] (log)")
+    axes[2].xlabel = "t [s] (log)"
     axes[0].legend(fontsize=7)
     fig.suptitle("the worst runs, re-run")
-    _save(fig, out / "worst_runs.png")
-    return "worst_runs.png"
+    _save(fig, out / "worst_runs.svg")
+    return "worst_runs.svg"
 
 
 def stats(spec: Spec, records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -147,6 +146,7 @@ def _g(v: Any) -> str:
 def write(out: Path, spec: Spec, records: list[dict[str, Any]], worst: list[dict[str, Any]],
           wc: dict[str, Any] | None) -> dict[str, Any]:
     """The figures, report.md; the summary's analysis fields."""
+    remove_figures(out)
     figs = [f for f in (histograms(out, spec, records), scatter(out, spec, records), worst_figure(out, worst)) if f]
     st = stats(spec, records)
     lines = [f"# Robustness campaign {spec.digest()[:12]}", "",

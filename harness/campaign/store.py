@@ -8,7 +8,7 @@
                           os.replace) before the run is counted: a killed campaign leaves whole
                           files only, and a run written twice is the same file
     OUT/samples.csv       rebuilt from runs/ in (sample, beta) order once every run is there
-    OUT/worst_case.json, OUT/summary.json, OUT/report.md, OUT/*.png   the analysis
+    OUT/worst_case.json, OUT/summary.json, OUT/report.md, OUT/*.svg   the analysis
 
 Floats in runs/ and samples.csv are written with repr (they read back to the same double), so
 samples.csv is byte-identical whatever the engine, the order the runs finished or the resumes.

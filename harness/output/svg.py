@@ -204,12 +204,16 @@ def m4_keep(x: np.ndarray, y: np.ndarray, columns_per_px: float = COLUMNS_PER_PX
 
 @dataclass
 class Line:
+    """A drawn data set: a line through (x, y); kind "bars": a histogram (x the bin edges, y the
+    counts); kind "points": unconnected markers."""
     x: np.ndarray
     y: np.ndarray
     label: str | None
     colour: str
     width: float
     dashed: bool
+    kind: str = "line"
+    alpha: float = 1.0
 
 
 @dataclass
@@ -223,6 +227,7 @@ class Axes:
     title_pt: float = 10.0
     xlabel: str = ""
     ylabel: str = ""
+    label_pt: float = 10.0       # the tick labels' and axis labels' size
     ylim: tuple[float, float] | None = None
     xlim: tuple[float, float] | None = None
     legend_pt: float | None = None
@@ -240,6 +245,17 @@ class Axes:
         c = colour or COLOURS[len(self.lines) % len(COLOURS)]
         self.lines.append(Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, lw, dashed))
 
+    def hist(self, values, bins, label: str | None = None, alpha: float = 0.6) -> None:  # noqa: ANN001
+        """A histogram of values over bins (a count or the edges), filled bars."""
+        counts, edges = np.histogram(np.asarray(values, dtype=float), bins=bins)
+        c = COLOURS[len(self.lines) % len(COLOURS)]
+        self.lines.append(Line(edges.astype(float), counts.astype(float), label, c, 1.0, False, "bars", alpha))
+
+    def scatter(self, x, y, label: str | None = None, size_px: float = 2.5, alpha: float = 0.5) -> None:  # noqa: ANN001
+        c = COLOURS[len(self.lines) % len(COLOURS)]
+        self.lines.append(Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, size_px, False,
+                               "points", alpha))
+
     def legend(self, fontsize: float = 10.0) -> None:
         self.legend_pt = fontsize
 
@@ -248,9 +264,12 @@ class Axes:
         sc = self.xscale if axis == "x" else self.yscale
         lo, hi = math.inf, -math.inf
         for ln in self.lines:
-            u = sc.forward(ln.x if axis == "x" else ln.y)
-            if axis == "y":   # only the points whose x is on the axis
-                u = np.where(np.isfinite(self.xscale.forward(ln.x)), u, np.nan)
+            if ln.kind == "bars":   # the edges along x; from 0 to the highest count along y
+                u = sc.forward(ln.x if axis == "x" else np.r_[0.0, ln.y])
+            else:
+                u = sc.forward(ln.x if axis == "x" else ln.y)
+                if axis == "y":   # only the points whose x is on the axis
+                    u = np.where(np.isfinite(self.xscale.forward(ln.x)), u, np.nan)
             u = u[np.isfinite(u)]
             if u.size:
                 lo, hi = min(lo, float(u.min())), max(hi, float(u.max()))
@@ -329,6 +348,27 @@ def _text(x: float, y: float, s: str, fs: float, anchor: str = "start", rotate: 
     return f'<text {pos} font-size="{fs:.2f}" text-anchor="{anchor}">{escape(s)}</text>'
 
 
+def _marks(ln: Line, to_px, ax: Axes, drawn: list) -> str:  # noqa: ANN001 (to_px: scale space to pixels)
+    """A histogram's bars or a scatter's markers, as one filled path."""
+    fill = f'fill="{ln.colour}" fill-opacity="{ln.alpha:g}" stroke="none"'
+    if ln.kind == "bars":
+        ux = ax.xscale.forward(ln.x)
+        x_px, top = to_px(ux, ax.yscale.forward(np.r_[ln.y, 0.0]))
+        base = top[-1]
+        d = "".join(f"M{a:.2f} {base:.2f}H{b:.2f}V{t:.2f}H{a:.2f}Z"
+                    for a, b, t, n in zip(x_px[:-1].tolist(), x_px[1:].tolist(), top[:-1].tolist(), ln.y.tolist())
+                    if n > 0 and math.isfinite(a) and math.isfinite(b))
+        drawn.append(((x_px[:-1] + x_px[1:]) / 2, top[:-1]))
+        return f'<path d="{d}" {fill}/>'
+    px, py = to_px(ax.xscale.forward(ln.x), ax.yscale.forward(ln.y))
+    ok = np.isfinite(px) & np.isfinite(py)
+    r = ln.width
+    d = "".join(f"M{a - r:.2f} {b:.2f}a{r:g} {r:g} 0 1 0 {2 * r:g} 0a{r:g} {r:g} 0 1 0 {-2 * r:g} 0"
+                for a, b in zip(px[ok].tolist(), py[ok].tolist()))
+    drawn.append((px[ok], py[ok]))
+    return f'<path d="{d}" {fill}/>'
+
+
 def _dash(ln: Line) -> str:
     """A dashed line's pattern: 3.7 on, 1.6 off, in line widths (matplotlib's)."""
     u = ln.width * PX_PER_PT
@@ -346,7 +386,7 @@ def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
     def to_px(ux: np.ndarray, uy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return x0 + (ux - xl[0]) / (xl[1] - xl[0]) * w, y0 + h - (uy - yl[0]) / (yl[1] - yl[0]) * h
 
-    fs = 10.0 * PX_PER_PT
+    fs = ax.label_pt * PX_PER_PT
     out = [f'<clipPath id="{clip_id}"><rect x="{x0:.2f}" y="{y0:.2f}" width="{w:.2f}" height="{h:.2f}"/></clipPath>']
     # ticks, grid, tick labels
     xt = ax.xscale.ticks(inverse(ax.xscale, xl[0]), inverse(ax.xscale, xl[1]), int(w / X_TICK_PX) + 1)
@@ -376,6 +416,9 @@ def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
     out.append(f'<g clip-path="url(#{clip_id})" fill="none" stroke-linejoin="round" stroke-linecap="round">')
     drawn: list[tuple[np.ndarray, np.ndarray]] = []
     for ln in ax.lines:
+        if ln.kind != "line":
+            out.append(_marks(ln, to_px, ax, drawn))
+            continue
         px, py = to_px(ax.xscale.forward(ln.x), ax.yscale.forward(ln.y))
         ok = np.isfinite(px) & np.isfinite(py)
         # a gap (a value the scale cannot show) breaks the line
@@ -441,8 +484,14 @@ def _legend(ax: Axes, drawn: list[tuple[np.ndarray, np.ndarray]]) -> list[str]:
            f'fill-opacity="0.8" stroke="#cccccc" stroke-width="0.8"/>']
     for k, ln in enumerate(entries):
         yk = ly + 0.3 * fs + row * (k + 0.5)
-        dash = _dash(ln)
-        out.append(f'<path d="M{lx + 0.5 * fs:.2f} {yk:.2f}h{1.6 * fs:.2f}" stroke="{ln.colour}" '
-                   f'stroke-width="{ln.width * PX_PER_PT:.2f}"{dash} fill="none"/>')
+        if ln.kind == "bars":
+            out.append(f'<rect x="{lx + 0.7 * fs:.2f}" y="{yk - 0.35 * fs:.2f}" width="{1.2 * fs:.2f}" '
+                       f'height="{0.7 * fs:.2f}" fill="{ln.colour}" fill-opacity="{ln.alpha:g}"/>')
+        elif ln.kind == "points":
+            out.append(f'<circle cx="{lx + 1.3 * fs:.2f}" cy="{yk:.2f}" r="{max(ln.width, 2.5):g}" '
+                       f'fill="{ln.colour}" fill-opacity="{ln.alpha:g}"/>')
+        else:
+            out.append(f'<path d="M{lx + 0.5 * fs:.2f} {yk:.2f}h{1.6 * fs:.2f}" stroke="{ln.colour}" '
+                       f'stroke-width="{ln.width * PX_PER_PT:.2f}"{_dash(ln)} fill="none"/>')
         out.append(_text(lx + 2.6 * fs, yk + 0.35 * fs, ln.label or "", fs, "start"))
     return out
