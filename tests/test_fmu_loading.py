@@ -82,3 +82,32 @@ def test_a_killed_process_extraction_is_swept_by_the_next_process(plant_path: Pa
     assert int(out.stdout) >= 1
     assert not stale.exists()
     assert mine.is_dir()
+
+
+def table(slave) -> dict:  # noqa: ANN001 (an fmpy slave)
+    """The prototypes of a slave's FMI functions (fmpy's table, read as harness.system.fmu does)."""
+    return {n: (f.argnames, f.argtypes, f.restype) for n, f in fmu_mod.function_table(slave).items()}
+
+
+def test_later_instances_get_fmpys_own_function_prototypes(plant_path: Path, controller_path: Path) -> None:
+    """The second and later slaves of a class take the prototypes the first one introspected:
+    the same table (names, argument names and types, result type) as a plain fmpy slave, for
+    both FMUs and both FMI versions; and the calls work."""
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi3 import FMU3Slave
+    fmi3 = {p: p.with_name(p.stem + "_fmi3.fmu") for p in (plant_path, controller_path)}
+    for path in (plant_path, controller_path, fmi3[plant_path], fmi3[controller_path]):
+        first, later = fmu_mod.load(path, "first"), fmu_mod.load(path, "later")
+        md = fmu_mod.model_description(path)
+        plain = (FMU3Slave if later.fmi == 3 else FMU2Slave)(
+            guid=md.guid, unzipDirectory=str(later.unzip_dir), modelIdentifier=md.coSimulation.modelIdentifier,
+            instanceName="plain")
+        try:
+            assert table(later.slave) == table(plain) == table(first.slave) and len(table(plain)) > 20
+            later.setup_experiment(0.0, None)
+            later.enter_initialization_mode()
+            later.exit_initialization_mode()
+            later.do_step(0.0, 1e-6, True)
+        finally:
+            first.free()
+            later.free()

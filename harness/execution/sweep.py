@@ -128,16 +128,32 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
         if on_started:
             on_started()
         order = sorted(plans, key=lambda p: -p.n_steps)
-        pending = {p.index: pool.apply_async(_worker_run, (p, rows is not None)) for p in order}
+        # a finished task wakes the loop at once (the pool's result thread calls back), not at
+        # the next poll of the progress queue
+        done: queue_mod.SimpleQueue = queue_mod.SimpleQueue()
+
+        def signal_done(i: int) -> Callable[[Any], None]:
+            return lambda _: done.put(i)
+
+        pending = {p.index: pool.apply_async(_worker_run, (p, rows is not None), callback=signal_done(p.index),
+                                             error_callback=signal_done(p.index)) for p in order}
         pool.close()
         while pending:
+            finished = set()
+            try:
+                finished.add(done.get(timeout=0.1))
+                while True:
+                    finished.add(done.get_nowait())
+            except queue_mod.Empty:
+                pass
             try:
                 while True:
-                    _, steps = q.get(timeout=0.1)
+                    _, steps = q.get_nowait()
                     prog.add(steps)
             except queue_mod.Empty:
                 pass
-            for i in [i for i, a in pending.items() if a.ready()]:
+            # (the callback runs just before the result is marked ready: get() waits for that)
+            for i in [i for i, a in pending.items() if i in finished or a.ready()]:
                 a = pending.pop(i)
                 out, got = a.get()  # re-raises the worker's exception
                 results[i] = out

@@ -376,7 +376,10 @@ def _dash(ln: Line) -> str:
 
 
 def _points(px: np.ndarray, py: np.ndarray) -> str:
-    return " ".join(f"{a:.2f},{b:.2f}" for a, b in zip(px.tolist(), py.tolist()))
+    """"x,y x,y ..." to 0.01 px (one %-format over all: half the time of a format per point)."""
+    xy = np.empty(2 * len(px))
+    xy[0::2], xy[1::2] = px, py
+    return ("%.2f,%.2f " * len(px) % tuple(xy.tolist()))[:-1]
 
 
 def _draw_axes(ax: Axes, clip_id: str) -> list[str]:

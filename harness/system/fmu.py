@@ -285,7 +285,7 @@ class Fmu:
         the same C function fmpy calls, for the C kernels and for ctypes prototypes that skip
         fmpy's per-call argument checks. This wrapper is the only place that reads fmpy's
         function table."""
-        return ctypes.cast(self.slave._functions[self.function_name(role)], ctypes.c_void_p).value
+        return ctypes.cast(function_table(self.slave)[self.function_name(role)], ctypes.c_void_p).value
 
     def raw_calls(self) -> tuple[Callable, Callable, Callable]:
         """get(c, vr, n, values), set(c, vr, n, values), step(c, t, h, no_set_prior) on integer
@@ -510,6 +510,43 @@ def _fmi3_callbacks(fmu: Fmu, echo: Callable[[LogRecord], None] | None) -> None:
     fmu.keep_alive = [logger, fmu.callbacks]
 
 
+def function_table(slave: Any) -> dict[str, Any]:
+    """fmpy's table of a slave's loaded FMI functions, {name: ctypes function}: the one read of
+    fmpy's internals (its slaves keep no public one)."""
+    return slave._functions
+
+
+# fmpy's slave classes introspect the signature of every FMI method for every new instance (about
+# 6 ms each, 38 instances in a paper run, a third of them before the workers start); the
+# signatures belong to the class. These subclasses do fmpy's introspection for the first instance
+# of their class and give the next ones the same prototypes (tests/test_fmu_loading.py: the same
+# table as fmpy's own).
+_PROTOTYPES: dict[type, dict[str, tuple[Any, Any, Any]]] = {}
+
+
+class _Prototyped:
+    def _loadFunctions(self) -> None:  # noqa: N802 (fmpy's name)
+        known = _PROTOTYPES.get(type(self))
+        if known is None:
+            super()._loadFunctions()  # type: ignore[misc]
+            _PROTOTYPES[type(self)] = {name: (f.argnames, f.argtypes, f.restype)
+                                       for name, f in function_table(self).items()}
+            return
+        for name, (argnames, argtypes, restype) in known.items():
+            c_fun = getattr(self.dll, name)  # type: ignore[attr-defined]
+            c_fun.argnames, c_fun.argtypes, c_fun.restype = argnames, argtypes, restype
+            function_table(self)[name] = c_fun
+
+
+# (fmpy picks the functions' prefix from the class name: it must start with FMU2 / FMU3)
+class FMU2SlavePrototyped(_Prototyped, FMU2Slave):
+    """fmpy's FMU2Slave, introspecting its FMI functions' prototypes once per process."""
+
+
+class FMU3SlavePrototyped(_Prototyped, FMU3Slave):
+    """fmpy's FMU3Slave, introspecting its FMI functions' prototypes once per process."""
+
+
 def load(path: str | Path, instance_name: str, logging_on: bool = False,
          echo: Callable[[LogRecord], None] | None = None, *, unzip_dir: str | Path | None = None,
          guid: str | None = None, instantiate: bool = True) -> Fmu:
@@ -528,7 +565,7 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
     where = extracted(path) if unzip_dir is None else Path(unzip_dir)
 
     try:
-        slave = (FMU3Slave if fmi == 3 else FMU2Slave)(
+        slave = (FMU3SlavePrototyped if fmi == 3 else FMU2SlavePrototyped)(
             guid=guid or md.guid, unzipDirectory=str(where), modelIdentifier=md.coSimulation.modelIdentifier,
             instanceName=instance_name)
     except Exception as exc:
