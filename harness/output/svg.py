@@ -14,6 +14,7 @@ step is drawn, not skipped, whatever the number of rows (``m4_keep``; tests/test
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, field
 from xml.sax.saxutils import escape
 
@@ -337,8 +338,11 @@ class Figure:
             fs = self.suptitle_pt * PX_PER_PT
             for k, line in enumerate(self.suptitle_text.split("\n")):
                 out.append(_text(self.w / 2, 0.15 * PX_PER_IN + fs * (0.9 + 1.25 * k), line, fs, "middle"))
+        # clip-path ids unique across figures (a page that inlines several SVGs shares one id
+        # space), and the same for the same figure
+        tag = format(zlib.crc32(f"{self.suptitle_text}|{self.w}|{self.h}|{len(self.axes)}".encode()), "08x")
         for n, ax in enumerate(self.axes):
-            out += _draw_axes(ax, f"clip{n}")
+            out += _draw_axes(ax, f"clip-{tag}-{n}")
         out.append("</svg>\n")
         return "\n".join(out)
 
