@@ -325,7 +325,7 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
     results = read_results(out, recorded)
     if write:
         from harness.output.plots import remove_figures
-        remove_figures(out)
+        remove_figures(out, results)
     errors: list[str] = []
     plots: list = []
     if workers > 1:

@@ -124,13 +124,15 @@ def test_report_renders_the_checks_and_plots(results_dir, tmp_path, capsys, monk
     out = tmp_path / "copy"
     shutil.copytree(results_dir, out)
     fake_checks(monkeypatch, False, with_bound=True)
-    (out / "q_tilde_caption.png").write_bytes(b"an older version's figure")
-    (out / "q_tilde_gone.svg").write_bytes(b"a case no longer in the folder")
-    (out / "photo.png").write_bytes(b"the user's")
+    from harness.output.svg import GENERATOR
+    (out / "q_tilde_caption.png").write_bytes(b"an older version's figure of this case")
+    (out / "q_tilde_gone.svg").write_text(f"<svg><metadata>{GENERATOR}</metadata></svg>")   # a case no longer there
+    for f in ("photo.png", "inputs_sketch.png", "bound_derivation.svg"):   # the user's
+        (out / f).write_bytes(b"the user's")
     rc, _, _ = run(capsys, "report", str(out))
     assert rc == 1
     assert not (out / "q_tilde_caption.png").exists() and not (out / "q_tilde_gone.svg").exists()
-    assert (out / "photo.png").read_bytes() == b"the user's"
+    assert all((out / f).read_bytes() == b"the user's" for f in ("photo.png", "inputs_sketch.png", "bound_derivation.svg"))
     rep = (out / "report.md").read_text()
     assert "**FAIL**: 1 of 2 checks pass" in rep
     assert "| bound (40) | **FAIL** |" in rep and "eps_q" in rep and "delta_beta" in rep

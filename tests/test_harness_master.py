@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 import os
 from pathlib import Path
 
@@ -389,3 +390,44 @@ def test_recorded_rows_resolve_the_start(tmp_path):
     expect = set(range(0, plan.n_steps + 1, plan.stride)) | set(observers.log_indices(plan.n_steps, 20).tolist()) \
         | {plan.n_steps}
     assert set(k.tolist()) == expect
+
+
+@dataclass
+class FakePlan:   # what the sweep reads of a plan (module level: the workers unpickle it)
+    index: int
+    name: str
+    n_steps: int
+
+
+def test_the_parallel_sweeps_progress_reaches_every_step(monkeypatch):
+    """A worker's last steps travel with its result, and the queue is drained once the workers
+    have exited: the bar closes at 100 % and a finished case's steps are counted when it is
+    reported (the result can arrive before the progress queue's feeder thread sends a put)."""
+    import time
+
+    from harness.observe import progress as progress_mod
+
+    def fake_run_case(plan, progress, kept=None):  # noqa: ANN001, ANN202
+        for _ in range(plan.n_steps // 1000):
+            progress(1000)
+        time.sleep(0.02 + 0.005 * plan.index)
+        return {"name": plan.name, "wall_s": 0.0}
+
+    seen: list[tuple[str, int, int]] = []
+
+    class Recorded(progress_mod.Progress):
+        def case_done(self, name: str, wall_s: float | None = None) -> None:
+            seen.append(("case", self.done, self.cases_done + 1))
+            super().case_done(name, wall_s)
+
+        def close(self) -> None:
+            seen.append(("close", self.done, self.total))
+            super().close()
+
+    monkeypatch.setattr(sweep, "run_case", fake_run_case)
+    monkeypatch.setattr(sweep, "Progress", Recorded)
+    for _ in range(5):
+        seen.clear()
+        sweep.run_sweep([FakePlan(i, f"c{i}", 100_000) for i in range(8)], jobs=4, progress=False)
+        assert seen[-1] == ("close", 800_000, 800_000)
+        assert all(done >= 100_000 * n for kind, done, n in seen[:-1])

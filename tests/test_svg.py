@@ -44,8 +44,11 @@ def test_m4_keeps_each_columns_first_last_lowest_and_highest_point() -> None:
         assert y[inc & kept].max() == y[inc].max() and y[inc & kept].min() == y[inc].min()
         idx = np.flatnonzero(inc)
         assert kept[idx[0]] and kept[idx[-1]]
-    # unsorted x (not a time axis): every point
-    assert svg.m4_keep(x[::-1], y).size == x.size
+    # drawn right to left: the same reduction, mirrored; back and forth: every point
+    back = svg.m4_keep(x[::-1], y[::-1])
+    assert np.array_equal(np.sort(x.size - 1 - back), keep)
+    zigzag = np.r_[x, x[::-1]]
+    assert svg.m4_keep(zigzag, np.r_[y, y]).size == zigzag.size
 
 
 def test_a_one_row_transient_is_drawn_and_every_point_lands_on_the_curve() -> None:
@@ -165,3 +168,72 @@ def test_an_empty_axes_and_a_constant_line_still_draw() -> None:
     ET.fromstring(fig.svg())
     lo, hi = b.limits("y")
     assert lo < 2.0 < hi and math.isfinite(lo) and a.limits("y") == (0.0, 1.0)
+
+
+def test_labels_as_powers_have_the_digits_their_step_needs() -> None:
+    ticks, step = svg.linear_ticks(1.0e7, 1.02e7, 5)
+    labels = [svg.linear_label(v, step) for v in ticks]
+    assert len(set(labels)) == len(labels) and labels[0] == "1.000\u00d710\u2077"
+    assert svg.linear_label(1.025e-4, 2.5e-6) == "1.025\u00d710\u207b\u2074"
+    assert svg.linear_label(1.075e-4, 2.5e-6) == "1.075\u00d710\u207b\u2074"
+
+
+def _labels(doc: str) -> list[str]:
+    return [t.text for t in ET.fromstring(doc).iter("{http://www.w3.org/2000/svg}text")]
+
+
+def test_a_log_axis_within_a_narrow_range_still_gets_labels() -> None:
+    fig = svg.Figure(5, 3)
+    a, b = fig.subplots(1, 2)[0]
+    a.set_yscale("log")
+    a.plot([0.0, 1.0], [31.0, 47.0])
+    b.set_yscale("symlog", linthresh=1.0)
+    b.plot([0.0, 1.0], [-4.4e4, -3.1e4])
+    fig.svg()
+    for ax in (a, b):
+        lo, hi = (svg.inverse(ax.yscale, u) for u in ax.limits("y"))
+        assert len(ax.yscale.ticks(lo, hi, 7)) >= 2
+
+
+def test_extreme_and_degenerate_input_still_gives_a_well_formed_figure() -> None:
+    fig = svg.Figure(8, 6)
+    axs = fig.subplots(2, 3)
+    axs[0, 0].set_yscale("log")
+    axs[0, 0].plot([0.0, 1.0, 2.0], [1e-20, 1e300, np.nan])       # near the float limit
+    axs[0, 1].set_yscale("symlog", linthresh=1.0)
+    axs[0, 1].plot([0.0, 1.0], [0.0, 1e300])
+    axs[0, 2].set_yscale("log")
+    axs[0, 2].hist(np.r_[np.linspace(1.0, 5.0, 50), np.nan], bins=10, label="with a NaN")   # log y: no 0
+    axs[1, 0].plot([0.0, 1.0], [1.0, 2.0])
+    axs[1, 0].xlim = (3.0, 3.0)                                     # empty limits: ignored
+    axs[1, 1].plot([np.nan, np.nan], [np.nan, np.nan], label="nothing")
+    axs[1, 1].legend()
+    axs[1, 2].plot([0.0, 1.0], [0.0, 1.0], label="ctrl \x01 char")
+    axs[1, 2].legend()
+    doc = fig.svg()
+    ET.fromstring(doc)
+    assert "nan" not in doc and "inf" not in doc
+
+
+def test_clip_ids_differ_between_figures_of_the_same_title() -> None:
+    def ids(y: float) -> set[str]:
+        fig = svg.Figure(4, 3)
+        fig.subplots(1, 1)[0, 0].plot([0.0, 1.0], [0.0, y])
+        fig.suptitle("same")
+        return {e.get("id") for e in ET.fromstring(fig.svg()).iter("{http://www.w3.org/2000/svg}clipPath")}
+
+    assert ids(1.0).isdisjoint(ids(2.0)) and ids(1.0) == ids(1.0)
+
+
+def test_long_x_labels_get_fewer_ticks_rather_than_overlapping() -> None:
+    fig = svg.Figure(4, 3)
+    ax = fig.subplots(1, 1)[0, 0]
+    ax.plot([1.0e7, 3.3e7], [0.0, 1.0])   # "1.0x10^7" ... "3.0x10^7": 9 would not fit
+    root = ET.fromstring(fig.svg())
+    x0, y0, w, h = ax.box
+    below = sorted((float(t.get("x")), t.text) for t in root.iter("{http://www.w3.org/2000/svg}text")
+                   if t.get("y") is not None and y0 + h < float(t.get("y")) < y0 + h + 30)
+    assert len(below) >= 2
+    fs = 10.0 * svg.PX_PER_PT
+    for (xa, la), (xb, lb) in zip(below, below[1:]):
+        assert xb - xa >= (len(la) + len(lb)) / 2 * svg.CHAR_EM * fs   # no overlap, by the width estimate

@@ -58,7 +58,9 @@ def _worker_init(q: Any) -> None:
     _QUEUE = q
 
 
-def _worker_run(plan: CasePlan, keep_rows: bool) -> tuple[dict[str, Any], Any]:
+def _worker_run(plan: CasePlan, keep_rows: bool) -> tuple[dict[str, Any], Any, int]:
+    """(summary, rows, the steps not yet reported): the last steps travel with the result, which
+    can reach the parent before the progress queue's feeder thread has sent a put."""
     pending = [0]
     last = [time.perf_counter()]
 
@@ -77,9 +79,7 @@ def _worker_run(plan: CasePlan, keep_rows: bool) -> tuple[dict[str, Any], Any]:
         raise
     except Exception as exc:  # anything else: one picklable line
         raise RunError(f"{plan.name}: {type(exc).__name__}: {exc}") from None
-    if pending[0]:
-        _QUEUE.put((plan.index, pending[0]))
-    return out, (kept or {}).get(plan.name)
+    return out, (kept or {}).get(plan.name), pending[0]
 
 
 def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None,
@@ -155,7 +155,8 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
             # (the callback runs just before the result is marked ready: get() waits for that)
             for i in [i for i, a in pending.items() if i in finished or a.ready()]:
                 a = pending.pop(i)
-                out, got = a.get()  # re-raises the worker's exception
+                out, got, rest = a.get()  # re-raises the worker's exception
+                prog.add(rest)
                 results[i] = out
                 if rows is not None:
                     rows[out["name"]] = got
@@ -163,6 +164,11 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
                 if on_case_done:
                     on_case_done(out)
         pool.join()
+        try:   # the workers have exited: every put has arrived
+            while True:
+                prog.add(q.get_nowait()[1])
+        except queue_mod.Empty:
+            pass
     except KeyboardInterrupt:
         # a case whose worker has already returned is finished, even if not yet collected
         for i, a in list(pending.items()):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.output.results import Case, Results, atomic_write_text
-from harness.output.svg import Figure
+from harness.output.svg import GENERATOR, Figure
 
 DEG = 180.0 / math.pi
 PARTS = ("trajectory", "q_tilde", "bound", "inputs")  # in the report's order
@@ -39,20 +39,35 @@ def in_report_order(plots: list[Plot]) -> list[Plot]:
     return sorted(plots, key=lambda p: PARTS.index(p.part) if p.part in PARTS else len(PARTS))
 
 
-# every figure file this module writes, and the PNGs of the versions that drew with matplotlib
+# the figure files this module writes (and, as PNG, the versions that drew with matplotlib)
 FIGURE_FILES = ("fig3_trajectory", "q_tilde_*", "bound_*", "inputs_*")
 
 
-def remove_figures(out: str | Path) -> None:
+def remove_figures(out: str | Path, results: Results | None = None) -> None:
     """Delete a folder's figures before they are drawn again, so that a figure that is no longer
-    drawn (another case, an old format) cannot sit next to the new report."""
+    drawn (a case no longer there, an old format) cannot sit next to the new report: the SVGs of
+    those names that this harness wrote (svg.GENERATOR in them), and, for the folder's cases, the
+    files of exactly the names it draws, as SVG or PNG. A user's other files stay."""
+    out = Path(out)
+    ours = [out / f for f in _figure_names(results)] if results is not None else []
     for stem in FIGURE_FILES:
-        for suffix in (".svg", ".png"):
-            for p in Path(out).glob(stem + suffix):
-                try:
-                    p.unlink()
-                except FileNotFoundError:
-                    pass
+        for p in out.glob(stem + ".svg"):
+            try:
+                with open(p, "rb") as fh:
+                    if GENERATOR.encode() in fh.read(400):
+                        ours.append(p)
+            except OSError:
+                pass
+    for p in ours:
+        try:
+            p.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def _figure_names(results: Results) -> list[str]:
+    stems = ["fig3_trajectory"] + [f"{kind}_{g}" for g in results.groups() for kind in ("q_tilde", "bound", "inputs")]
+    return [s + suffix for s in stems for suffix in (".svg", ".png")]
 
 
 def _save(fig: Figure, path: Path) -> None:

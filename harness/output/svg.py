@@ -29,6 +29,7 @@ CHAR_EM = 0.62              # a label character's mean advance in em (DejaVu San
 COLUMNS_PER_PX = 2          # M4 columns per pixel
 MAX_TICKS = 9               # major ticks on a log axis (every other decade or sparser beyond)
 X_TICK_PX, Y_TICK_PX = 60.0, 30.0   # the least room between tick labels along x, along y
+GENERATOR = "written by harness/output/svg.py"   # in every file: what a clean-up may delete
 MARGIN = 0.05               # autoscale margin, a fraction of the data span (matplotlib's too)
 
 
@@ -114,12 +115,12 @@ def linear_label(v: float, step: float) -> str:
     big = max(abs(v), step) >= 1e5 or max(abs(v), step) < 1e-3
     if big and v == 0.0:
         return "0"
-    if big:
+    ks = math.floor(math.log10(step) + 1e-9)
+    extra = 1 if round(step / 10.0 ** ks, 6) == 2.5 else 0   # (2.5 x 10^ks: one more digit)
+    if big:   # m x 10^k, m with the digits the step needs (1.02, 1.025, not 3 significant digits)
         k = math.floor(math.log10(abs(v)) + 1e-9)
-        return f"{v / 10.0 ** k:.3g}\u00d710" + str(k).translate(_SUPERSCRIPT)
-    k = math.floor(math.log10(step) + 1e-9)
-    decimals = max(0, -k + (1 if round(step / 10.0 ** k, 6) == 2.5 else 0))
-    return f"{v:.{decimals}f}"
+        return f"{v / 10.0 ** k:.{max(0, k - ks + extra)}f}\u00d710" + str(k).translate(_SUPERSCRIPT)
+    return f"{v:.{max(0, -ks + extra)}f}"
 
 
 # ------------------------------------------------------------------------------------- scales
@@ -146,7 +147,7 @@ class LogScale(Scale):
             return np.where(v > 0, np.log10(np.where(v > 0, v, 1.0)), np.nan)
 
     def ticks(self, lo: float, hi: float, room: int) -> list[tuple[float, str]]:
-        return [(v, power_label(v)) for v in power_ticks(lo, hi, max_ticks=max(3, min(MAX_TICKS, room)))]
+        return _or_linear(power_ticks(lo, hi, max_ticks=max(3, min(MAX_TICKS, room))), lo, hi, room)
 
 
 class SymLogScale(Scale):
@@ -163,7 +164,16 @@ class SymLogScale(Scale):
             return np.where(a <= 1.0, v / self.linthresh, np.sign(v) * (1.0 + np.log10(np.maximum(a, 1.0))))
 
     def ticks(self, lo: float, hi: float, room: int) -> list[tuple[float, str]]:
-        return [(v, power_label(v)) for v in power_ticks(lo, hi, self.linthresh, max(3, min(MAX_TICKS, room)))]
+        return _or_linear(power_ticks(lo, hi, self.linthresh, max(3, min(MAX_TICKS, room))), lo, hi, room)
+
+
+def _or_linear(powers: list[float], lo: float, hi: float, room: int) -> list[tuple[float, str]]:
+    """Power ticks, or, when fewer than two fall in [lo, hi] (31 to 47, say), evenly spaced ones:
+    an axis always gets labels."""
+    if len(powers) >= 2 or not (math.isfinite(lo) and math.isfinite(hi)):
+        return [(v, power_label(v)) for v in powers]
+    vals, step = linear_ticks(lo, hi, max(2, min(5, room)))
+    return [(v, linear_label(v, step)) for v in vals]
 
 
 def scale(name: str, linthresh: float | None = None) -> Scale:
@@ -179,20 +189,27 @@ def scale(name: str, linthresh: float | None = None) -> Scale:
 def inverse(sc: Scale, u: float) -> float:
     """The data value at scale-space u (for the limits of an autoscaled axis)."""
     if isinstance(sc, LogScale):
-        return 10.0 ** u
+        return 10.0 ** min(u, 308.0)
     if isinstance(sc, SymLogScale):
-        return u * sc.linthresh if abs(u) <= 1.0 else math.copysign(sc.linthresh * 10.0 ** (abs(u) - 1.0), u)
+        if abs(u) <= 1.0:
+            return u * sc.linthresh
+        return math.copysign(min(sc.linthresh * 10.0 ** min(abs(u) - 1.0, 308.0), 1.7e308), u)
     return u
 
 
 # ------------------------------------------------------------------------------ decimation (M4)
 
 def m4_keep(x: np.ndarray, y: np.ndarray, columns_per_px: float = COLUMNS_PER_PX) -> np.ndarray:
-    """Indices of the points to draw of a line with pixel coordinates x (non-decreasing), y: in
-    each column of 1/columns_per_px pixels its first, last, lowest and highest point. All
-    indices when x is not sorted."""
+    """Indices of the points to draw of a line with pixel coordinates x (monotone), y: in each
+    column of 1/columns_per_px pixels its first, last, lowest and highest point. All indices
+    when x goes back and forth."""
     n = len(x)
-    if n <= 4 or np.any(np.diff(x) < 0):
+    if n <= 4:
+        return np.arange(n)
+    dx = np.diff(x)
+    if np.any(dx < 0):
+        if np.all(dx <= 0):   # a line drawn right to left: the same columns, mirrored
+            return n - 1 - m4_keep(x[::-1], y[::-1], columns_per_px)[::-1]
         return np.arange(n)
     col = np.floor(np.asarray(x) * columns_per_px).astype(np.int64)
     starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]])
@@ -248,7 +265,8 @@ class Axes:
 
     def hist(self, values, bins, label: str | None = None, alpha: float = 0.6) -> None:  # noqa: ANN001
         """A histogram of values over bins (a count or the edges), filled bars."""
-        counts, edges = np.histogram(np.asarray(values, dtype=float), bins=bins)
+        v = np.asarray(values, dtype=float)
+        counts, edges = np.histogram(v[np.isfinite(v)], bins=bins)
         c = COLOURS[len(self.lines) % len(COLOURS)]
         self.lines.append(Line(edges.astype(float), counts.astype(float), label, c, 1.0, False, "bars", alpha))
 
@@ -281,14 +299,17 @@ class Axes:
         sc = self.xscale if axis == "x" else self.yscale
         fixed = self.xlim if axis == "x" else self.ylim
         if fixed is not None:
-            a, b = (float(sc.forward(np.array([v]))[0]) for v in fixed)
-            return (a, b) if a < b else (b, a)
+            a, b = (float(sc.forward(np.array([v], dtype=float))[0]) for v in fixed)
+            if math.isfinite(a) and math.isfinite(b) and a != b:   # (else: as if not set)
+                return (a, b) if a < b else (b, a)
         group = (self.share_x or [self]) if axis == "x" else [self]
         ranges = [r for r in (ax._data_range(axis) for ax in group) if r is not None]
         if not ranges:
             return (0.0, 1.0)
         lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
-        if hi - lo <= 1e-300 * max(1.0, abs(lo)):
+        if not math.isfinite(hi - lo):   # (values near the float limit: a margin would overflow)
+            return lo, hi
+        if hi - lo <= 1e-12 * max(abs(lo), abs(hi)) or hi == lo:
             d = abs(lo) * 0.05 if lo != 0 else 1.0
             return lo - d, hi + d
         m = (hi - lo) * MARGIN
@@ -333,21 +354,26 @@ class Figure:
     def svg(self) -> str:
         out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{self.w:.0f}" height="{self.h:.0f}" '
                f'viewBox="0 0 {self.w:.0f} {self.h:.0f}" font-family="{FONT}">',
+               f"<metadata>{GENERATOR}</metadata>",
                f'<rect width="{self.w:.0f}" height="{self.h:.0f}" fill="white"/>']
         if self.suptitle_text:
             fs = self.suptitle_pt * PX_PER_PT
             for k, line in enumerate(self.suptitle_text.split("\n")):
                 out.append(_text(self.w / 2, 0.15 * PX_PER_IN + fs * (0.9 + 1.25 * k), line, fs, "middle"))
-        # clip-path ids unique across figures (a page that inlines several SVGs shares one id
-        # space), and the same for the same figure
-        tag = format(zlib.crc32(f"{self.suptitle_text}|{self.w}|{self.h}|{len(self.axes)}".encode()), "08x")
         for n, ax in enumerate(self.axes):
-            out += _draw_axes(ax, f"clip-{tag}-{n}")
+            out += _draw_axes(ax, f"clip-@-{n}")
         out.append("</svg>\n")
-        return "\n".join(out)
+        doc = "\n".join(out)
+        # clip-path ids unique across figures (a page that inlines several SVGs shares one id
+        # space) and the same for the same figure: a hash of the drawing
+        return doc.replace("clip-@-", f"clip-{zlib.crc32(doc.encode()):08x}-")
+
+
+_CONTROL = {c: None for c in range(32) if c not in (9, 10, 13)}   # not allowed in XML 1.0
 
 
 def _text(x: float, y: float, s: str, fs: float, anchor: str = "start", rotate: bool = False) -> str:
+    s = s.translate(_CONTROL)
     pos = f'transform="translate({x:.2f},{y:.2f}) rotate(-90)"' if rotate else f'x="{x:.2f}" y="{y:.2f}"'
     return f'<text {pos} font-size="{fs:.2f}" text-anchor="{anchor}">{escape(s)}</text>'
 
@@ -358,7 +384,7 @@ def _marks(ln: Line, to_px, ax: Axes, drawn: list) -> str:  # noqa: ANN001 (to_p
     if ln.kind == "bars":
         ux = ax.xscale.forward(ln.x)
         x_px, top = to_px(ux, ax.yscale.forward(np.r_[ln.y, 0.0]))
-        base = top[-1]
+        base = top[-1] if math.isfinite(top[-1]) else ax.box[1] + ax.box[3]   # (log y: no 0)
         d = "".join(f"M{a:.2f} {base:.2f}H{b:.2f}V{t:.2f}H{a:.2f}Z"
                     for a, b, t, n in zip(x_px[:-1].tolist(), x_px[1:].tolist(), top[:-1].tolist(), ln.y.tolist())
                     if n > 0 and math.isfinite(a) and math.isfinite(b))
@@ -396,7 +422,14 @@ def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
     fs = ax.label_pt * PX_PER_PT
     out = [f'<clipPath id="{clip_id}"><rect x="{x0:.2f}" y="{y0:.2f}" width="{w:.2f}" height="{h:.2f}"/></clipPath>']
     # ticks, grid, tick labels
-    xt = ax.xscale.ticks(inverse(ax.xscale, xl[0]), inverse(ax.xscale, xl[1]), int(w / X_TICK_PX) + 1)
+    room = int(w / X_TICK_PX) + 1
+    while True:   # fewer ticks while the widest label would not fit between two of them
+        xt = ax.xscale.ticks(inverse(ax.xscale, xl[0]), inverse(ax.xscale, xl[1]), room)
+        at = np.sort(ax.xscale.forward(np.array([v for v, _ in xt], dtype=float))) / (xl[1] - xl[0]) * w
+        wide = max((len(lab) for _, lab in xt), default=0) * CHAR_EM * fs
+        if room <= 2 or len(xt) < 2 or wide + 0.6 * fs <= float(np.min(np.diff(at))):
+            break
+        room -= 1
     yt = ax.yscale.ticks(inverse(ax.yscale, yl[0]), inverse(ax.yscale, yl[1]), int(h / Y_TICK_PX) + 1)
     grid, marks, labels = [], [], []
     widest = 0.0
