@@ -14,7 +14,8 @@ LINT = Path(sys.executable).parent / "lint-imports"
 SCANNED = ("harness", "fmu_src", "tests")
 # the one sanctioned read of a private name: the FMU wrapper is the only module that touches
 # fmpy's internals (its table of the binary's FMI functions); os._exit is public API
-ALLOWED = {("harness/system/fmu.py", "slave._functions"), ("tests/test_harness_cli.py", "os._exit")}
+ALLOWED = {("harness/system/fmu.py", "slave._functions"), ("tests/test_harness_cli.py", "os._exit"),
+           ("tests/test_harness_master.py", "os._exit")}
 
 
 def _lint(cwd: Path) -> subprocess.CompletedProcess:

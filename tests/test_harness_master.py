@@ -431,3 +431,29 @@ def test_the_parallel_sweeps_progress_reaches_every_step(monkeypatch):
         sweep.run_sweep([FakePlan(i, f"c{i}", 100_000) for i in range(8)], jobs=4, progress=False)
         assert seen[-1] == ("close", 800_000, 800_000)
         assert all(done >= 100_000 * n for kind, done, n in seen[:-1])
+
+
+def test_a_worker_that_dies_mid_case_ends_the_sweep_with_one_error(monkeypatch):
+    """multiprocessing's pool replaces a dead worker and would wait for its case for ever: the
+    sweep notices the worker is gone and raises RunError naming the case, within seconds."""
+    import time
+
+    def fake_run_case(plan, progress, kept=None):  # noqa: ANN001, ANN202
+        time.sleep(0.05)
+        if plan.index == 3:
+            os._exit(7)   # a crash in an FMU's code, or a kill
+        return {"name": plan.name, "wall_s": 0.0}
+
+    def hung(signum, frame):  # noqa: ANN001, ANN202 (a regression must fail, not hang the suite)
+        raise TimeoutError("the sweep still waits for the dead worker's case")
+
+    import signal
+    monkeypatch.setattr(sweep, "run_case", fake_run_case)
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(30)
+    try:
+        with pytest.raises(errors.RunError, match=r"c3: its worker process \(pid \d+\) died"):
+            sweep.run_sweep([FakePlan(i, f"c{i}", 1000) for i in range(6)], jobs=2, progress=False)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)

@@ -50,17 +50,19 @@ def available_cores() -> int:
 # ------------------------------------------------------------------------------------ workers
 
 _QUEUE: Any = None
+_OWNER: Any = None   # shared memory: the pid of the worker running each plan index (0: none yet)
 
 
-def _worker_init(q: Any) -> None:
-    global _QUEUE
+def _worker_init(q: Any, owner: Any) -> None:
+    global _QUEUE, _OWNER
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates us
-    _QUEUE = q
+    _QUEUE, _OWNER = q, owner
 
 
 def _worker_run(plan: CasePlan, keep_rows: bool) -> tuple[dict[str, Any], Any, int]:
     """(summary, rows, the steps not yet reported): the last steps travel with the result, which
     can reach the parent before the progress queue's feeder thread has sent a put."""
+    _OWNER[plan.index] = os.getpid()   # at once, not through a queue: the parent can tell when we die
     pending = [0]
     last = [time.perf_counter()]
 
@@ -113,6 +115,33 @@ def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None
     return [results[p.index] for p in plans]
 
 
+DEATH_GRACE_S = 2.0   # how long a task whose worker is gone may still deliver its result
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def dead_worker(pending: dict[int, Any], owner: Any, plans: list[CasePlan]) -> None:
+    """RunError when the worker of a pending case is gone (killed, or crashed in the FMU's
+    code) and its result does not arrive within DEATH_GRACE_S: multiprocessing's pool would
+    replace the worker and wait for the lost task for ever. (The pool reaps a dead worker
+    within about 0.1 s; until then its pid still answers.)"""
+    for i, a in pending.items():
+        pid = owner[i]
+        if pid and not a.ready() and not _alive(pid):
+            a.wait(DEATH_GRACE_S)
+            if not a.ready():
+                raise RunError(f"{plans_by(plans, i).name}: its worker process (pid {pid}) died before the "
+                               "case finished (killed, or a crash in an FMU)")
+
+
 def plans_by(plans: list[CasePlan], index: int) -> CasePlan:
     return next(p for p in plans if p.index == index)
 
@@ -122,7 +151,8 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
                   on_started: Callable[[], None] | None = None, rows: dict[str, Any] | None = None) -> None:
     ctx = mp.get_context("fork")
     q = ctx.Queue()
-    pool = ctx.Pool(processes=jobs, initializer=_worker_init, initargs=(q,))
+    owner = ctx.RawArray("q", max(p.index for p in plans) + 1)
+    pool = ctx.Pool(processes=jobs, initializer=_worker_init, initargs=(q, owner))
     pending: dict[int, Any] = {}
     try:
         if on_started:
@@ -163,6 +193,7 @@ def _run_parallel(plans: list[CasePlan], jobs: int, prog: Progress, results: dic
                 prog.case_done(out["name"], out["wall_s"])
                 if on_case_done:
                     on_case_done(out)
+            dead_worker(pending, owner, plans)
         pool.join()
         try:   # the workers have exited: every put has arrived
             while True:
