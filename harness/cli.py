@@ -281,8 +281,8 @@ def verdict(checks: list | None, note: str | None, require_guarantee: bool = Fal
 
 
 def warm_up() -> threading.Thread:
-    """Start importing what the checks need (CasADi, scipy: about 0.5 s) and building the
-    monolithic model's functions in a thread of this process while the workers simulate;
+    """Start importing what the checks need and building the monolithic model's functions
+    (0.13 s in one timeline of a paper run) in a thread of this process while the workers simulate;
     cmd_run joins it before finish() forks its own workers, which then inherit them. Failures
     are ignored here: the checks report them."""
     def work() -> None:

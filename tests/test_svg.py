@@ -94,7 +94,7 @@ def test_the_symlog_scale_is_linear_inside_linthresh_and_a_decade_a_unit_beyond(
     grid = np.linspace(-1e5, 1e5, 20001)
     assert np.all(np.diff(sc.forward(grid)) > 0)
     for u in (-3.5, -0.25, 0.0, 0.7, 2.0):
-        assert sc.forward(np.array([svg.inverse(sc, u)]))[0] == pytest.approx(u)
+        assert sc.forward(np.array([sc.inverse(u)]))[0] == pytest.approx(u)
 
 
 def test_linear_ticks_and_labels() -> None:
@@ -191,7 +191,7 @@ def test_a_log_axis_within_a_narrow_range_still_gets_labels() -> None:
     b.plot([0.0, 1.0], [-4.4e4, -3.1e4])
     fig.svg()
     for ax in (a, b):
-        lo, hi = (svg.inverse(ax.yscale, u) for u in ax.limits("y"))
+        lo, hi = (ax.yscale.inverse(u) for u in ax.limits("y"))
         assert len(ax.yscale.ticks(lo, hi, 7)) >= 2
 
 

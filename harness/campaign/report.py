@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from harness.campaign.spec import METRICS, Spec
-from harness.output.results import atomic_write_text
+from harness.output.results import atomic_write_text, remove_files
 from harness.output.svg import Figure
 from harness.system.layout import COLUMNS
 
@@ -32,12 +32,7 @@ def _save(fig: Figure, path: Path) -> None:
 def remove_figures(out: Path) -> None:
     """Delete the figures of an earlier analysis (and the PNGs of the versions that drew with
     matplotlib) before they are drawn again."""
-    for stem in FIGURES:
-        for suffix in (".svg", ".png"):
-            try:
-                (out / (stem + suffix)).unlink()
-            except FileNotFoundError:
-                pass
+    remove_files(out / (stem + suffix) for stem in FIGURES for suffix in (".svg", ".png"))
 
 
 def _ok(records: list[dict[str, Any]], beta: float, key: str) -> np.ndarray:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.output.results import Case, Results, atomic_write_text
+from harness.output.results import Case, Results, atomic_write_text, remove_files
 from harness.output.svg import GENERATOR, Figure
 
 DEG = 180.0 / math.pi
@@ -58,11 +58,7 @@ def remove_figures(out: str | Path, results: Results | None = None) -> None:
                         ours.append(p)
             except OSError:
                 pass
-    for p in ours:
-        try:
-            p.unlink()
-        except FileNotFoundError:
-            pass
+    remove_files(ours)
 
 
 def _figure_names(results: Results) -> list[str]:

@@ -48,7 +48,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -176,7 +176,12 @@ def remove_stale(out: str | Path) -> None:
     """Before a run: drop an old summary and checks (so a failing run cannot look complete) and
     temp files."""
     out = Path(out)
-    for p in [out / SUMMARY, out / CHECKS, *out.glob(".*.tmp")]:
+    remove_files([out / SUMMARY, out / CHECKS, *out.glob(".*.tmp")])
+
+
+def remove_files(paths: Iterable[Path]) -> None:
+    """Delete the files that exist of paths."""
+    for p in paths:
         try:
             p.unlink()
         except FileNotFoundError:

@@ -132,6 +132,10 @@ class Scale:
     def forward(self, v: np.ndarray) -> np.ndarray:
         return np.asarray(v, dtype=float)
 
+    def inverse(self, u: float) -> float:
+        """The data value at scale-space u (for the limits of an autoscaled axis)."""
+        return u
+
     def ticks(self, lo: float, hi: float, room: int) -> list[tuple[float, str]]:
         """(value, label) of the ticks in [lo, hi] (data values); room: how many labels fit."""
         vals, step = linear_ticks(lo, hi, max(3, min(11, room)))
@@ -145,6 +149,9 @@ class LogScale(Scale):
         v = np.asarray(v, dtype=float)
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(v > 0, np.log10(np.where(v > 0, v, 1.0)), np.nan)
+
+    def inverse(self, u: float) -> float:
+        return 10.0 ** min(u, 308.0)
 
     def ticks(self, lo: float, hi: float, room: int) -> list[tuple[float, str]]:
         return _or_linear(power_ticks(lo, hi, max_ticks=max(3, min(MAX_TICKS, room))), lo, hi, room)
@@ -162,6 +169,11 @@ class SymLogScale(Scale):
         a = np.abs(v) / self.linthresh
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(a <= 1.0, v / self.linthresh, np.sign(v) * (1.0 + np.log10(np.maximum(a, 1.0))))
+
+    def inverse(self, u: float) -> float:
+        if abs(u) <= 1.0:
+            return u * self.linthresh
+        return math.copysign(min(self.linthresh * 10.0 ** min(abs(u) - 1.0, 308.0), 1.7e308), u)
 
     def ticks(self, lo: float, hi: float, room: int) -> list[tuple[float, str]]:
         return _or_linear(power_ticks(lo, hi, self.linthresh, max(3, min(MAX_TICKS, room))), lo, hi, room)
@@ -184,17 +196,6 @@ def scale(name: str, linthresh: float | None = None) -> Scale:
     if name == "symlog":
         return SymLogScale(linthresh if linthresh is not None else 1.0)
     raise ValueError(f"unknown axis scale {name!r}")
-
-
-def inverse(sc: Scale, u: float) -> float:
-    """The data value at scale-space u (for the limits of an autoscaled axis)."""
-    if isinstance(sc, LogScale):
-        return 10.0 ** min(u, 308.0)
-    if isinstance(sc, SymLogScale):
-        if abs(u) <= 1.0:
-            return u * sc.linthresh
-        return math.copysign(min(sc.linthresh * 10.0 ** min(abs(u) - 1.0, 308.0), 1.7e308), u)
-    return u
 
 
 # ------------------------------------------------------------------------------ decimation (M4)
@@ -424,13 +425,13 @@ def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
     # ticks, grid, tick labels
     room = int(w / X_TICK_PX) + 1
     while True:   # fewer ticks while the widest label would not fit between two of them
-        xt = ax.xscale.ticks(inverse(ax.xscale, xl[0]), inverse(ax.xscale, xl[1]), room)
+        xt = ax.xscale.ticks(ax.xscale.inverse(xl[0]), ax.xscale.inverse(xl[1]), room)
         at = np.sort(ax.xscale.forward(np.array([v for v, _ in xt], dtype=float))) / (xl[1] - xl[0]) * w
         wide = max((len(lab) for _, lab in xt), default=0) * CHAR_EM * fs
         if room <= 2 or len(xt) < 2 or wide + 0.6 * fs <= float(np.min(np.diff(at))):
             break
         room -= 1
-    yt = ax.yscale.ticks(inverse(ax.yscale, yl[0]), inverse(ax.yscale, yl[1]), int(h / Y_TICK_PX) + 1)
+    yt = ax.yscale.ticks(ax.yscale.inverse(yl[0]), ax.yscale.inverse(yl[1]), int(h / Y_TICK_PX) + 1)
     grid, marks, labels = [], [], []
     widest = 0.0
     for v, s in xt:

@@ -84,6 +84,20 @@ static inline uint64_t mul_shift(uint64_t m, const uint64_t *mul, int32_t j)
 }
 
 /* the shortest digits of the positive finite double with these fields: *digits * 10^(*exp10) */
+/* Ryu's general case: one decimal digit off vr, vp, vm (the removed digit of vr kept for the
+ * rounding, and whether all those before it were zeros) */
+static void drop_digit(uint64_t *vr, uint64_t *vp, uint64_t *vm, uint32_t *last_removed,
+                       int *vr_trailing_zeros, int32_t *removed)
+{
+    const uint64_t vr10 = *vr / 10;
+    *vr_trailing_zeros &= *last_removed == 0;
+    *last_removed = (uint32_t)(*vr - 10 * vr10);
+    *vr = vr10;
+    *vp /= 10;
+    *vm /= 10;
+    ++*removed;
+}
+
 static void shortest(uint64_t ieee_mantissa, uint32_t ieee_exponent, uint64_t *digits, int32_t *exp10)
 {
     int32_t e2;
@@ -158,37 +172,13 @@ static void shortest(uint64_t ieee_mantissa, uint32_t ieee_exponent, uint64_t *d
     uint64_t output;
     if (vm_trailing_zeros || vr_trailing_zeros) {
         /* the general case (rare) */
-        for (;;) {
-            const uint64_t vp10 = vp / 10, vm10 = vm / 10;
-            if (vp10 <= vm10)
-                break;
-            const uint32_t vm_digit = (uint32_t)(vm - 10 * vm10);
-            const uint64_t vr10 = vr / 10;
-            const uint32_t vr_digit = (uint32_t)(vr - 10 * vr10);
-            vm_trailing_zeros &= vm_digit == 0;
-            vr_trailing_zeros &= last_removed == 0;
-            last_removed = vr_digit;
-            vr = vr10;
-            vp = vp10;
-            vm = vm10;
-            ++removed;
+        while (vp / 10 > vm / 10) {
+            vm_trailing_zeros &= vm % 10 == 0;
+            drop_digit(&vr, &vp, &vm, &last_removed, &vr_trailing_zeros, &removed);
         }
-        if (vm_trailing_zeros) {
-            for (;;) {
-                const uint64_t vm10 = vm / 10;
-                const uint32_t vm_digit = (uint32_t)(vm - 10 * vm10);
-                if (vm_digit != 0)
-                    break;
-                const uint64_t vp10 = vp / 10, vr10 = vr / 10;
-                const uint32_t vr_digit = (uint32_t)(vr - 10 * vr10);
-                vr_trailing_zeros &= last_removed == 0;
-                last_removed = vr_digit;
-                vr = vr10;
-                vp = vp10;
-                vm = vm10;
-                ++removed;
-            }
-        }
+        if (vm_trailing_zeros)
+            while (vm % 10 == 0)
+                drop_digit(&vr, &vp, &vm, &last_removed, &vr_trailing_zeros, &removed);
         if (vr_trailing_zeros && last_removed == 5 && vr % 2 == 0)
             last_removed = 4;   /* exactly half-way: round to even */
         output = vr + ((vr == vm && (!even || !vm_trailing_zeros)) || last_removed >= 5);
