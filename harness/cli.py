@@ -16,7 +16,7 @@ from typing import Any, Sequence
 
 from harness import coupling
 from harness.system.errors import InputError, MasterError, RunError
-from harness.system.paths import ROOT, add_fmu_arguments, resolve_fmu_arguments
+from harness.system.paths import RESULTS, add_fmu_arguments, resolve_fmu_arguments
 from harness.output.results import ResultsError, remove_stale
 from harness.execution.scenario import PAPER_SCENARIO, ScenarioError
 from harness.execution.sweep import Interrupted
@@ -24,7 +24,7 @@ from harness.campaign.spec import CampaignError
 from harness.system.trajectory import TrajectoryError
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
-DEFAULT_RESULTS = ROOT / "results"
+DEFAULT_RESULTS = RESULTS
 
 DESCRIPTION = """\
 Co-simulation harness for the two-link electrically driven robot arm (dist/rled_plant.fmu) under
@@ -78,6 +78,8 @@ exit status:
   130 interrupted (Ctrl-C): the cases that finished are named, no summary.json is written"""
 
 
+JUNIT_HELP = ("also write the run's cases and checks as JUnit XML to FILE (for CI test reports; written "
+              "atomically, also when the run stops early)")
 REQUIRE_HELP = ("exit 1 also when Theorem 2's hypotheses (35)-(38) fail (by default the observed checks "
                 "alone decide the exit status)")
 
@@ -162,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--no-check", action="store_true", help="only simulate: no checks, plots or report")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks (default: --jobs)")
         sp.add_argument("--require-guarantee", action="store_true", help=REQUIRE_HELP)
+        sp.add_argument("--junit", metavar="FILE", help=JUNIT_HELP)
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
 
     sp = sub.add_parser("run", help="run a scenario file, then check, plot, report",
@@ -181,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("results", help="results folder (with summary.json)")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks")
         sp.add_argument("--require-guarantee", action="store_true", help=REQUIRE_HELP)
+        sp.add_argument("--junit", metavar="FILE", help=JUNIT_HELP)
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     sp = sub.add_parser("bench", help="benchmark the masters (harness/tools/bench.py; -h for its options)",
                         add_help=False)
@@ -247,33 +251,48 @@ def run_checks(results: Any, workers: int = 1, executor: Any = None,
     return mod, list(checks), None
 
 
-def print_checks(checks: list | None, note: str | None, stream: Any = None) -> None:
+def print_checks(checks: list | None, note: str | None, stream: Any = None,
+                 require_guarantee: bool = False) -> None:
+    from harness.output import verdict as words
     stream = stream or sys.stdout
     if checks is None:
         return
     w = max([len(c.name) for c in checks] + [5])
+    ww = max(len(words.word(c, require_guarantee)) for c in checks)
     stream.write("\nchecks:\n")
     for c in checks:
-        verdict = "PASS" if c.passed else "FAIL"
-        if not getattr(c, "applicable", True):
-            verdict = "n/a "
-        stream.write(f"  {verdict}  {c.name:<{w}}  {c.detail}\n")
+        stream.write(f"  {words.word(c, require_guarantee):<{ww}}  {c.name:<{w}}  {c.detail}\n")
     n_fail = sum(1 for c in checks if not c.passed)
     stream.write(f"{len(checks) - n_fail} of {len(checks)} checks pass\n")
-    if any(getattr(c, "kind", "observed") == "hypothesis" and not c.passed for c in checks):
-        stream.write("Theorem 2's hypotheses fail: the bound (40), Remark 2 and Corollary 1 were observed on "
+    if not require_guarantee and any(words.word(c) == words.NOT_GUARANTEED for c in checks):
+        stream.write("Theorem 2's hypotheses do not hold: the bound (40), Remark 2 and Corollary 1 were observed on "
                      "these runs, not guaranteed (exit status from the observed checks unless --require-guarantee)\n")
     stream.flush()
+
+
+def add_junit_checks(checks: list | None, note: str | None, require_guarantee: bool) -> None:
+    """The check rows into the current suite of the --junit report, if there is one."""
+    from harness.output import junit
+    rep = junit.active()
+    if rep is not None:
+        rep.add_checks(rep.suites[-1] if rep.suites else rep.suite("checks"), checks, note, require_guarantee)
+
+
+def junit_suite(name: str) -> Any:
+    """A new suite of the --junit report (None without --junit)."""
+    from harness.output import junit
+    rep = junit.active()
+    return rep.suite(name) if rep is not None else None
 
 
 def verdict(checks: list | None, note: str | None, require_guarantee: bool = False) -> int:
     """EXIT_OK when every observed check passes (and, with require_guarantee, Theorem 2's
     hypotheses hold too)."""
+    from harness.output.verdict import failed as failed_rows
     if checks is None:
         sys.stderr.write(f"harness: checks unavailable: {note}\n")
         return EXIT_FAIL
-    failed = [c.name for c in checks if not c.passed
-              and (require_guarantee or getattr(c, "kind", "observed") == "observed")]
+    failed = [c.name for c in failed_rows(checks, require_guarantee)]
     if not failed:
         return EXIT_OK
     sys.stderr.write(f"harness: {len(failed)} check(s) failed: {', '.join(failed)}\n")
@@ -348,7 +367,7 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as ex:
             early = [ex.submit(_plots, results, out, None, parts) for parts in EARLY_PARTS] if write else []
             mod, checks, note = run_checks(results, workers, executor=ex, ready=draw_bound if write else None)
-            print_checks(checks, note)
+            print_checks(checks, note, require_guarantee=require_guarantee)
             if write:
                 if checks is not None and not drawn:  # a checks module without the ready hook
                     drawn.append(_plots(results, out, checks, ("bound",)))
@@ -363,18 +382,19 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
                     errors += [got[1]] if got[1] else []
     else:
         mod, checks, note = run_checks(results, workers)
-        print_checks(checks, note)
+        print_checks(checks, note, require_guarantee=require_guarantee)
         if write:
             plots, err = _plots(results, out, checks, ("trajectory", "q_tilde", "bound", "inputs"))
             errors += [err] if err else []
+    add_junit_checks(checks, note, require_guarantee)
     if write:
         from harness.output.plots import in_report_order
         from harness.output.report import write_report
         for e in errors:
             sys.stderr.write(e)
         from harness.output.results import write_checks
-        write_checks(out, checks, note)
-        rep = write_report(results, checks, note, in_report_order(plots))
+        write_checks(out, checks, note, require_guarantee)
+        rep = write_report(results, checks, note, in_report_order(plots), require_guarantee=require_guarantee)
         print(f"report: {rep}")
     return verdict(checks, note, require_guarantee)
 
@@ -423,6 +443,10 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
                                allow_unstable=True if args.allow_unstable_step else None,
                                coupling=args.coupling, rtol=args.rtol, atol=args.atol)
     out = Path(args.out) if args.out else DEFAULT_RESULTS / (default_name or scen.name)
+    suite = junit_suite(f"run {scen.name}" if args.command == "run" else args.command)
+    if suite is not None:
+        suite.prop("scenario", scen.source)
+        suite.prop("results", out)
     fmus = pair.check_fmus(args.plant, args.controller)
     prepare_out(out)
     traj_file = None
@@ -451,10 +475,23 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     t0 = time.perf_counter()
     warm: list[threading.Thread] = []
     recorded: dict[str, Any] | None = None if args.no_check else {}
+    if suite is not None:
+        suite.prop("coupling", plans[0].coupling)
+        for k, f in fmus.items():
+            if k != "order":
+                suite.prop(f"{k} FMU", f"{f['path']} (FMI {f['fmiVersion']})")
     try:
         summaries = run_sweep(plans, jobs, args.progress,
                               on_started=None if args.no_check or jobs < 2 else lambda: warm.append(warm_up()),
                               rows=recorded)
+    except Interrupted as exc:
+        if suite is not None:
+            from harness.output.junit import Case
+            for name in exc.finished:
+                suite.add(Case(name, "simulation", output="finished before the interruption"))
+            for name in exc.unfinished:
+                suite.add(Case(name, "simulation", error="not finished: interrupted"))
+        raise
     finally:
         remove_temp(out)  # a terminated worker may leave a temporary file behind
         for th in warm:
@@ -467,6 +504,13 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
         print(f"  {s['name']:<20} max ||q_tilde|| = {ex['max_q_tilde_norm_deg']:8.4f} deg at t = "
               f"{ex['t_max_q_tilde_norm']:.4g} s, ||q_tilde(T)|| = {ex['q_tilde_norm_T_deg']:.4g} deg, "
               f"{s['wall_s']:.1f} s ({s['us_per_step']:.2f} us/step)")
+    if suite is not None:
+        from harness.output.junit import Case
+        for s in summaries:
+            ex = s["extrema"]
+            suite.add(Case(s["name"], "simulation", time_s=s["wall_s"],
+                           output=f"beta = {s.get('beta', '')}, max ||q_tilde|| = {ex['max_q_tilde_norm_deg']:.6g} deg, "
+                                  f"||q_tilde(T)|| = {ex['q_tilde_norm_T_deg']:.6g} deg"))
     print(f"co-simulation wall time: {wall:.1f} s ({len(plans)} cases, {total:,} steps, {jobs} worker(s))")
     sys.stdout.flush()
     if args.no_check:
@@ -495,48 +539,74 @@ def main(argv: Sequence[str] | None = None) -> int:
     _DEBUG = bool(getattr(args, "debug", False))
     if hasattr(args, "fmi"):   # every command that takes --plant / --controller
         resolve_fmu_arguments(args)
+    from harness.output import junit
+    report = junit.begin(getattr(args, "junit", None))
+    error: str | None = None
+    try:
+        rc, error = _dispatch(args, parser)
+        outer = junit.active()
+        if report is None and error is not None and outer is not None:  # a run of design --run
+            outer.add_error(error)
+    finally:
+        try:
+            junit.end(report, error)
+        except OSError as exc:
+            sys.stderr.write(f"harness: error: {report.path if report else ''}: cannot write the JUnit file "
+                             f"({exc.strerror or exc})\n")
+            rc = EXIT_BAD_INPUT
+    return rc
+
+
+def _dispatch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[int, str | None]:
+    """(exit status, the one line of a command that stopped early)."""
     try:
         if args.command == "run":
-            return cmd_run(args, Path(args.scenario), None)
+            return cmd_run(args, Path(args.scenario), None), None
         if args.command in ("paper", "main"):
-            return cmd_run(args, PAPER_SCENARIO, "paper")
+            return cmd_run(args, PAPER_SCENARIO, "paper"), None
         if args.command == "check":
             from harness.output.results import read_results
+            junit_suite(f"check {args.results}")
             results = read_results(args.results)
             _, checks, note = run_checks(results, args.checks_workers or 1)
-            print_checks(checks, note)
-            return verdict(checks, note, args.require_guarantee)
+            print_checks(checks, note, require_guarantee=args.require_guarantee)
+            add_junit_checks(checks, note, args.require_guarantee)
+            return verdict(checks, note, args.require_guarantee), None
         if args.command == "report":
-            return finish(Path(args.results), args.checks_workers or 1, require_guarantee=args.require_guarantee)
+            junit_suite(f"report {args.results}")
+            return finish(Path(args.results), args.checks_workers or 1, require_guarantee=args.require_guarantee), None
         if args.command == "design":
             from harness.tools import design
-            return design.cli_main(args, main)
+            return design.cli_main(args, main), None
         if args.command == "ssp":
             from harness.tools import ssp
-            return ssp.cli_main(args)
+            return ssp.cli_main(args), None
+        if args.command == "crosscheck":
+            from harness.tools import crosscheck
+            return crosscheck.cli_main(args), None
         if args.command == "campaign":
             from harness.campaign import command as campaign_command
-            return campaign_command.cli_main(args)
+            return campaign_command.cli_main(args), None
         parser.error(f"unknown command {args.command!r}")
     except (InputError, ScenarioError, ResultsError, TrajectoryError, CampaignError) as exc:
         if _DEBUG:
             traceback.print_exc()
         sys.stderr.write(f"harness: error: {exc}\n")
-        return EXIT_BAD_INPUT
+        return EXIT_BAD_INPUT, f"error: {exc}"
     except RunError as exc:
         if _DEBUG:
             traceback.print_exc()
         sys.stderr.write(f"harness: run failed: {exc}\n")
-        return EXIT_FAIL
+        return EXIT_FAIL, f"run failed: {exc}"
     except Interrupted as exc:
         sys.stderr.write(f"\nharness: {exc}\n")
-        return EXIT_INTERRUPTED
+        return EXIT_INTERRUPTED, str(exc)
     except KeyboardInterrupt:
         sys.stderr.write("\nharness: interrupted\n")
-        return EXIT_INTERRUPTED
+        return EXIT_INTERRUPTED, "interrupted"
     except Exception as exc:  # noqa: BLE001
         if _DEBUG:
             traceback.print_exc()
         sys.stderr.write(f"harness: internal error: {type(exc).__name__}: {exc} (--debug shows the traceback)\n")
-        return EXIT_FAIL
-    return EXIT_OK
+        return EXIT_FAIL, f"internal error: {type(exc).__name__}: {exc}"
+    return EXIT_OK, None

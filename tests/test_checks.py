@@ -9,6 +9,7 @@ each of which must fail. The full paper run is `./build.sh run` (see README).
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import zipfile
@@ -77,9 +78,10 @@ def test_the_real_controller_passes_every_check(good: tuple[int, int, str]) -> N
     run_rc, check_rc, text = good
     assert run_rc == 0 and check_rc == 0, text
     for name in ("preconditions (39)", "bound (40)", "Remark 2", "Corollary 1", "monolithic agreement"):
-        assert f"PASS  {name}" in text, text
-    # Section IV's gains do not satisfy (37): reported, and by default not the exit status
-    assert "FAIL  Theorem 2 hypotheses (35)-(38)" in text and "observed on these runs, not guaranteed" in text
+        assert re.search(rf"^  PASS +{re.escape(name)}  ", text, re.M), text
+    # Section IV's gains do not satisfy (37): reported, and by default not the exit status, so not FAIL
+    assert re.search(r"^  NOT GUARANTEED +Theorem 2 hypotheses \(35\)-\(38\)", text, re.M), text
+    assert "observed on these runs, not guaranteed" in text and "FAIL" not in text
 
 
 def test_a_mis_signed_observer_gain_fails(tmp_path: Path, good: tuple[int, int, str]) -> None:

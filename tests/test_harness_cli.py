@@ -3,6 +3,7 @@ command with stand-in checks (passing and failing), and the report."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import sys
 import types
@@ -99,7 +100,7 @@ def test_check_fails_with_exit_1(results_dir, capsys, monkeypatch):
     fake_checks(monkeypatch, False)
     rc, out, err = run(capsys, "check", str(results_dir))
     assert rc == 1
-    assert "FAIL  bound (40)" in out and "bound (40)" in one_line(err)
+    assert re.search(r"^  FAIL +bound \(40\)  ", out, re.M) and "bound (40)" in one_line(err)
 
 
 def test_checks_unavailable_exit_1(results_dir, capsys, monkeypatch):

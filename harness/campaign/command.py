@@ -68,7 +68,35 @@ def add_parser(sub: Any, parser_class: type) -> None:
                    help="progress on stderr even when it is not a terminal")
     g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     add_fmu_arguments(sp)
+    sp.add_argument("--junit", metavar="FILE",
+                    help="also write the campaign as JUnit XML to FILE: a testcase per beta and per run that did "
+                         "not end ok (written atomically, also when the campaign stops early)")
     sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+
+
+def junit_cases(suite: Any, out: Path) -> None:
+    """The campaign's testcases: one per beta (its counts) and one per run that did not end ok,
+    from OUT/samples.csv. A diverged or failed run is a finding of the campaign, not a failure of
+    the command (it exits 0): its testcase passes, its status and reason in the output."""
+    import csv
+    from harness.output.junit import Case
+    try:
+        with open(out / "samples.csv", newline="") as f:
+            records = list(csv.DictReader(f))
+    except OSError:
+        return
+    suite.prop("results", out)
+    betas = sorted({r["beta"] for r in records}, key=float)
+    for b in betas:
+        rs = [r for r in records if r["beta"] == b]
+        counts = {s: sum(1 for r in rs if r.get("status") == s) for s in ("ok", "diverged", "failed")}
+        suite.add(Case(f"beta = {float(b):g}", "campaign",
+                       output=f"{len(rs)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items())))
+    for r in records:
+        if r.get("status") != "ok":
+            suite.add(Case(f"sample {r['sample']}, beta = {float(r['beta']):g}", "campaign.runs",
+                           output=f"{r.get('status', '?').upper()} (a finding of the campaign; it does not "
+                                  f"decide the exit status): {r.get('reason', '')}"))
 
 
 def cli_main(args: argparse.Namespace) -> int:
@@ -86,7 +114,14 @@ def cli_main(args: argparse.Namespace) -> int:
                    analyse=not args.no_analysis, log=log)
     if args.resume and not (out / "campaign.json").is_file():
         log(f"--resume: {out} holds no campaign yet; starting it")
-    summary = run(opts)
+    from harness.output import junit
+    rep = junit.active()
+    suite = rep.suite(f"campaign {Path(args.spec).name}") if rep is not None else None
+    try:
+        summary = run(opts)
+    finally:
+        if suite is not None:
+            junit_cases(suite, out)
     log(f"samples: {out / 'samples.csv'}")
     if opts.analyse:
         log(f"report: {out / 'report.md'}")

@@ -10,6 +10,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from harness.output import verdict
 from harness.output.plots import Plot
 from harness.output.results import Results, atomic_write_text
 
@@ -47,25 +48,22 @@ def md_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
-def check_rows(checks: list) -> list[dict[str, Any]]:
+def check_rows(checks: list, require_guarantee: bool = False) -> list[dict[str, Any]]:
     rows = []
     for ch in checks:
-        applicable = getattr(ch, "applicable", True)
-        verdict = "PASS" if ch.passed else "**FAIL**"
-        if not applicable:
-            verdict = "n/a"
-        rows.append({"check": ch.name, "result": verdict, "detail": ch.detail})
+        w = verdict.word(ch, require_guarantee)
+        rows.append({"check": ch.name, "result": f"**{w}**" if ch.passed is False else w, "detail": ch.detail})
     return rows
 
 
 def _kind(c: Any) -> str:
-    return getattr(c, "kind", "observed")
+    return verdict.kind(c)
 
 
-def headline(checks: list) -> str:
-    """FAIL when an observed check fails; PASS (observed, not guaranteed) when only Theorem 2's
-    hypotheses fail."""
-    if any(not c.passed for c in checks if _kind(c) == "observed"):
+def headline(checks: list, require_guarantee: bool = False) -> str:
+    """FAIL when a check that decides the exit status fails; PASS (observed, not guaranteed) when
+    only Theorem 2's hypotheses fail and they do not decide it."""
+    if verdict.failed(checks, require_guarantee):
         return "FAIL"
     return "PASS (observed, not guaranteed)" if any(not c.passed for c in checks) else "PASS"
 
@@ -133,7 +131,8 @@ def gains_rows(results: Results) -> list[dict[str, Any]]:
     return rows
 
 
-def render(results: Results, checks: list | None, checks_note: str | None, plots: list[Plot]) -> str:
+def render(results: Results, checks: list | None, checks_note: str | None, plots: list[Plot],
+           require_guarantee: bool = False) -> str:
     s = results.summary
     sc = results.scenario
     L: list[str] = [f"# Co-simulation report: scenario `{sc.get('name', '?')}`", ""]
@@ -157,8 +156,8 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
         L += [f"**Checks not run**: {checks_note or 'unavailable'}.", ""]
     else:
         n_fail = sum(1 for c in checks if not c.passed)
-        L += [f"**{headline(checks)}**: {len(checks) - n_fail} of {len(checks)} checks pass.", "",
-              *guarantee_note(checks), md_table(check_rows(checks)), ""]
+        L += [f"**{headline(checks, require_guarantee)}**: {len(checks) - n_fail} of {len(checks)} checks pass.", "",
+              *guarantee_note(checks), md_table(check_rows(checks, require_guarantee)), ""]
         for ch in checks:
             if ch.table:
                 L += [f"### {ch.name}", "", fmt(ch.detail), "", md_table(list(ch.table)), ""]
@@ -195,7 +194,7 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
 
 
 def write_report(results: Results, checks: list | None, checks_note: str | None, plots: list[Plot],
-                 path: str | Path | None = None) -> Path:
+                 path: str | Path | None = None, require_guarantee: bool = False) -> Path:
     p = Path(path) if path is not None else results.path / "report.md"
-    atomic_write_text(p, render(results, checks, checks_note, plots))
+    atomic_write_text(p, render(results, checks, checks_note, plots, require_guarantee))
     return p

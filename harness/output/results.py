@@ -52,6 +52,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from harness.output import verdict
 from harness.system.layout import COLUMNS
 
 SUMMARY = "summary.json"
@@ -155,16 +156,21 @@ def write_summary(out: str | Path, scenario: dict[str, Any], cases: list[dict[st
 CHECKS = "checks.json"
 
 
-def write_checks(out: str | Path, checks: list | None, note: str | None) -> Path:
+def write_checks(out: str | Path, checks: list | None, note: str | None, require_guarantee: bool = False) -> Path:
     """Write ``checks.json``: every check's name, verdict, detail and table (for CI and the bench;
-    the curves stay in the figures)."""
+    the curves stay in the figures). "verdict" is the row's word (harness/output/verdict.py),
+    "decides_exit" whether a failure of the row makes the command exit 1."""
     observed = [c for c in checks or [] if getattr(c, "kind", "observed") == "observed"]
     hyp = [c for c in checks or [] if getattr(c, "kind", "observed") == "hypothesis"]
     doc = {"note": note, "all_pass": bool(checks) and all(c.passed for c in checks),
            "observed_pass": bool(checks) and all(c.passed for c in observed),  # the default exit status
            # Theorem 2 applies: its hypotheses were checked and hold
            "guaranteed": bool(hyp) and all(c.passed for c in hyp),
+           "require_guarantee": require_guarantee,
+           "exit_pass": bool(checks) and not verdict.failed(checks, require_guarantee),
            "checks": [{"name": c.name, "passed": c.passed, "applicable": getattr(c, "applicable", True),
+                       "verdict": verdict.word(c, require_guarantee),
+                       "decides_exit": verdict.decides_exit(c, require_guarantee),
                        "kind": getattr(c, "kind", "observed"), "detail": c.detail, "table": c.table,
                        **getattr(c, "extra", {})} for c in checks or []]}
     path = Path(out) / CHECKS

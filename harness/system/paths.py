@@ -1,5 +1,11 @@
 """Where the project's files are: the repository root and the FMUs build.sh packs into dist/.
 
+Run from a clone (or installed with ``pip install -e .``) the harness uses the clone's dist/,
+build/kernel/ and results/. Installed from a wheel (``pip install .``) it uses the FMUs the wheel
+carries (``harness/fmus/``, copied from the clone's dist/ when the wheel is built), builds its C
+kernels on first use into ``$XDG_CACHE_HOME/rled-fmu/kernel`` (``~/.cache/...``) and writes results
+under the current folder. ``RLED_FMU_DIST`` names another folder of FMUs.
+
 ``DEFAULT_FMUS`` are the plant and controller FMUs of each FMI version (2: dist/rled_plant.fmu,
 dist/oya_controller.fmu; 3: dist/*_fmi3.fmu); ``add_fmu_arguments`` gives a command the options
 ``--fmi``, ``--plant``, ``--controller`` that choose them, and ``resolve_fmu_arguments`` fills in
@@ -8,16 +14,28 @@ the paths (harness/cli.py calls it for every command that has them).
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-DIST = ROOT / "dist"
+# a clone has the FMUs' interfaces beside the harness; an installed wheel has the harness alone
+IN_CLONE = (ROOT / "modelDescription").is_dir()
+PACKAGED_FMUS = Path(__file__).resolve().parents[1] / "fmus"
+
+
+def _cache() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rled-fmu"
+
+
+DIST = Path(os.environ["RLED_FMU_DIST"]) if os.environ.get("RLED_FMU_DIST") else \
+    ROOT / "dist" if IN_CLONE else PACKAGED_FMUS
 DEFAULT_PLANT = DIST / "rled_plant.fmu"
 DEFAULT_CONTROLLER = DIST / "oya_controller.fmu"
 DEFAULT_PLANT3 = DIST / "rled_plant_fmi3.fmu"
 DEFAULT_CONTROLLER3 = DIST / "oya_controller_fmi3.fmu"
 DEFAULT_FMUS = {2: (DEFAULT_PLANT, DEFAULT_CONTROLLER), 3: (DEFAULT_PLANT3, DEFAULT_CONTROLLER3)}
-KERNEL_BUILD = ROOT / "build" / "kernel"
+KERNEL_BUILD = ROOT / "build" / "kernel" if IN_CLONE else _cache() / "kernel"
+RESULTS = ROOT / "results" if IN_CLONE else Path("results").absolute()
 
 
 def add_fmu_arguments(parser: argparse.ArgumentParser) -> None:

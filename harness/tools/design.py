@@ -138,6 +138,8 @@ def add_parser(sub: Any, debug_default: Any) -> None:
                     help=f"a gain that must change becomes its requirement x (1 + margin) (default {MARGIN})")
     sp.add_argument("--run", metavar="OUT", help="then run the scenario with these gains and as given, and compare")
     sp.add_argument("--baseline", metavar="DIR", help="with --run: an existing results folder of the given design")
+    sp.add_argument("--junit", metavar="FILE",
+                    help="with --run: both runs' cases and checks as JUnit XML (one testsuite per run)")
     sp.add_argument("--coupling", choices=coupling.NAMES, help="with --run: coupling scheme")
     sp.add_argument("-j", "--jobs", metavar="N", help="with --run: worker processes")
     paths.add_fmu_arguments(sp)
