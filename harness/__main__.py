@@ -9,5 +9,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from harness.cli import main  # noqa: E402 (after the environment it reads at import)
 
+
+def console_main() -> int:
+    """The console script ``rled-harness`` (pyproject.toml): the same as ``python -m harness``."""
+    return main()
+
+
 if __name__ == "__main__":
     sys.exit(main())
