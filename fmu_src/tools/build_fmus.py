@@ -28,7 +28,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from fmu_src.tools import casadi_codegen, mdgen
+from fmu_src.tools import casadi_codegen, mdgen, reference_results
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -181,6 +181,7 @@ def build_one(fd: FmuDef, build: Path, dist: Path, gen: Path, cflags: list[str],
     docs = ROOT / "fmu_src" / fd.model_dir / "documentation"
     if docs.is_dir():
         shutil.copytree(docs, work / "fmu" / "documentation")
+    reference_results.package(fd.spec, spec, work / "fmu", cflags)
     dist.mkdir(parents=True, exist_ok=True)
     fmu = dist / fd.fmu_name(ident)
     tmp = fmu.with_suffix(".fmu.tmp")
