@@ -49,6 +49,8 @@ commands:
   bench     the masters compared on the same FMUs (us/step, ratios), the FMUs' compute against
             its floor, and the whole paper end to end, into results/bench.json.
   ssp       one case as an SSP 1.0 archive with both FMUs and every parameter value.
+  crosscheck  both FMUs' results in the FMI Cross-Check layout (fmus/<2.0|3.0>/cs/<platform>/...):
+            the FMU, _in.csv, _ref.csv, _ref.opt and a ReadMe per FMU.
   campaign  a robustness campaign: the spec's uncertainty set (payload, parameters, initial
             errors) sampled, every run on Dask (a local cluster or --scheduler), resumable;
             samples.csv, the worst case, report.md (python -m harness campaign -h).
@@ -193,6 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
     ssp.add_parser(sub, _Parser, argparse.SUPPRESS)
     from harness.tools import design
     design.add_parser(sub, argparse.SUPPRESS)
+    from harness.tools import crosscheck
+    crosscheck.add_parser(sub, argparse.SUPPRESS)
     from harness.campaign import command as campaign_command
     campaign_command.add_parser(sub, _Parser)
     return p
