@@ -253,3 +253,26 @@ def test_ssp_archive_validates_against_the_ssp_1_0_schemas(ssp_case):
         (pb,) = e.parameterBindings
         got = {p.name: float(p.value) for ps in pb.parameterValues for p in ps.parameters}
         assert got == want
+
+
+def test_ssp_carries_both_masters_annotations_with_the_same_step(ssp_case):
+    """OMSimulator builds the system only with its own annotation on the System (org.openmodelica:
+    oms:SimulationInformation/oms:FixedStepMaster with the step); libcosim reads OSP's on the
+    DefaultExperiment. Both are there, with the archive's one step, where each master looks."""
+    _, out, plan = ssp_case
+    with zipfile.ZipFile(out) as z:
+        root = ET.fromstring(z.read("SystemStructure.ssd"))
+    ssc = "{http://ssp-standard.org/SSP1/SystemStructureCommon}"
+    oms = "{https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd}"
+    osp = "{http://opensimulationplatform.com/SSP/OSPAnnotations}"
+    system = root.find(f"{SSD}System")
+    annotations = system.findall(f"{SSD}Annotations/{ssc}Annotation")
+    assert [a.get("type") for a in annotations] == ["org.openmodelica"]
+    (master,) = annotations[0].findall(f"{oms}Annotations/{oms}SimulationInformation/{oms}FixedStepMaster")
+    assert master.get("description") == "oms-ma"
+    (osp_step,) = root.findall(f"{SSD}DefaultExperiment/{SSD}Annotations/{ssc}Annotation/{osp}Algorithm/"
+                               f"{osp}FixedStepAlgorithm")
+    assert float(master.get("stepSize")) == float(osp_step.get("baseStepSize")) == ssp.ssp_step(plan) == 5e-7
+    # the System's annotations come last in it, where SSP 1.0's TSystem has them
+    assert list(system)[-1].tag == f"{SSD}Annotations"
+    assert len(root.findall(f".//{oms}FixedStepMaster")) == 1

@@ -6,8 +6,11 @@ Parameterization), for masters that read SSP (libcosim's ``from_ssp_file``, OMSi
 The archive (a zip)::
 
     SystemStructure.ssd          the system: two components, their connectors, six connections,
-                                 a DefaultExperiment (0 .. T) with the fixed step as an OSP
-                                 annotation (libcosim reads it when no step is given)
+                                 a DefaultExperiment (0 .. T); the fixed step twice, in each
+                                 master's own annotation: OSP's FixedStepAlgorithm on the
+                                 DefaultExperiment (libcosim reads it when no step is given) and
+                                 OpenModelica's FixedStepMaster on the System (OMSimulator needs
+                                 it to build the system at all)
     resources/rled_plant.fmu     both FMUs, byte for byte those given
     resources/oya_controller.fmu
     resources/plant.ssv          parameter values (SSP 1.0 ParameterValues), bound to the
@@ -51,6 +54,7 @@ NS_SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 NS_SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
 NS_SSV = "http://ssp-standard.org/SSP1/SystemStructureParameterValues"
 NS_OSP = "http://opensimulationplatform.com/SSP/OSPAnnotations"
+NS_OMS = "https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd"
 FMU_MIME = "application/x-fmu-sharedlibrary"
 SSP_H_FRACTION = 0.25
 
@@ -123,10 +127,19 @@ def system_structure(plan: CasePlan, sv: interop.StartValues, h: float,
     nl = "\n"
     return (f'<?xml version="1.0" encoding="UTF-8"?>\n'
             f'<ssd:SystemStructureDescription xmlns:ssd="{NS_SSD}" xmlns:ssc="{NS_SSC}" xmlns:ssv="{NS_SSV}" '
-            f'xmlns:osp="{NS_OSP}" version="1.0" name="rled_oya" generationTool="rled-fmu harness/tools/ssp.py">\n'
+            f'xmlns:osp="{NS_OSP}" xmlns:oms="{NS_OMS}" version="1.0" name="rled_oya" generationTool="rled-fmu harness/tools/ssp.py">\n'
             f'  <ssd:System name="rled_oya" description={quoteattr(f"case {plan.name}: RLED arm under the Oya-Su-Kobayashi controller, constant reference")}>\n'
             f'    <ssd:Elements>\n{nl.join(comps)}\n    </ssd:Elements>\n'
             f'    <ssd:Connections>\n{conns}\n    </ssd:Connections>\n'
+            f'    <ssd:Annotations>\n'
+            f'      <ssc:Annotation type="org.openmodelica">\n'
+            f'        <oms:Annotations>\n'
+            f'          <oms:SimulationInformation>\n'
+            f'            <oms:FixedStepMaster description="oms-ma" stepSize="{_real(h)}"/>\n'
+            f'          </oms:SimulationInformation>\n'
+            f'        </oms:Annotations>\n'
+            f'      </ssc:Annotation>\n'
+            f'    </ssd:Annotations>\n'
             f'  </ssd:System>\n'
             f'  <ssd:DefaultExperiment startTime="0.0" stopTime="{_real(plan.T)}">\n'
             f'    <ssd:Annotations>\n'
