@@ -197,3 +197,23 @@ def test_the_schema_refuses_what_jenkins_would_not_read(failing, tmp_path):
         bad = tmp_path / "bad.xml"
         bad.write_text(broken)
         assert not SCHEMA.validate(etree.parse(str(bad)))
+
+
+def test_design_run_has_one_suite_per_run(tmp_path):
+    """design --run: the designed and the given gains, two runs, two testsuites in one file."""
+    scen = json.loads((ROOT / "harness" / "scenarios" / "paper.json").read_text())
+    scen.update(name="short", T=0.3, betas=[10], cases=[c for c in scen["cases"] if c["name"] == "stated"])
+    path = tmp_path / "short.json"
+    path.write_text(json.dumps(scen))
+    out = tmp_path / "design.xml"
+    r = harness("design", str(path), "-o", str(tmp_path / "gains.json"), "--run", str(tmp_path / "runs"),
+                "-j", "2", "--junit", str(out))
+    xml = valid(out)
+    suites = [s.name for s in xml]
+    assert suites == ["run short-designed", "run short"], suites
+    designed, given = list(xml)
+    hyp = {s.name: next(c for c in s if c.name == HYP) for s in xml}
+    # the designed gains satisfy (35)-(38) and their run requires it; the given ones do not
+    assert hyp["run short-designed"].is_passed and "PASS" in hyp["run short-designed"].system_out
+    assert hyp["run short"].system_out.startswith("NOT GUARANTEED")
+    assert r.returncode == (1 if failures(xml) else 0), (r.returncode, failures(xml))
