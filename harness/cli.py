@@ -544,7 +544,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if hasattr(args, "fmi"):   # every command that takes --plant / --controller
         resolve_fmu_arguments(args)
     from harness.output import junit
-    report = junit.begin(getattr(args, "junit", None))
+    try:
+        report = junit.begin(getattr(args, "junit", None))
+    except OSError as exc:  # before the run, not after it
+        sys.stderr.write(f"harness: error: {args.junit}: cannot write the JUnit file ({exc.strerror or exc})\n")
+        return EXIT_BAD_INPUT
     error: str | None = None
     try:
         rc, error = _dispatch(args, parser)

@@ -82,8 +82,12 @@ def test_require_guarantee_exits_0_with_the_design_and_1_with_the_papers(tmp_pat
     assert {r["gain"] for r in hyp["rows"]} == set(theorem2.GAINS)
     assert all({"eq", "gain", "value", "required", "holds", "reading"} <= set(r) for r in hyp["rows"])
     assert "guaranteed by Theorem 2" in (ours / "report.md").read_text()
+    rep = (paper / "report.md").read_text()   # with --require-guarantee the hypotheses decide: FAIL
+    assert "**FAIL**: " in rep and "| Theorem 2 hypotheses (35)-(38) | **FAIL** |" in rep
+    assert cli.main(["report", str(paper)]) == 0   # without, they do not: NOT GUARANTEED
     rep = (paper / "report.md").read_text()
-    assert "PASS (observed, not guaranteed)" in rep and "**not guaranteed**" in rep
+    assert "PASS (observed, not guaranteed)" in rep and "**not guaranteed**" in rep and "FAIL" not in rep
+    assert "| Theorem 2 hypotheses (35)-(38) | **NOT GUARANTEED** |" in rep
     doc = json.loads((paper / "checks.json").read_text())
     assert doc["observed_pass"] is True and doc["guaranteed"] is False   # so `check` alone exits 0
     bound_row = next(c for c in doc["checks"] if c["name"] == "bound (40)")

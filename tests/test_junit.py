@@ -217,3 +217,11 @@ def test_design_run_has_one_suite_per_run(tmp_path):
     assert hyp["run short-designed"].is_passed and "PASS" in hyp["run short-designed"].system_out
     assert hyp["run short"].system_out.startswith("NOT GUARANTEED")
     assert r.returncode == (1 if failures(xml) else 0), (r.returncode, failures(xml))
+
+
+def test_an_unwritable_junit_path_is_bad_input_before_the_run(tmp_path):
+    (tmp_path / "file").write_text("")
+    r = harness("paper", "--T", "0.05", *SHORT, "-o", str(tmp_path / "o"), "--junit", str(tmp_path / "file" / "j.xml"))
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1 and "cannot write the JUnit file" in err[0]
+    assert not (tmp_path / "o").exists()  # nothing ran

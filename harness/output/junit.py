@@ -180,12 +180,19 @@ def active() -> Report | None:
 
 def begin(path: str | Path | None) -> Report | None:
     """Open the command's report; None when there is no path or one is open already (a command
-    that runs others, design --run, owns the file)."""
+    that runs others, design --run, owns the file). OSError when the file cannot be written."""
     global _ACTIVE
     if path is None or _ACTIVE is not None:
         return None
-    _ACTIVE = Report(path)
-    return _ACTIVE
+    report = Report(path)
+    if report.path.is_dir():
+        raise IsADirectoryError(21, "it is a folder")
+    report.path.parent.mkdir(parents=True, exist_ok=True)
+    fd, probe = tempfile.mkstemp(prefix=f".{report.path.name}.", suffix=".tmp", dir=report.path.parent)
+    os.close(fd)
+    os.unlink(probe)
+    _ACTIVE = report
+    return report
 
 
 def end(report: Report | None, error: str | None = None) -> None:
