@@ -125,7 +125,9 @@ def _jobs(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m harness", description=DESCRIPTION, epilog=EPILOG,
+    # the console script of pyproject.toml names itself in the usage lines
+    prog = "rled-harness" if Path(sys.argv[0]).name == "rled-harness" else "python -m harness"
+    p = _Parser(prog=prog, description=DESCRIPTION, epilog=EPILOG,
                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--debug", action="store_true", help="show Python tracebacks on errors")
     sub = p.add_subparsers(dest="command", metavar="command", parser_class=_Parser)

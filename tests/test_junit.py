@@ -225,3 +225,25 @@ def test_an_unwritable_junit_path_is_bad_input_before_the_run(tmp_path):
     err = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(err) == 1 and "cannot write the JUnit file" in err[0]
     assert not (tmp_path / "o").exists()  # nothing ran
+
+
+def test_campaign_runs_that_did_not_end_ok_are_testcases_not_failures(tmp_path):
+    """A diverged or failed run is a finding of the campaign (it exits 0): its testcase passes and
+    says so; the per-beta testcases count every status."""
+    from harness.campaign.command import junit_cases
+    from harness.output.junit import Report
+    (tmp_path / "samples.csv").write_text(
+        "sample,beta,max_q_tilde_deg,status,reason\n0,2.0,1.5,ok,\n0,10.0,,diverged,|q| above 1e3 rad at t = 0.01 s\n"
+        "1,2.0,,failed,fmi2DoStep: the state diverges\n1,10.0,0.5,ok,\n")
+    rep = Report(tmp_path / "c.xml")
+    junit_cases(rep.suite("campaign spec.toml"), tmp_path)
+    xml = valid(rep.close())
+    got = cases(xml)
+    assert failures(xml) == [] and xml.errors == 0
+    assert got["campaign/beta = 2"].system_out == "2 runs: 1 ok, 0 diverged, 1 failed"
+    assert got["campaign/beta = 10"].system_out == "2 runs: 1 ok, 1 diverged, 0 failed"
+    out = got["campaign.runs/sample 0, beta = 10"].system_out
+    assert out.startswith("run diverged (a finding of the campaign") and "1e3 rad" in out
+    assert got["campaign.runs/sample 1, beta = 2"].system_out.startswith("run failed (a finding")
+    assert "FAIL" not in rep.path.read_text()   # the word of what exits 1
+    assert len(got) == 4

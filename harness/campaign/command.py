@@ -77,7 +77,8 @@ def add_parser(sub: Any, parser_class: type) -> None:
 def junit_cases(suite: Any, out: Path) -> None:
     """The campaign's testcases: one per beta (its counts) and one per run that did not end ok,
     from OUT/samples.csv. A diverged or failed run is a finding of the campaign, not a failure of
-    the command (it exits 0): its testcase passes, its status and reason in the output."""
+    the command (it exits 0): its testcase passes, its status and reason in the output (in lower
+    case: FAIL is the word of what exits 1)."""
     import csv
     from harness.output.junit import Case
     try:
@@ -95,7 +96,7 @@ def junit_cases(suite: Any, out: Path) -> None:
     for r in records:
         if r.get("status") != "ok":
             suite.add(Case(f"sample {r['sample']}, beta = {float(r['beta']):g}", "campaign.runs",
-                           output=f"{r.get('status', '?').upper()} (a finding of the campaign; it does not "
+                           output=f"run {r.get('status', '?')} (a finding of the campaign; it does not "
                                   f"decide the exit status): {r.get('reason', '')}"))
 
 
