@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
-# Build everything, then optionally run the main job or the tests.
+# Build what the project needs, then optionally run the main job or the tests.
 #
-#   ./build.sh          set up .venv, generate code, compile and pack dist/*.fmu
-#   ./build.sh run      ... then run the main job (the paper's scenario, with its report)
-#   ./build.sh test     ... then run the test suite (what CI runs)
+#   ./build.sh          set up .venv, generate code, compile the native binaries, pack dist/*.fmu
+#   ./build.sh dist     ... the same with the binaries of all five platforms in every archive
+#                       (aarch64-linux, Windows and macOS cross-compiled with zig cc: minutes)
+#   ./build.sh run      build, then run the main job (the paper's scenario, with its report)
+#   ./build.sh test     build, then run the test suite (what CI runs, after ./build.sh dist)
 #
+# Every step is incremental: with nothing changed, a second ./build.sh does nothing (pip runs only
+# when requirements.txt changed; an FMU is rebuilt only when one of its inputs did).
 # Extra arguments after run/test go to the harness or to pytest.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -31,15 +35,17 @@ fi
 # the venv's tools (cmake from PyPI for `fmpy compile`, fmutool, fmucontainer) come first
 export PATH="$PWD/$VENV/bin:$PATH"
 
-"$VENV/bin/python" -m fmu_src.tools.build_fmus
-"$VENV/bin/python" -m harness.coupling.kernels   # the coupling schemes' C kernels -> build/kernel/
+case "$cmd" in
+  dist) "$VENV/bin/python" -m fmu_src.tools.build_fmus ;;
+  build | run | test) "$VENV/bin/python" -m fmu_src.tools.build_fmus --native-only ;;
+  *) die "unknown command '$cmd' (build, dist, run or test)" ;;
+esac
+"$VENV/bin/python" -m harness.coupling.kernels   # the coupling schemes' C kernels -> build/kernel/, when stale
 # byte-code ahead of time: under PYTHONDONTWRITEBYTECODE=1 every run would compile the harness's
 # modules again (0.1-0.2 s before a run's first case)
 "$VENV/bin/python" -m compileall -q harness fmu_src >/dev/null
 
 case "$cmd" in
-  build) ;;
   run) exec "$VENV/bin/python" -m harness main "$@" ;;
   test) exec "$VENV/bin/python" -m pytest tests "$@" ;;
-  *) die "unknown command '$cmd' (build, run or test)" ;;
 esac

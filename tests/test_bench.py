@@ -1,4 +1,4 @@
-"""The benchmark runs and reports what the issue asks for (a smoke test: no timing is judged)."""
+"""The benchmark runs and reports its figures (a smoke test: no timing is judged)."""
 from __future__ import annotations
 
 import math

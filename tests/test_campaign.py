@@ -1,4 +1,4 @@
-"""Robustness campaigns (issue 14): bad specs, the sample set, the rows against single runs,
+"""Robustness campaigns: bad specs, the sample set, the rows against single runs,
 resume after a kill, an external Dask cluster (byte-identical, a worker killed mid-campaign).
 
 Small campaigns (a handful of samples, T = 0.05 s, no analysis unless tested); every process
@@ -95,7 +95,7 @@ def test_the_sample_set_is_a_pure_function_of_spec_and_seed(tmp_path):
 # ------------------------------------------------------------------------- runs equal single runs
 
 def test_rows_equal_single_harness_runs(reference, tmp_path):
-    """Acceptance 4: a row's metrics are those of `harness run` of that sample at that beta."""
+    """A row's metrics are those of `harness run` of that sample at that beta."""
     got = rows(reference)
     assert [(int(r["sample"]), float(r["beta"])) for r in got] == [(i, b) for i in range(4) for b in (2.0, 10.0)]
     for r in (got[1], got[6]):
@@ -138,7 +138,7 @@ def wait_for_runs(out: Path, n: int, proc: subprocess.Popen, timeout: float = 18
 
 
 def test_killed_campaign_resumes_to_the_same_samples_csv(reference, tmp_path):
-    """Acceptance 3: SIGKILL of the campaign (and its local cluster) mid-run, then resume."""
+    """SIGKILL of the campaign (and its local cluster) mid-run, then resume."""
     spec = write_spec(tmp_path)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "harness", "campaign", str(spec), "-o", str(out), "--no-analysis",
@@ -196,7 +196,7 @@ def dask_cluster(tmp_path):
 
 
 def test_external_cluster_byte_identical_and_a_killed_worker_loses_nothing(reference, dask_cluster, tmp_path):
-    """Acceptance 2: the same campaign on `dask scheduler` + 2 `dask worker`; one worker killed
+    """The same campaign on `dask scheduler` + 2 `dask worker`; one worker killed
     after the first runs: every run is there exactly once, samples.csv byte-identical."""
     sfile, workers = dask_cluster
     spec = write_spec(tmp_path)

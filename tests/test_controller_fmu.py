@@ -1,4 +1,4 @@
-"""Acceptance tests of the controller FMU (issue 3): the observer-based robust controller of
+"""The controller FMU: the observer-based robust controller of
 Oya, Su, Kobayashi (2004), observer (15), gains (29), control law (30).
 
 Expected values come from harness/paper/oya_reference.py (a transcription of the paper in numpy and
@@ -217,7 +217,7 @@ def test_gains_29(make_fmu: MakeFmu, beta: float) -> None:
 def test_current_loop_step_limit_matches_issue() -> None:
     """h_lim = (L/R) ln((gamma_I + R)/(gamma_I - R)): the largest hold time for which the
     sampled current loop L I' = -R I - gamma_I I_held is stable, with the TRUE L = 6.24e-3 H,
-    R = 2.4 Ohm. The issue says about 10 us at beta = 2, 4 us at 4, 0.8 us at 10."""
+    R = 2.4 Ohm: about 10 us at beta = 2, 4 us at 4, 0.8 us at 10."""
     L, R = 6.24e-3, 2.4
     for beta, expected in ((2.0, 1e-5), (4.0, 4e-6), (10.0, 8e-7)):
         gamma_I = GAINS_29[beta][2]

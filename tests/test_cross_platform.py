@@ -11,7 +11,9 @@
   runs differ by a few ulp, see README); the native FMI 2.0 and 3.0 runs are bitwise equal.
 
 Wine, qemu-user and the aarch64 C library are Debian packages (.ci/run installs them): without
-them these tests fail on CI (CI set) and are skipped elsewhere, saying what to install.
+them these tests fail on CI (CI set) and are skipped elsewhere, saying what to install. Likewise
+the archives of `./build.sh` hold the native binary only; `./build.sh dist` (which .ci/run runs
+first) adds the other four platforms.
 """
 from __future__ import annotations
 
@@ -52,10 +54,22 @@ def fmu_file(ident: str, fmi: int) -> Path:
 
 
 def missing_tool(what: str) -> None:
-    msg = f"{what} is not installed (Debian: {APT})"
+    missing(f"{what} is not installed (Debian: {APT})")
+
+
+def missing(msg: str) -> None:
     if os.environ.get("CI"):
         pytest.fail(msg)
     pytest.skip(msg)
+
+
+def all_platforms(path: Path, fmi: int) -> Path:
+    """The archive, once it is known to hold a binary for each of the five platforms."""
+    with zipfile.ZipFile(path) as z:
+        folders = {n.split("/")[1] for n in z.namelist() if n.startswith("binaries/") and n.count("/") == 2}
+    if len(folders) == 1 and folders == {"x86_64-linux" if fmi == 3 else "linux64"}:
+        missing(f"{path.name} holds the native binary only: ./build.sh dist builds all five platforms")
+    return path
 
 
 # ================================================================ structure, with lief
@@ -98,7 +112,7 @@ def allowed_import(fmt: str, lib: str) -> bool:
 @pytest.mark.parametrize("ident", IDENTS)
 def test_every_platform_binary_exports_the_fmi_api_only(ident: str, fmi: int) -> None:
     required = required_functions(fmi)
-    with zipfile.ZipFile(fmu_file(ident, fmi)) as z:
+    with zipfile.ZipFile(all_platforms(fmu_file(ident, fmi), fmi)) as z:
         binaries = sorted(n for n in z.namelist() if n.startswith("binaries/") and not n.endswith("/"))
         expected = sorted(f"binaries/{t3 if fmi == 3 else t2}/{ident}{ext}" for t3, t2, ext, _, _ in PLATFORMS)
         assert binaries == expected
@@ -225,6 +239,8 @@ def deviation(a: list[list[float]], b: list[list[float]]) -> float:
 @pytest.mark.parametrize("target", ["aarch64-linux", "x86_64-windows"])
 def test_emulated_loop_matches_the_native_run(loop_dir: Path, native: dict[int, list[list[float]]],
                                               target: str, fmi: int) -> None:
+    all_platforms(fmu_file(IDENTS[0], fmi), fmi)
+    all_platforms(fmu_file(IDENTS[1], fmi), fmi)
     rows = run_loop(loop_dir, target, fmi)
     assert [r[0] for r in rows] == [r[0] for r in native[fmi]]  # the same communication points
     dev = deviation(native[fmi], rows)

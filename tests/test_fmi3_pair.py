@@ -1,4 +1,4 @@
-"""The harness runs an FMI 3.0 pair like an FMI 2.0 pair (issue #13, acceptance 2).
+"""The harness runs an FMI 3.0 pair like an FMI 2.0 pair, bitwise.
 
 The FMI 3.0 FMUs (dist/*_fmi3.fmu) have the FMI 2.0 FMUs' variables, value references and units,
 and the same model code: every coupling scheme, with the C kernel and the Python loop, must give

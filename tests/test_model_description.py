@@ -2,7 +2,7 @@
 
 Both sides are parsed here independently of the generator (fmu_src/tools/mdgen.py): the XML with
 ElementTree, the C table `<id>_vars.h` with regular expressions. The plant's interface is also
-checked against the names, units and start values that the issue and the paper fix.
+checked against the names, units and start values that the paper fixes (Section IV).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""Hostile callers on sanitizer builds (issue 6): fuzzing both FMUs, instantiate refusals, leaks.
+"""Hostile callers on sanitizer builds: fuzzing both FMUs, instantiate refusals, leaks.
 
-The session fixture builds both FMUs with ``build_fmus.py --sanitize`` (AddressSanitizer +
+A fixture, once per test run, builds both FMUs with ``build_fmus.py --sanitize`` (AddressSanitizer +
 UndefinedBehaviorSanitizer, ``-fno-sanitize-recover=undefined``) into a pytest tmp folder -- never
 into build/ or dist/ -- and compiles the C driver ``tests/c/fmu_fuzz.c`` with gcc ``-std=c99 -Wall
 -Wextra -Werror`` and the same sanitizer flags (the sanitizer runtime must live in the executable
@@ -28,7 +28,7 @@ Options (environment variables):
     FUZZ_SEED=S     base seed (default 1). A failure names seed and case; replay one case with
                     <tmp>/fmu_fuzz --seed S --case K --verbose <tmp>/<id>.meta <tmp>/<other>.meta
     LEAK_CYCLES=N   instantiate/initialise/step/state/free cycles per FMU for the leak test
-                    (default 1000, as issue 6 asks).
+                    (default 1000).
 """
 from __future__ import annotations
 

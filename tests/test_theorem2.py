@@ -208,7 +208,7 @@ def _req(c: t2.Constants) -> dict[str, float]:
 
 
 def test_gamma_I4_under_both_readings_of_rho_r(consts) -> None:  # noqa: ANN001
-    """The issue's numbers: 11.6 with rho_r = ||R|| = 2.4, 0.33 with ||R - R_hat|| = 0.4."""
+    """By hand: 11.6 with rho_r = ||R|| = 2.4, 0.33 with ||R - R_hat|| = 0.4."""
     for rd, rho_r in ((t2.PRINTED, 2.4), (t2.DEFAULT, 0.4)):
         want = 1.5 * (rho_r + 6.24e-3) ** 2 + 1.5 * 6.24e-3**2 + rho_r**2 / 2
         assert _req(consts[rd])["gamma_I4"] == pytest.approx(want, rel=1e-12)

@@ -12,12 +12,18 @@ aarch64-darwin. Every build uses -ffp-contract=off, so no compiler fuses a*b+c d
 another CPU. Folder names: FMI 3.0's platform tuples; FMI 2.0's linux64, win64, darwin64 where
 the standard has them, and the FMI 3.0 tuples aarch64-linux and aarch64-darwin where it has none.
 
+Incremental: an FMU whose archive in dist/ already holds, for every platform asked for, a binary
+made from the same inputs (every file of the archive but the binaries, the flags, the compiler's
+version and this script: build/stamps/<fmu>.json records their hash per platform) is left as it
+is. A five-platform archive therefore also serves a native build; a changed input rebuilds.
+
     python -m fmu_src.tools.build_fmus [--dist dist] [--build build] [--sanitize] [--native-only]
 """
 from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import os
 import re
 import shutil
@@ -147,49 +153,102 @@ def compile_target(t: Target, fd: FmuDef, ident: str, src: Path, work: Path, cfl
         junk.unlink()
 
 
-def build_one(fd: FmuDef, build: Path, dist: Path, gen: Path, cflags: list[str],
-              targets: list[Target]) -> Path:
+def stage(fd: FmuDef, gen: Path) -> tuple[str, dict[str, bytes]]:
+    """The FMU's identifier and every file of its archive but the binaries, by archive path: the
+    model description, sources/ (flat, everything a tool needs to rebuild, the FMI headers too)
+    and documentation/."""
     spec = mdgen.load_spec(ROOT / "modelDescription" / f"{fd.spec}.toml", fd.fmi)
     ident = spec.fmu["modelIdentifier"]
+    files: dict[str, bytes] = {"modelDescription.xml": mdgen.render_xml(spec).encode()}
+    src: dict[str, bytes] = {}
+    if fd.fmi == 3:
+        src["buildDescription.xml"] = mdgen.render_build_description(spec).encode()
+    src[f"{ident}_vars.h"] = mdgen.render_header(spec).encode()
+    src["fmu_log_categories.h"] = mdgen.render_log_header().encode()
+    for f in [*common_sources(fd), *(ROOT / "fmu_src" / fd.model_dir).glob("*.[ch]"), *gen.glob("*.[ch]"),
+              *fmi_headers().glob(f"fmi{fd.fmi}*.h")]:
+        src[f.name] = f.read_bytes()
+    listed = set(spec.sources())
+    present = {n for n in src if n.endswith(".c")}
+    if listed != present:
+        raise SystemExit(f"{fd.spec}.toml lists sources {sorted(listed)} but the FMU has {sorted(present)}")
+    files.update({f"sources/{n}": b for n, b in src.items()})
+    docs = ROOT / "fmu_src" / fd.model_dir / "documentation"
+    for f in sorted(docs.rglob("*")) if docs.is_dir() else []:
+        if f.is_file():
+            files[f"documentation/{f.relative_to(docs).as_posix()}"] = f.read_bytes()
+    return ident, files
+
+
+def compiler_versions(targets: list[Target]) -> str:
+    """What else decides the binaries' bytes: the system gcc's version line, zig's package version."""
+    out = subprocess.run(["gcc", "--version"], capture_output=True, text=True).stdout.splitlines()[:1]
+    if any(t.zig for t in targets):
+        from importlib.metadata import version
+        out.append(f"ziglang {version('ziglang')}")
+    return "\n".join(out)
+
+
+def fingerprint(files: dict[str, bytes], target: Target, cflags: list[str], compilers: str) -> str:
+    """A hash of everything one platform's binary is made from: its sources, flags, compiler and
+    this build script (the way they are put together)."""
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(repr((COMMON, WARN, GENERATED_WARN, cflags, target, compilers)).encode())
+    for name in sorted(files):
+        h.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
+    return h.hexdigest()
+
+
+def up_to_date(fmu: Path, stamp: Path, want: dict[str, str]) -> bool:
+    """The archive exists, is the one the stamp describes, and holds a binary for every wanted
+    platform made from the same inputs (a five-platform archive serves a native build too)."""
+    if not (fmu.is_file() and stamp.is_file()):
+        return False
+    try:
+        rec = json.loads(stamp.read_text())
+    except ValueError:
+        return False
+    if rec.get("sha256") != hashlib.sha256(fmu.read_bytes()).hexdigest():
+        return False
+    return all(rec.get("targets", {}).get(t) == fp for t, fp in want.items())
+
+
+def build_one(fd: FmuDef, build: Path, dist: Path, gen: Path, cflags: list[str],
+              targets: list[Target]) -> tuple[Path, bool]:
+    """Build one FMU into dist/, unless it is up to date; returns (its path, whether it was built)."""
+    ident, files = stage(fd, gen)
+    fmu = dist / fd.fmu_name(ident)
+    # one stamp per archive path (a build folder may serve several dist folders)
+    stamp = build / "stamps" / f"{hashlib.sha256(str(fmu.resolve()).encode()).hexdigest()[:12]}-{fmu.name}.json"
+    compilers = compiler_versions(targets)
+    want = {t.tuple: fingerprint(files, t, cflags, compilers) for t in targets}
+    if up_to_date(fmu, stamp, want):
+        return fmu, False
     work = build / (ident if fd.fmi == 2 else f"{ident}_fmi3")
     if work.exists():
         shutil.rmtree(work)
+    for name, data in files.items():
+        path = work / "fmu" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
     src = work / "fmu" / "sources"
-    src.mkdir(parents=True)
-    (work / "fmu" / "modelDescription.xml").write_text(mdgen.render_xml(spec))
-    if fd.fmi == 3:
-        (src / "buildDescription.xml").write_text(mdgen.render_build_description(spec))
-    (src / f"{ident}_vars.h").write_text(mdgen.render_header(spec))
-    (src / "fmu_log_categories.h").write_text(mdgen.render_log_header())
-    # sources/: everything needed to rebuild, flat, including the FMI headers
-    for f in common_sources(fd):
-        shutil.copy(f, src)
-    for f in (ROOT / "fmu_src" / fd.model_dir).glob("*.[ch]"):
-        shutil.copy(f, src)
-    for f in gen.glob("*.[ch]"):
-        shutil.copy(f, src)
-    for f in fmi_headers().glob(f"fmi{fd.fmi}*.h"):
-        shutil.copy(f, src)
-    listed = set(spec.sources())
-    present = {f.name for f in src.glob("*.c")}
-    if listed != present:
-        raise SystemExit(f"{fd.spec}.toml lists sources {sorted(listed)} but the FMU has {sorted(present)}")
     with ThreadPoolExecutor(max_workers=max(1, min(len(targets), os.cpu_count() or 1))) as pool:
         for fut in [pool.submit(compile_target, t, fd, ident, src, work, cflags, build / "objcache")
                     for t in targets]:
             fut.result()
-    docs = ROOT / "fmu_src" / fd.model_dir / "documentation"
-    if docs.is_dir():
-        shutil.copytree(docs, work / "fmu" / "documentation")
     dist.mkdir(parents=True, exist_ok=True)
-    fmu = dist / fd.fmu_name(ident)
     tmp = fmu.with_suffix(".fmu.tmp")
     with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
         for f in sorted((work / "fmu").rglob("*")):
             if f.is_file():
                 z.write(f, f.relative_to(work / "fmu").as_posix())
     tmp.replace(fmu)  # atomic: a half-written FMU never has the final name
-    return fmu
+    stamp.parent.mkdir(parents=True, exist_ok=True)
+    tmp_stamp = stamp.with_suffix(f".{os.getpid()}.tmp")
+    tmp_stamp.write_text(json.dumps({"sha256": hashlib.sha256(fmu.read_bytes()).hexdigest(), "targets": want},
+                                    indent=1))
+    tmp_stamp.replace(stamp)
+    return fmu, True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -201,7 +260,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", choices=sorted({f.key for f in FMUS} | {f.spec for f in FMUS}), action="append",
                     help="build only this FMU (plant: both versions, plant_fmi3: FMI 3.0 only; repeatable)")
     ap.add_argument("--native-only", action="store_true",
-                    help="only the x86_64-linux binary (the one --sanitize builds)")
+                    help="only the x86_64-linux binary (the one --sanitize builds); an archive that "
+                         "already holds all five platforms from the same inputs is kept")
     args = ap.parse_args(argv)
     targets = TARGETS[:1] if args.native_only or args.sanitize else TARGETS
     cflags = ["-g", "-fsanitize=address,undefined,float-cast-overflow", "-fno-omit-frame-pointer",
@@ -213,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         if not (ROOT / "fmu_src" / fd.model_dir).is_dir() or not any((ROOT / "fmu_src" / fd.model_dir).glob("*.c")):
             continue
-        print(f"built {build_one(fd, args.build, args.dist, gen, cflags, targets)}")
+        fmu, built = build_one(fd, args.build, args.dist, gen, cflags, targets)
+        print(f"{'built' if built else 'up to date:'} {fmu}")
     return 0
 
 

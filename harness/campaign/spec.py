@@ -51,7 +51,7 @@ MAX_SAMPLES = 10_000_000
 
 
 def example(samples: int = 1000, T: float | None = None) -> str:
-    """The issue's example spec as TOML (payload m_e, R[1] +-20 %, q_tilde(0) in a box, betas 2
+    """The example spec as TOML (payload m_e, R[1] +-20 %, q_tilde(0) in a box, betas 2
     and 10), with another sample count and horizon: what the benchmark and the tests run."""
     horizon = "" if T is None else f"T = {T!r}\n"
     return (f'base = "paper"\nsamples = {samples}\nseed = 7\nmethod = "sobol"\nbetas = [2, 10]\n{horizon}'

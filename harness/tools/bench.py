@@ -1,5 +1,5 @@
 """``python -m harness bench``: the cost per communication step of several masters on the RLED
-pair, and the FMUs' own compute (issue 5).
+pair, and the FMUs' own compute.
 
 Setup: the paper's case "caption" at beta = 2, h = 0.5 h_lim rounded DOWN to whole nanoseconds
 (libcosim's clock is an integer number of ns; every master gets the same h), N steps (default
@@ -27,7 +27,7 @@ the initialisation is not timed. Masters:
               one fmi2SetReal of the reference and one fmi2DoStep, through fmpy's ctypes
               function pointers as our master calls them
 
-End to end (issues 5 and 7): ``python -m harness paper`` as a subprocess (all 9 cases, T = 5 s,
+End to end: ``python -m harness paper`` as a subprocess (all 9 cases, T = 5 s,
 checks, figures, report), with the explicit Gauss-Seidel master (target: at most 30 s wall) and
 with the Newton master (target: at most 3 s wall), P runs each (default 3; --paper-runs 0 skips
 them); also each run's plant fmi2DoStep count (from summary.json), the checks' verdict and the
@@ -75,6 +75,7 @@ from harness.system import pair
 from harness.system import paths
 from harness.execution import planning
 from harness.execution import scenario
+from harness.tools import bench_markdown
 
 ROOT = paths.ROOT
 DEFAULT_OUT = ROOT / "results" / "bench.json"
@@ -582,7 +583,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m harness bench", description=__doc__.split("\n\n")[0])
     p.add_argument("-o", "--out", default=str(DEFAULT_OUT), help="JSON output (default: results/bench.json)")
     p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition")
-    p.add_argument("--reps", type=int, default=5, help="repetitions per master (at least 5 for the issue)")
+    p.add_argument("--reps", type=int, default=5, help="repetitions per master (at least 5 for a median worth reading)")
     p.add_argument("--beta", type=float, default=2.0)
     p.add_argument("--fmi", type=int, choices=sorted(paths.DEFAULT_FMUS), default=2,
                    help="the FMI version of the FMUs benchmarked (dist/*.fmu or dist/*_fmi3.fmu; default 2)")
@@ -595,7 +596,21 @@ def main(argv: list[str] | None = None) -> int:
                    help="samples (x 2 betas) of the campaign engine's scaling and overhead runs (--only campaign)")
     p.add_argument("--campaign-full", type=int, default=1000,
                    help="samples of the campaign acceptance run (0: none)")
+    p.add_argument("--markdown", action="store_true",
+                   help="print the results as one Markdown table (each figure, its same-run baseline, the ratio)")
+    p.add_argument("--from", dest="from_json", metavar="FILE",
+                   help="with --markdown: render this earlier run's JSON instead of running")
     a = p.parse_args(argv)
+    if a.from_json:
+        if not a.markdown:
+            p.error("--from needs --markdown")
+        try:
+            earlier = json.loads(Path(a.from_json).read_text())
+        except (OSError, ValueError) as exc:
+            print(f"bench: cannot read {a.from_json}: {exc}", file=sys.stderr)
+            return 2
+        print(bench_markdown.render(earlier), end="")
+        return 0
     only = [x for x in a.only.split(",") if x] if a.only else None
     res: dict[str, Any] = {}
     if only and "campaign" in only:
@@ -608,6 +623,9 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"bench: {out}")
+    if a.markdown:
+        print()
+        print(bench_markdown.render(res), end="")
     return 0
 
 

@@ -1,6 +1,6 @@
-"""``python -m harness bench --only campaign``: the campaign engine measured (issue 14).
+"""``python -m harness bench --only campaign``: the campaign engine measured.
 
-All in one run on the same runs (the issue's spec: m_e, R[1], q_tilde(0) sampled, betas 2 and
+All in one run on the same runs (the example spec of harness.campaign.spec.example: m_e, R[1], q_tilde(0) sampled, betas 2 and
 10, Newton coupling, no analysis), times of the runs alone (the cluster already started):
 
   dask_1      Dask LocalCluster, 1 worker process

@@ -1,4 +1,4 @@
-/* Hostile-caller driver for the project's FMI 2.0 co-simulation FMUs (issue 6, "Hostile callers").
+/* Hostile-caller driver for the project's FMI 2.0 co-simulation FMUs.
  *
  * Built with gcc -std=c99 -Wall -Wextra -Werror -fsanitize=address,undefined (tests/test_sanitizers.py)
  * against the sanitizer builds of the FMUs, it dlopens one FMU's shared library (and optionally the

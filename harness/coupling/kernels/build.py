@@ -26,6 +26,7 @@ from harness.system.paths import KERNEL_BUILD
 
 SRC_DIR = Path(__file__).resolve().parent
 LAYOUT_SOURCE = Path(layout.__file__)
+BUILDER = Path(__file__).resolve()   # its flags decide the library too
 CFLAGS = ["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-shared", "-fPIC"]
 LDLIBS = ["-lm"]   # sqrt (its errno path)
 KERNELS = {"fastloop": ("fastloop.c", "fastloop.h"), "newton": ("newton.c", "newton.h"),
@@ -38,7 +39,7 @@ class KernelError(RuntimeError):
 
 
 def sources(name: str) -> list[Path]:
-    return [SRC_DIR / f for f in KERNELS[name]] + [LAYOUT_SOURCE] + [fmi_headers() / h for h in FMI_HEADERS]
+    return [SRC_DIR / f for f in KERNELS[name]] + [LAYOUT_SOURCE, BUILDER] + [fmi_headers() / h for h in FMI_HEADERS]
 
 
 def default_library(name: str) -> Path:
@@ -117,12 +118,18 @@ def load(name: str, path: Path | None = None, prototypes: dict[str, tuple[list, 
 
 
 def main(argv: list[str]) -> int:
-    """python -m harness.coupling.kernels [NAME ...]: build the kernels (default: all)."""
-    names = argv or list(KERNELS)
+    """python -m harness.coupling.kernels [--force] [NAME ...]: build the kernels (default: all)
+    that are missing or older than their sources (--force: all of them)."""
+    force = "--force" in argv
+    names = [a for a in argv if a != "--force"] or list(KERNELS)
     for n in names:
         if n not in KERNELS:
-            sys.stderr.write(f"usage: python -m harness.coupling.kernels [{' | '.join(KERNELS)} ...]\n")
+            sys.stderr.write(f"usage: python -m harness.coupling.kernels [--force] [{' | '.join(KERNELS)} ...]\n")
             return 2
+        lib = default_library(n)
+        if not force and not stale(lib, sources(n)):
+            print(f"{n} kernel: up to date: {lib}")
+            continue
         try:
             print(f"{n} kernel: {build(n)}")
         except KernelError as exc:
