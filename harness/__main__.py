@@ -7,7 +7,11 @@ import sys
 # wins)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from harness.cli import main  # noqa: E402 (after the environment it reads at import)
+try:
+    from harness.cli import main  # noqa: E402 (after the environment it reads at import)
+except ModuleNotFoundError as exc:  # a Python without the pinned requirements (not the .venv)
+    sys.exit(f"harness: {exc} in {sys.executable}: run it with the environment ./build.sh sets up, "
+             f".venv/bin/python -m harness ...")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -210,3 +210,11 @@ def test_citation_validates_against_the_cff_schema() -> None:
     for spec in ("plant", "controller"):
         toml = tomllib.loads((ROOT / "modelDescription" / f"{spec}.toml").read_text())
         assert toml["fmu"]["version"] == str(cff["version"])
+
+
+def test_harness_without_its_environment_says_how_to_run_it() -> None:
+    """A Python without the requirements (-S: no site-packages) gets one line naming .venv/bin/python."""
+    res = subprocess.run([sys.executable, "-S", "-m", "harness", "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 1
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and ".venv/bin/python -m harness" in lines[0] and "No module named" in lines[0], res.stderr
