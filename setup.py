@@ -20,7 +20,8 @@ class BuildPy(build_py):
                       "--plant and --controller")
             return
         target = Path(self.build_lib) / "harness" / "fmus"
-        target.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(target, ignore_errors=True)  # no FMU of an earlier build
+        target.mkdir(parents=True)
         for f in fmus:
             shutil.copy2(f, target / f.name)
 

@@ -7,7 +7,7 @@
     documentation/fmi-ls-ref.txt                           the experiment in words
 
 The experiment is the FMU's DefaultExperiment (start 0, stopTime, stepSize of its
-modelDescription/<spec>.toml, the communication step), every parameter at its start value, and
+modelDescription.xml, from modelDescription/<spec>.toml; the step is the communication step), every parameter at its start value, and
 the inputs of <id>_in.csv, linear between its rows (what FMPy's simulate_fmu does with an input
 table). The plant's voltages are its holding voltage u_hold (read from the FMU after its
 initialisation) plus up to 1.5 V of piecewise-linear excitation; the controller sees joint angles
@@ -19,7 +19,8 @@ shortest text that reads back as the same double), so the same sources give the 
 every build, and the one file serves the binaries of every platform (which are compiled with
 -ffp-contract=off and agree with it within the tolerance of fmpy.util.validate_signal).
 
-build_fmus.build_one calls ``package`` once per FMU, on the unzipped FMU folder, before zipping.
+build_fmus.build_one calls ``package`` once per FMU it builds, on the unzipped FMU folder, before
+zipping (this file is part of the build's fingerprint: a change here rebuilds the FMUs).
 A sanitizer build (its binary cannot be loaded into this process) gets no reference result.
 """
 from __future__ import annotations
@@ -45,13 +46,13 @@ PLANT_EXCITATION_V = ((0.0, 0.0), (1.5, -1.0), (1.5, 1.0), (-1.0, 1.0), (-1.0, -
 CONTROLLER_Q_OFFSET_RAD = ((0.0, 0.0), (1e-3, -5e-4), (2e-3, 0.0), (1e-3, 5e-4), (0.0, 0.0), (0.0, 0.0))
 
 
-def experiment(spec: Any) -> tuple[float, float]:
+def experiment(md: Any) -> tuple[float, float]:
     """(stop time, step size) of the DefaultExperiment."""
-    return float(spec.fmu["stopTime"]), float(spec.fmu["stepSize"])
+    return float(md.defaultExperiment.stopTime), float(md.defaultExperiment.stepSize)
 
 
-def _start(spec: Any, name: str) -> float:
-    for v in spec.variables:
+def _start(md: Any, name: str) -> float:
+    for v in md.modelVariables:
         if v.name == name:
             return float(v.start or 0.0)
     raise KeyError(name)
@@ -63,9 +64,9 @@ def _read_outputs_at_start(fmu_dir: Path, names: list[str]) -> dict[str, float]:
     return {n: float(res[n][0]) for n in names}
 
 
-def inputs(spec_name: str, spec: Any, fmu_dir: Path) -> tuple[list[str], list[tuple[float, ...]]]:
+def inputs(spec_name: str, md: Any, fmu_dir: Path) -> tuple[list[str], list[tuple[float, ...]]]:
     """(input names, rows of (time, values...)) of the reference experiment."""
-    stop, _ = experiment(spec)
+    stop, _ = experiment(md)
     times = [round(c * stop, 12) for c in CORNERS]
     if spec_name == "plant":
         hold = _read_outputs_at_start(fmu_dir, ["u_hold[1]", "u_hold[2]"])
@@ -73,7 +74,7 @@ def inputs(spec_name: str, spec: Any, fmu_dir: Path) -> tuple[list[str], list[tu
         rows = [(t, hold["u_hold[1]"] + e1, hold["u_hold[2]"] + e2) for t, (e1, e2) in zip(times, PLANT_EXCITATION_V)]
         return names, rows
     names = ["q[1]", "q[2]", "I_P[1]", "I_P[2]", "q_d[1]", "q_d[2]", "q_d_dot[1]", "q_d_dot[2]"]
-    q0 = (_start(spec, "q[1]"), _start(spec, "q[2]"))
+    q0 = (_start(md, "q[1]"), _start(md, "q[2]"))
     rows = []
     for t, (d1, d2) in zip(times, CONTROLLER_Q_OFFSET_RAD):
         rows.append((t, q0[0] + d1, q0[1] + d2, 0.0, 0.0, q0[0], q0[1], 0.0, 0.0))
@@ -90,12 +91,12 @@ def csv_text(names: list[str], rows: list[tuple[float, ...]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def simulate(fmu_dir: Path, spec_name: str, spec: Any, names: list[str],
+def simulate(fmu_dir: Path, spec_name: str, md: Any, names: list[str],
              rows: list[tuple[float, ...]]) -> list[tuple[float, ...]]:
     """The outputs of FMPy's co-simulation of the experiment."""
     import numpy as np
     from fmpy import simulate_fmu
-    stop, step = experiment(spec)
+    stop, step = experiment(md)
     signals = np.array(rows, dtype=[("time", np.float64)] + [(n, np.float64) for n in names])
     with contextlib.redirect_stdout(io.StringIO()):  # fmpy prints a line per input left at its start value
         res = simulate_fmu(str(fmu_dir), start_time=0.0, stop_time=stop, output_interval=step, input=signals,
@@ -119,8 +120,8 @@ def manifest(ident: str) -> str:
             f'</fmiReferences>\n')
 
 
-def documentation(ident: str, spec: Any, names: list[str], outputs: list[str]) -> str:
-    stop, step = experiment(spec)
+def documentation(ident: str, md: Any, names: list[str], outputs: list[str]) -> str:
+    stop, step = experiment(md)
     return (f"Reference result of {ident} (layered standard fmi-ls-ref, extra/org.fmi-standard.fmi-ls-ref/)\n\n"
             f"Experiment: the DefaultExperiment of modelDescription.xml, start time 0, stop time {stop!r} s,\n"
             f"communication step {step!r} s; every parameter at its start value; the inputs\n"
@@ -133,17 +134,20 @@ def documentation(ident: str, spec: Any, names: list[str], outputs: list[str]) -
             f"y_ref) must find no sample outside the band.\n")
 
 
-def package(spec_name: str, spec: Any, fmu_dir: Path, cflags: list[str]) -> None:
-    """Write the reference experiment into the unzipped FMU folder fmu_dir (see the module doc)."""
+def package(spec_name: str, fmu_dir: Path, cflags: list[str]) -> None:
+    """Write the reference experiment into the unzipped FMU folder fmu_dir, whose model
+    description and native binary are in place (see the module doc)."""
     if any(f.startswith("-fsanitize") for f in cflags):
         return
-    ident = spec.fmu["modelIdentifier"]
-    names, rows = inputs(spec_name, spec, fmu_dir)
+    from fmpy import read_model_description
+    md = read_model_description(str(fmu_dir), validate=False)
+    ident = md.coSimulation.modelIdentifier
+    names, rows = inputs(spec_name, md, fmu_dir)
     extra = fmu_dir / EXTRA
     extra.mkdir(parents=True, exist_ok=True)
     (extra / f"{ident}_in.csv").write_text(csv_text(names, rows))
-    (extra / f"{ident}_ref.csv").write_text(csv_text(OUTPUTS[spec_name], simulate(fmu_dir, spec_name, spec, names, rows)))
+    (extra / f"{ident}_ref.csv").write_text(csv_text(OUTPUTS[spec_name], simulate(fmu_dir, spec_name, md, names, rows)))
     (extra / "fmi-ls-manifest.xml").write_text(manifest(ident))
     docs = fmu_dir / "documentation"
     docs.mkdir(exist_ok=True)
-    (docs / "fmi-ls-ref.txt").write_text(documentation(ident, spec, names, OUTPUTS[spec_name]))
+    (docs / "fmi-ls-ref.txt").write_text(documentation(ident, md, names, OUTPUTS[spec_name]))
