@@ -165,7 +165,10 @@ def console_rows(stdout: str) -> dict[str, str]:
 def test_every_printed_fail_goes_with_a_non_zero_exit(passing, failing, tmp_path, require):
     """Over the CLI's outputs: console, report.md, checks.json and JUnit agree row by row, FAIL is
     printed exactly when the exit status is 1, and a row that does not decide it is not FAIL."""
-    for d, _ in (passing, failing):
+    for d, run in (passing, failing):
+        # the run's own console first (made without --require-guarantee)
+        assert ("FAIL" in run.stdout + run.stderr) == (run.returncode == 1), run.stdout
+        assert re.search(r"^  NOT GUARANTEED +Theorem 2", run.stdout, re.M)
         extra = ["--require-guarantee"] if require else []
         xml_path = tmp_path / f"{d.name}.xml"
         r = harness("report", str(d / "out"), "--junit", str(xml_path), *extra)
