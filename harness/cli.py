@@ -6,6 +6,7 @@ import importlib
 import inspect
 import math
 import os
+import signal
 import sys
 import tempfile
 import threading
@@ -525,6 +526,29 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
 
 
 _DEBUG = False
+_FORK_HOOK = False
+
+
+def _stop_on_sigterm() -> Any:
+    """SIGTERM (a CI job cancelled or timed out) stops the command as Ctrl-C does, so that the
+    results folder and the --junit file are left as after Ctrl-C; forked workers keep the default
+    (they die at once, as the sweep expects). The previous handler, to restore."""
+    global _FORK_HOOK
+    if threading.current_thread() is not threading.main_thread():
+        return signal.getsignal(signal.SIGTERM)
+    if not _FORK_HOOK:
+        os.register_at_fork(after_in_child=lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL))
+        _FORK_HOOK = True
+
+    def stop(signum: int, frame: Any) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, stop)
+
+
+def _restore_sigterm(previous: Any) -> None:
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -546,9 +570,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if hasattr(args, "fmi"):   # every command that takes --plant / --controller
         resolve_fmu_arguments(args)
     from harness.output import junit
+    previous = _stop_on_sigterm()
     try:
         report = junit.begin(getattr(args, "junit", None))
     except OSError as exc:  # before the run, not after it
+        _restore_sigterm(previous)
         sys.stderr.write(f"harness: error: {args.junit}: cannot write the JUnit file ({exc.strerror or exc})\n")
         return EXIT_BAD_INPUT
     error: str | None = None
@@ -558,6 +584,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if report is None and error is not None and outer is not None:  # a run of design --run
             outer.add_error(error)
     finally:
+        _restore_sigterm(previous)
         try:
             junit.end(report, error)
         except OSError as exc:

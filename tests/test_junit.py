@@ -250,3 +250,30 @@ def test_campaign_runs_that_did_not_end_ok_are_testcases_not_failures(tmp_path):
     assert got["campaign.runs/sample 1, beta = 2"].system_out.startswith("run failed (a finding")
     assert "FAIL" not in rep.path.read_text()   # the word of what exits 1
     assert len(got) == 4
+
+
+def test_sigterm_stops_like_ctrl_c_and_leaves_a_valid_file(tmp_path):
+    """A CI job cancelled or timed out: SIGTERM to the command (and its workers, as a runner
+    sends it to the process group) leaves the JUnit file and exits as Ctrl-C does."""
+    out = tmp_path / "term.xml"
+    p = subprocess.Popen([sys.executable, "-m", "harness", "paper", "--T", "3", *SHORT, "-o", str(tmp_path / "o"),
+                          "--junit", str(out)], cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    try:
+        assert p.stdout is not None
+        while "steps =" not in p.stdout.readline():
+            assert p.poll() is None, p.stderr.read() if p.stderr else ""
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        os.killpg(p.pid, signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode in (1, 130), err   # interrupted, or a run whose worker was killed
+    assert took < 20
+    xml = valid(out)
+    errs = [c for s in xml for c in s if any(isinstance(x, Error) for x in c.result)]
+    assert errs and not (tmp_path / "o" / "summary.json").exists()

@@ -12,7 +12,7 @@ failed run, bad input) gets an ``<error>`` testcase with its one-line message. T
 Theorem 2's hypotheses (35)-(38).
 
 The file is written atomically (a temporary file renamed over it) when the command ends,
-however it ends; the elements and attributes are those of the schema Jenkins' xUnit plugin
+however it ends (SIGTERM, what a CI runner sends a cancelled job, stops it as Ctrl-C does); the elements and attributes are those of the schema Jenkins' xUnit plugin
 uses (junit-10.xsd).
 """
 from __future__ import annotations
