@@ -118,7 +118,8 @@ class Model:
 
 PLANT = Model(
     kind="plant", ident="rled_plant",
-    outputs=("q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]", "u_hold[1]", "u_hold[2]"),
+    outputs=("q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]", "u_hold[1]", "u_hold[2]",
+             "u_applied[1]", "u_applied[2]", "q_m[1]", "q_m[2]", "I_m[1]", "I_m[2]"),
     calculated=("h_substep",),
     init_inputs=plant_init_inputs, random_inputs=plant_random_inputs, random_step=plant_random_step,
     params_b={"m_e": 1.0, "L[1]": 5.0e-3, "R[2]": 2.0, "K_PN[1]": 30.0, "q0[1]": 0.3, "q0[2]": 0.9, "h_max": 1e-5},
@@ -128,13 +129,13 @@ PLANT = Model(
                        ("tau_dist[2]", math.nan)),
     refused_pair=("m1", 20.0, "m2", -1.0),
     forge_nan=("m1", 3.1), forge_negative=("L[2]", 6.24e-3 * 1.5),
-    n_settable=4 + 23,
+    n_settable=4 + 23 + 4,   # inputs, the arm's parameters, the drive's
 )
 
 CONTROLLER = Model(
     kind="controller", ident="oya_controller",
     outputs=("u_P[1]", "u_P[2]", "s_hat[1]", "s_hat[2]", "int_s_hat[1]", "int_s_hat[2]"),
-    calculated=("gamma_s", "gamma_e", "gamma_I", "rho_Pm_hat", "Gamma_I[1]", "Gamma_I[2]"),
+    calculated=("gamma_s", "gamma_e", "gamma_I", "rho_Pm_hat", "Gamma_I[1]", "Gamma_I[2]", "h_lim_hat"),
     init_inputs=controller_init_inputs, random_inputs=controller_random_inputs,
     random_step=controller_random_step,
     params_b={"beta": 10.0, "u_bar[1]": 3.0, "u_bar[2]": -4.0, "m_e_hat": 2.5},
@@ -143,12 +144,12 @@ CONTROLLER = Model(
     non_finite_inputs=(("q[1]", math.inf), ("I_P[2]", math.nan), ("q_d[1]", -math.inf), ("q_d_dot[2]", math.nan)),
     refused_pair=("beta", 3.0, "gamma_0", -1.0),
     forge_nan=("m1_hat", 1.2345), forge_negative=("L_hat[2]", 5.2e-3 * 1.5),
-    n_settable=8 + 39,
+    n_settable=8 + 39 + 3,   # inputs, the design's parameters, the drive's (delay_samples, u_max, strict_step)
 )
 
 # the FMI 3.0 FMUs: the same interface, plus the controller's 12 derivative inputs (der_k_q[i], der_k_q_d[i])
 PLANT3 = replace(PLANT, fmi=3)
-CONTROLLER3 = replace(CONTROLLER, fmi=3, n_settable=8 + 39 + 12)
+CONTROLLER3 = replace(CONTROLLER, fmi=3, n_settable=8 + 39 + 3 + 12)
 
 MODELS = {m.key: m for m in (PLANT, CONTROLLER, PLANT3, CONTROLLER3)}
 OTHER = {"plant": CONTROLLER, "controller": PLANT, "plant_fmi3": CONTROLLER3, "controller_fmi3": PLANT3}

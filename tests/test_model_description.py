@@ -160,7 +160,11 @@ def test_parsers_see_a_disagreement() -> None:
 
 PLANT_INPUTS = {"u_P[1]": "V", "u_P[2]": "V", "tau_dist[1]": "N.m", "tau_dist[2]": "N.m"}
 PLANT_OUTPUTS = {"q[1]": "rad", "q[2]": "rad", "q_dot[1]": "rad/s", "q_dot[2]": "rad/s",
-                 "I_P[1]": "A", "I_P[2]": "A", "u_hold[1]": "V", "u_hold[2]": "V"}
+                 "I_P[1]": "A", "I_P[2]": "A", "u_hold[1]": "V", "u_hold[2]": "V",
+                 "u_applied[1]": "V", "u_applied[2]": "V", "q_m[1]": "rad", "q_m[2]": "rad",
+                 "I_m[1]": "A", "I_m[2]": "A"}
+DRIVE = {"u_max", "encoder_bits", "current_noise", "noise_seed"}   # the drive's parameters
+FEEDTHROUGH = {"u_applied[1]": "u_P[1]", "u_applied[2]": "u_P[2]"}  # the amplifier's clamp
 
 
 def test_plant_names_units_and_structure(plant_path: Path) -> None:
@@ -179,15 +183,17 @@ def test_plant_names_units_and_structure(plant_path: Path) -> None:
         assert sv.get("causality") == want, name
         assert sv.find("Real").get("unit"), f"{name} has no unit"
         assert sv.get("description"), f"{name} has no description"
-    for name in ("q[1]", "q[2]", "q0[1]", "q0[2]"):
+    for name in ("q[1]", "q[2]", "q0[1]", "q0[2]", "q_m[1]", "q_m[2]"):
         assert by_name[name].find("Real").get("displayUnit") == "deg", name
     params = set(by_name) - set(PLANT_INPUTS) - set(PLANT_OUTPUTS) - {"h_substep"}
-    assert params == set(PAPER_TRUE) | {"q0[1]", "q0[2]", "h_max"}
+    assert params == set(PAPER_TRUE) | {"q0[1]", "q0[2]", "h_max"} | DRIVE
     index = {i + 1: sv.get("name") for i, sv in enumerate(svs)}
     outputs = root.find("ModelStructure").find("Outputs").findall("Unknown")
     assert sorted(index[int(u.get("index"))] for u in outputs) == sorted(PLANT_OUTPUTS)
-    for u in outputs:  # no direct feedthrough
-        assert u.get("dependencies") == "", index[int(u.get("index"))]
+    for u in outputs:  # no direct feedthrough but the amplifier's clamp of its own input
+        name = index[int(u.get("index"))]
+        want = "" if name not in FEEDTHROUGH else str(1 + [sv.get("name") for sv in svs].index(FEEDTHROUGH[name]))
+        assert u.get("dependencies") == want, name
     initial = {index[int(u.get("index"))] for u in root.find("ModelStructure").find("InitialUnknowns")}
     assert set(PLANT_OUTPUTS) | {"h_substep"} <= initial  # a calculated parameter is an initial unknown
 

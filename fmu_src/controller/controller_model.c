@@ -1,6 +1,7 @@
 /* The controller FMU's model: Theorem 1's controller (oya_eqs.c) around the nominal plant model
  * (the CasADi-generated code of fmu_src/model/rled.py, evaluated with the *_hat parameters). The FMI
  * glue is in fmi2_api.c and fmu_instance.c. */
+#include <float.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -20,9 +21,12 @@
 /* x = [w (2), q_tilde at the end of the last step (2), integral of s_hat (2),
  *      latched q(0) (2), latched I_P(0) (2), g_P_hat(q(0)) (2),
  *      input derivatives for the next step: d^k q[i] / dt^k at X_DQ + 3 i + k - 1 (6),
- *      and of q_d at X_DQD (6)] -- the derivatives are part of the FMU state, so a master
- *      that rolls a step back finds them as they were. */
-enum { X_W = 0, X_QT = 2, X_INT = 4, X_Q0 = 6, X_I0 = 8, X_GP0 = 10, X_DQ = 12, X_DQD = 18, N_X = 24 };
+ *      and of q_d at X_DQD (6),
+ *      the output held over the current step with delay_samples = 1 (2),
+ *      1 once the step-size warning was given (1)] -- the derivatives are part of the FMU
+ *      state, so a master that rolls a step back finds them as they were. */
+enum { X_W = 0, X_QT = 2, X_INT = 4, X_Q0 = 6, X_I0 = 8, X_GP0 = 10, X_DQ = 12, X_DQD = 18, X_UDEL = 24,
+       X_WARNED = 26, N_X = 27 };
 
 /* rho_Pm_hat: the q2 sweep and the golden-section refinement (M_P depends on q2 only) */
 #define RHO_SWEEP 720
@@ -126,6 +130,21 @@ static void make_law(const fmu_instance *inst, oya_law *law) {
     }
 }
 
+/* The sampled current loop: the plant's armature L I' = -R I + u under the held feedback
+ * -gamma_I I_k gives I_(k+1) = a I_k, a = e^(-R h/L) - (gamma_I/R)(1 - e^(-R h/L)), stable while
+ * a > -1, i.e. h < (L/R) ln((gamma_I + R)/(gamma_I - R)) (no limit when gamma_I <= R). A delay of
+ * one sample makes it I_(k+1) = e I_k - b I_(k-1), whose limit is about half: halved here.
+ * DBL_MAX (not inf: every value of an FMU state is finite) when no motor has a limit. */
+static double step_limit(const fmu_instance *inst, double gamma_I) {
+    const double *r = inst->r;
+    double h = DBL_MAX;
+    for (int i = 0; i < 2; i++) {
+        const double L = r[VR_L_hat_1 + i], R = r[VR_R_hat_1 + i];
+        if (gamma_I > R) h = fmin(h, (L / R) * log((gamma_I + R) / (gamma_I - R)));
+    }
+    return r[VR_delay_samples] == 1.0 && h < DBL_MAX ? 0.5 * h : h;
+}
+
 /* Derived quantities, stored as calculated parameters (and so saved with the FMU state). */
 static int compute_design(fmu_instance *inst) {
     double *r = inst->r;
@@ -158,11 +177,19 @@ static int compute_design(fmu_instance *inst) {
     r[VR_rho_Pm_hat] = rho;
     r[VR_Gamma_I_1] = law.Gamma_I[0];
     r[VR_Gamma_I_2] = law.Gamma_I[1];
+    r[VR_h_lim_hat] = step_limit(inst, k.gamma_I);
     return 0;
 }
 
 static int check_parameters(fmu_instance *inst) {
     const double beta = inst->r[VR_beta], g0 = inst->r[VR_gamma_0];
+    const unsigned flags[2] = {VR_delay_samples, VR_strict_step};
+    for (int j = 0; j < 2; j++)
+        if (inst->r[flags[j]] != 0.0 && inst->r[flags[j]] != 1.0) {
+            fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR, "%s = %.17g must be 0 or 1", inst->model->vars[flags[j]].name,
+                    inst->r[flags[j]]);
+            return -1;
+        }
     /* (39): outside it the paper's stability guarantee does not hold, but the law still runs */
     if (!(beta >= 2.0) || !(beta > sqrt(5.0 / g0)))
         fmu_log(inst, FMU_LOGSTATUSWARNING, FMU_WARNING,
@@ -184,7 +211,9 @@ static int init_state(fmu_instance *inst) {
         x[X_QT + i] = r[VR_q_1 + i] - r[VR_q_d_1 + i];
         x[X_W + i] = 0.0; /* s_e(0) = -(gamma_e + 1)/beta q_tilde(0), (15) */
         x[X_INT + i] = 0.0;
+        x[X_UDEL + i] = r[VR_u_bar_1 + i]; /* delay_samples = 1: u_bar until the first sample is computed */
     }
+    x[X_WARNED] = 0.0;
     nominal_gravity(cw, &x[X_Q0], &x[X_GP0]);
     return 0;
 }
@@ -193,26 +222,39 @@ static void q_tilde(const fmu_instance *inst, double qt[2]) {
     for (int i = 0; i < 2; i++) qt[i] = inst->r[VR_q_1 + i] - inst->r[VR_q_d_1 + i];
 }
 
-static int calc_outputs(fmu_instance *inst) {
-    double *r = inst->r;
-    const double *x = inst->x;
+/* The command (30) from the inputs now, before the output limit; s_hat as the observer sees it. */
+static void command(fmu_instance *inst, const oya_law *law, double u_P[2], double s_hat[2]) {
+    const double *r = inst->r, *x = inst->x;
     ctrl_work *cw = load_params(inst);
-    oya_law law;
-    double qt[2], w[2], s_hat[2], gP[2], dg[2], I[2], u_P[2];
+    double qt[2], w[2], gP[2], dg[2], I[2];
     const double q[2] = {r[VR_q_1], r[VR_q_2]};
     const double qdd[2] = {r[VR_q_d_dot_1], r[VR_q_d_dot_2]};
-    make_law(inst, &law);
     q_tilde(inst, qt);
-    oya_observer_at(&law, &x[X_W], &x[X_QT], qt, w, s_hat);
+    oya_observer_at(law, &x[X_W], &x[X_QT], qt, w, s_hat);
     nominal_gravity(cw, q, gP);
     for (int i = 0; i < 2; i++) {
         dg[i] = gP[i] - x[X_GP0 + i];
         I[i] = r[VR_I_P_1 + i] - x[X_I0 + i];
     }
-    oya_control_30(&law, s_hat, &x[X_INT], I, dg, qdd, u_P);
+    oya_control_30(law, s_hat, &x[X_INT], I, dg, qdd, u_P);
+}
+
+/* The output limit u_max (0: none). */
+static double limited(const fmu_instance *inst, double u) {
+    const double u_max = inst->r[VR_u_max];
+    return u_max > 0.0 ? fmin(fmax(u, -u_max), u_max) : u;
+}
+
+static int calc_outputs(fmu_instance *inst) {
+    double *r = inst->r;
+    const double *x = inst->x;
+    oya_law law;
+    double s_hat[2], u_P[2];
+    make_law(inst, &law);
+    command(inst, &law, u_P, s_hat);
     if (!fmu_all_finite(inst, u_P, 2, "control output u_P")) return -1;
-    r[VR_u_P_1] = u_P[0];
-    r[VR_u_P_2] = u_P[1];
+    for (int i = 0; i < 2; i++) /* delay_samples = 1: the voltage computed at the previous sample */
+        r[VR_u_P_1 + i] = r[VR_delay_samples] == 1.0 ? x[X_UDEL + i] : limited(inst, u_P[i]);
     r[VR_s_hat_1] = s_hat[0];
     r[VR_s_hat_2] = s_hat[1];
     r[VR_int_s_hat_1] = x[X_INT];
@@ -246,13 +288,58 @@ static int set_input_derivative(fmu_instance *inst, unsigned vr, int order, doub
     return 0;
 }
 
+/* A step longer than h_lim_hat with held inputs (a sampled loop; a master that passes input
+ * derivatives interpolates and is not one): warn once, or refuse it with strict_step. */
+static int check_step(fmu_instance *inst, double h) {
+    const double *r = inst->r;
+    int interpolated = 0;
+    for (int j = X_DQ; j < X_DQD + 2 * OYA_POLY_ORDER; j++) interpolated |= inst->x[j] != 0.0;
+    if (interpolated || !(h > r[VR_h_lim_hat])) return 0;
+    if (r[VR_strict_step] == 1.0) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
+                "%s: the step h = %g s exceeds h_lim_hat = %g s, the longest step with which the sampled current loop"
+                " of these gains is stable%s; refused (strict_step = 1): take steps below h_lim_hat, or design gains"
+                " for this sample period (python -m harness design)", fmu_function(inst), h, r[VR_h_lim_hat],
+                r[VR_delay_samples] == 1.0 ? " with a one-sample delay" : "");
+        return FMU_STEP_REFUSED;
+    }
+    if (inst->x[X_WARNED] == 0.0) {
+        fmu_log(inst, FMU_LOGSTATUSWARNING, FMU_WARNING,
+                "%s: the step h = %g s exceeds h_lim_hat = %g s, the longest step with which the sampled current loop"
+                " of these gains is stable%s: the loop will diverge, or chatter at the voltage limit. Take steps below"
+                " h_lim_hat, or design gains for this sample period (python -m harness design); strict_step = 1 makes"
+                " such a step an error", fmu_function(inst), h, r[VR_h_lim_hat],
+                r[VR_delay_samples] == 1.0 ? " with a one-sample delay" : "");
+        inst->x[X_WARNED] = 1.0;
+    }
+    return 0;
+}
+
+/* Anti-windup: channel i keeps its integral over the step when its command is beyond the limit
+ * and the integral's change would push it further out (du/d(int s_hat) = -beta gamma_s Gamma_I
+ * < 0 in (30)): the conditional integration that keeps the observer's peaking from winding up. */
+static void anti_windup(const fmu_instance *inst, const double u_cmd[2], const double before[2], double integ[2]) {
+    const double u_max = inst->r[VR_u_max];
+    for (int i = 0; i < 2; i++) {
+        const double push = -(integ[i] - before[i]); /* the sign of the change of u */
+        if ((u_cmd[i] > u_max && push > 0.0) || (u_cmd[i] < -u_max && push < 0.0)) integ[i] = before[i];
+    }
+}
+
 static int do_step(fmu_instance *inst, double t, double h) {
     double *x = inst->x;
     oya_law law;
     double qt[2], w[2], s_hat[2], w_next[2], integ[2] = {x[X_INT], x[X_INT + 1]}, qt_end[2];
-    double a[2][OYA_POLY_ORDER];
+    double a[2][OYA_POLY_ORDER], u_cmd[2] = {0.0, 0.0};
     int poly = 0;
+    const int rc = check_step(inst, h);
+    const int drive = inst->r[VR_delay_samples] == 1.0 || inst->r[VR_u_max] > 0.0;
+    if (rc != 0) return rc;
     make_law(inst, &law);
+    if (drive) { /* the command at this sample: what the delay holds next, what the limit judges */
+        command(inst, &law, u_cmd, s_hat);
+        if (!fmu_all_finite(inst, u_cmd, 2, "control output u_P")) return -1;
+    }
     q_tilde(inst, qt);
     oya_observer_at(&law, &x[X_W], &x[X_QT], qt, w, s_hat);
     for (int i = 0; i < 2; i++)
@@ -281,10 +368,12 @@ static int do_step(fmu_instance *inst, double t, double h) {
                 t, t + h);
         return -1;
     }
+    if (inst->r[VR_u_max] > 0.0) anti_windup(inst, u_cmd, &x[X_INT], integ);
     for (int i = 0; i < 2; i++) {
         x[X_W + i] = w_next[i];
         x[X_QT + i] = qt_end[i];
         x[X_INT + i] = integ[i];
+        if (drive) x[X_UDEL + i] = limited(inst, u_cmd[i]);
     }
     /* derivatives hold for one step: the next one starts from held inputs unless set again */
     for (int j = X_DQ; j < X_DQD + 2 * OYA_POLY_ORDER; j++) x[j] = 0.0;

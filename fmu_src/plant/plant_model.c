@@ -2,6 +2,7 @@
  * integrated by fixed-step RK4 with inputs held over the communication step. The FMI glue is in
  * fmi2_api.c and fmu_instance.c; this file only knows the plant. */
 #include <math.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -32,8 +33,10 @@
 #define RUNAWAY_Q_DOT 1e5  /* rad/s */
 #define RUNAWAY_I 1e7      /* A */
 
-/* x = [q (2), q_dot (2), I_P (2)] */
-enum { X_Q = 0, X_QD = 2, X_I = 4 };
+/* x = [q (2), q_dot (2), I_P (2), k]: k counts the steps taken since initialisation, the index of
+ * the communication point that the current noise is drawn for (saved with the FMU state, so a
+ * rollback draws the same noise again) */
+enum { X_Q = 0, X_QD = 2, X_I = 4, X_K = RLED_N_X, N_X = RLED_N_X + 1 };
 
 typedef struct {
     cas_work cw;
@@ -82,9 +85,18 @@ static double mass_min_eig(plant_work *pw, double *bad_q2) {
     return lo;
 }
 
+/* A parameter that the table declares as a real but that counts something. */
+static int is_integer(fmu_instance *inst, unsigned vr) {
+    const double v = inst->r[vr];
+    if (floor(v) == v) return 1;
+    fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR, "%s = %.17g must be an integer", inst->model->vars[vr].name, v);
+    return 0;
+}
+
 /* M_P must be positive definite for every q: the sweep checks it. */
 static int check_parameters(fmu_instance *inst) {
     double bad_q2 = 0.0;
+    if (!is_integer(inst, VR_encoder_bits) || !is_integer(inst, VR_noise_seed)) return -1;
     if (!(mass_min_eig(load_params(inst), &bad_q2) > 0.0)) {
         fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "the parameters give an inertia matrix M_P that is not positive definite at q2 = %g rad"
@@ -128,7 +140,47 @@ static int init_state(fmu_instance *inst) {
     inst->x[X_I + 1] = I0[1];
     inst->r[VR_u_hold_1] = uh[0];
     inst->r[VR_u_hold_2] = uh[1];
+    inst->x[X_K] = 0.0;
     return substep_bound(inst, pw);
+}
+
+/* The voltage the armature sees: the amplifier saturates at +-u_max (0: no limit). */
+static double applied_voltage(const fmu_instance *inst, int i) {
+    const double u = inst->r[VR_u_P_1 + i], u_max = inst->r[VR_u_max];
+    return u_max > 0.0 ? fmin(fmax(u, -u_max), u_max) : u;
+}
+
+/* The encoder: q rounded to the nearest of 2^encoder_bits counts per turn (0: ideal). */
+static double encoder(const fmu_instance *inst, double q) {
+    const double bits = inst->r[VR_encoder_bits];
+    if (bits == 0.0) return q;
+    const double dq = ldexp(2.0 * M_PI, -(int)bits);
+    return dq * floor(q / dq + 0.5);
+}
+
+/* splitmix64's finaliser: a bijective 64-bit mix (Steele, Lea, Flood 2014). */
+static uint64_t mix64(uint64_t z) {
+    z += UINT64_C(0x9E3779B97F4A7C15);
+    z = (z ^ (z >> 30)) * UINT64_C(0xBF58476D1CE4E5B9);
+    z = (z ^ (z >> 27)) * UINT64_C(0x94D049BB133111EB);
+    return z ^ (z >> 31);
+}
+
+/* A standard normal value that is a pure function of (seed, channel, k): counter-based, so no
+ * generator state exists to save or to go out of step on a rollback. Box-Muller on two uniforms
+ * hashed from the key; u1 in (0, 1] keeps the logarithm finite. */
+static double gauss_at(uint64_t seed, uint64_t channel, uint64_t k) {
+    const uint64_t key = mix64(mix64(mix64(seed) ^ channel) ^ k);
+    const double u1 = (double)((mix64(key ^ 1u) >> 11) + 1u) * 0x1.0p-53;
+    const double u2 = (double)(mix64(key ^ 2u) >> 11) * 0x1.0p-53;
+    return sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2);
+}
+
+/* The current sensor: I_P plus Gaussian noise drawn for this communication point (0: ideal). */
+static double current_sensor(const fmu_instance *inst, int i) {
+    const double sigma = inst->r[VR_current_noise], I = inst->x[X_I + i];
+    if (sigma == 0.0) return I;
+    return I + sigma * gauss_at((uint64_t)inst->r[VR_noise_seed], (uint64_t)i, (uint64_t)inst->x[X_K]);
 }
 
 static int calc_outputs(fmu_instance *inst) {
@@ -138,16 +190,24 @@ static int calc_outputs(fmu_instance *inst) {
     inst->r[VR_q_dot_2] = inst->x[X_QD + 1];
     inst->r[VR_I_P_1] = inst->x[X_I];
     inst->r[VR_I_P_2] = inst->x[X_I + 1];
+    for (int i = 0; i < 2; i++) {
+        inst->r[VR_u_applied_1 + i] = applied_voltage(inst, i);
+        inst->r[VR_q_m_1 + i] = encoder(inst, inst->x[X_Q + i]);
+        inst->r[VR_I_m_1 + i] = current_sensor(inst, i);
+    }
     return 0;
 }
+
+_Static_assert(VR_u_P_2 == VR_u_P_1 + 1 && VR_u_applied_2 == VR_u_applied_1 + 1 && VR_q_m_2 == VR_q_m_1 + 1 &&
+                   VR_I_m_2 == VR_I_m_1 + 1, "u_P[i], u_applied[i], q_m[i], I_m[i] have contiguous value references");
 
 static int do_step(fmu_instance *inst, double t, double h) {
     plant_work *pw = load_params(inst);
     const double h_max = inst->r[VR_h_substep];
     const double n_real = ceil(h / h_max);
-    const double u[2] = {inst->r[VR_u_P_1], inst->r[VR_u_P_2]};
+    const double u[2] = {applied_voltage(inst, 0), applied_voltage(inst, 1)};
     const double tau[2] = {inst->r[VR_tau_dist_1], inst->r[VR_tau_dist_2]};
-    double x[RLED_N_X], xn[RLED_N_X], dt;
+    double x[RLED_N_X], xn[RLED_N_X], dt; /* the arm's state, without the step count */
     long n;
     if (n_real > MAX_SUBSTEPS) {
         fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
@@ -183,11 +243,12 @@ static int do_step(fmu_instance *inst, double t, double h) {
         return -1;
     }
     memcpy(inst->x, x, sizeof x);
+    inst->x[X_K] += 1.0;
     return 0;
 }
 
 const fmu_model_t FMU_MODEL = {
-    MODEL_IDENTIFIER_STR, MODEL_GUID, N_VARS, MODEL_VARS, RLED_N_X,
+    MODEL_IDENTIFIER_STR, MODEL_GUID, N_VARS, MODEL_VARS, N_X,
     alloc_work, free_work, check_parameters, init_state, calc_outputs, do_step, NULL,
     N_DERIVATIVE_INPUTS, MODEL_DERIVATIVE_INPUTS,
 };

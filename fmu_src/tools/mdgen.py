@@ -24,6 +24,7 @@ from xml.sax.saxutils import quoteattr
 
 # SI base-unit exponents of every unit a spec may use (FMI 2.0 <BaseUnit>).
 UNITS: dict[str, dict[str, int]] = {
+    "1": {},  # a count (encoder bits, a seed)
     "rad": {"rad": 1},
     "rad/s": {"rad": 1, "s": -1},
     "rad/s2": {"rad": 1, "s": -2},
@@ -101,6 +102,11 @@ def c_identifier(name: str) -> str:
     return name.replace("[", "_").replace("]", "").replace(".", "_")
 
 
+def each_element(names: list[str] | None, i: int) -> list[str] | None:
+    """A dependency list of an array's element i: "{i}" stands for its own index (u_P[{i}])."""
+    return None if names is None else [n.replace("{i}", str(i)) for n in names]
+
+
 def load_spec(path: Path, fmi: int = 2) -> Spec:
     if fmi not in FMI_VERSIONS:
         raise SpecError(f"FMI version {fmi} (one of {FMI_VERSIONS})")
@@ -143,8 +149,8 @@ def load_spec(path: Path, fmi: int = 2) -> Spec:
                 min=entry.get("min"),
                 max=entry.get("max"),
                 positive=bool(entry.get("positive", False)),
-                dependencies=entry.get("dependencies"),
-                initial_dependencies=entry.get("initial_dependencies"),
+                dependencies=each_element(entry.get("dependencies"), k + 1),
+                initial_dependencies=each_element(entry.get("initial_dependencies"), k + 1),
                 derivative_of=None if entry.get("derivative_of") is None
                 else entry["derivative_of"].replace("{i}", str(k + 1)),
                 order=int(entry.get("order", 0)),
@@ -225,6 +231,46 @@ def check_var(path: Path, v: Var) -> None:
             raise SpecError(f"{where}: start above max")
 
 
+def starts(spec: Spec) -> dict[str, float]:
+    return {v.name: v.start for v in spec.variables if v.start is not None}
+
+
+def controller_h_lim(start: dict[str, float]) -> float:
+    """h_lim_hat of the controller's start values: gains (29) and the sampled current loop's limit
+    min_i (L_hat_i/R_hat_i) ln((gamma_I + R_hat_i)/(gamma_I - R_hat_i)), halved with
+    delay_samples = 1 (the C code's compute_design and step_limit; tests/test_drive.py checks
+    that the FMU reports this value)."""
+    b, g0 = start["beta"], start["gamma_0"]
+    gs = [start[f"gamma_s{i}"] for i in range(1, 5)]
+    ge = [start[f"gamma_e{i}"] for i in range(1, 6)]
+    gI = [start[f"gamma_I{i}"] for i in range(1, 6)]
+    L = [start["L_hat[1]"], start["L_hat[2]"]]
+    R = [start["R_hat[1]"], start["R_hat[2]"]]
+    rho_l = start["rho_l"] if start["rho_l"] > 0.0 else max(L)
+    gamma_s = gs[0] * g0 * b * b + gs[1] * g0 * b + gs[2] * b + gs[3]
+    gamma_e = ge[0] * gamma_s + ge[1] * g0 * b * b + ge[2] * g0 * b + ge[3] * b + ge[4]
+    gamma_I = (gI[0] * gamma_s + gI[1] * gamma_e + gI[2] * b * b + 0.25 * rho_l * b + gI[3]
+               + gI[4] / (gamma_s * gamma_s))
+    h = min((Li / Ri) * math.log((gamma_I + Ri) / (gamma_I - Ri)) for Li, Ri in zip(L, R) if gamma_I > Ri)
+    return 0.5 * h if start["delay_samples"] == 1.0 else h
+
+
+# what a spec's stepSize may name instead of a number: "<fraction> <name>"
+STEP_OF = {"h_lim_hat": controller_h_lim}
+
+
+def step_size(spec: Spec) -> float:
+    """The DefaultExperiment's stepSize: a number, or "0.5 h_lim_hat" (a fraction of a quantity
+    that mdgen computes from the spec's own start values, so the XML cannot disagree with them)."""
+    value = spec.fmu["stepSize"]
+    if not isinstance(value, str):
+        return float(value)
+    fraction, _, name = value.partition(" ")
+    if name not in STEP_OF:
+        raise SpecError(f"stepSize {value!r}: a number or '<fraction> <{' | '.join(STEP_OF)}>'")
+    return float(fraction) * STEP_OF[name](starts(spec))
+
+
 def fmt(x: float) -> str:
     return repr(float(x))
 
@@ -280,7 +326,7 @@ def render_xml(spec: Spec) -> str:
     out.append("  </LogCategories>")
     out.append(
         f'  <DefaultExperiment startTime="0.0" stopTime="{fmt(f["stopTime"])}"'
-        f' stepSize="{fmt(f["stepSize"])}"/>'
+        f' stepSize="{fmt(step_size(spec))}"/>'
     )
     out.append("  <ModelVariables>")
     for v in spec.variables:
@@ -368,7 +414,7 @@ def render_xml3(spec: Spec) -> str:
     out.append("  </LogCategories>")
     out.append(
         f'  <DefaultExperiment startTime="0.0" stopTime="{fmt(f["stopTime"])}"'
-        f' stepSize="{fmt(f["stepSize"])}"/>'
+        f' stepSize="{fmt(step_size(spec))}"/>'
     )
     out.append("  <ModelVariables>")
     for v in spec.variables:

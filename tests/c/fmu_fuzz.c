@@ -1052,8 +1052,16 @@ static void make_seq(rng_t *R, const lib_t *L, seq_t *S) {
     for (size_t k = 0; k < L->n_params && S->n_par < 256; k++) {
         const var_t *v = &L->v[L->params[k]];
         double x;
-        if (!rchance(R, 0.3) || v->start == 0.0) continue;
-        x = v->start * (1.0 + rrange(R, -0.01, 0.01));
+        if (!rchance(R, 0.3)) continue;
+        if (v->start != 0.0)
+            x = v->start * (1.0 + rrange(R, -0.01, 0.01));
+        else if (v->min >= 0.0 && strcmp(v->name, "strict_step") != 0)
+            /* a feature that is off by default (a limit, a delay, noise, encoder bits, a seed): sometimes
+               on, with a whole value, as counts must be; but not strict_step, which makes the legal
+               sequence's steps above h_lim_hat errors by design (the random operations still set it) */
+            x = fmin(v->max, floor(rrange(R, 0.0, 1.0 + fmin(v->max, 64.0))));
+        else
+            continue;
         if (!settable_now(L, M_INST, L->params[k], x)) continue;
         S->par_vr[S->n_par] = L->params[k];
         S->par_val[S->n_par++] = x;
