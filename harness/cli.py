@@ -310,7 +310,7 @@ def _plots(results: Any, out: Path, checks: list | None, parts: tuple[str, ...])
 
 # figures that need no check result: drawn in the workers while the checks run, one task each,
 # the longest first
-EARLY_PARTS = (("inputs",), ("q_tilde",), ("trajectory",))
+EARLY_PARTS = (("inputs",), ("q_tilde",), ("trajectory",), ("drive",))
 
 
 def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool = False,
@@ -365,7 +365,7 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
         mod, checks, note = run_checks(results, workers)
         print_checks(checks, note)
         if write:
-            plots, err = _plots(results, out, checks, ("trajectory", "q_tilde", "bound", "inputs"))
+            plots, err = _plots(results, out, checks, ("trajectory", "q_tilde", "bound", "inputs", "drive"))
             errors += [err] if err else []
     if write:
         from harness.output.plots import in_report_order

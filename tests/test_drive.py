@@ -276,3 +276,87 @@ def test_strict_step_refuses_the_step(fmi: int, made: list[Fmu]) -> None:
     assert f.get(["u_P[1]"])[0] == f.get(["u_P[1]"])[0]
     with pytest.raises(FMICallException):
         instance("controller", fmi, made, {"strict_step": 0.5}, REST)
+
+
+# ---------------------------------------------------------------- in another tool: a plain fmpy loop
+
+
+def plain_fmpy_pair(fmi: int, tmp: Path, strict: bool) -> tuple[list[str], list[bool]]:
+    """Both FMUs with fmpy's own FMU2Slave / FMU3Slave and a logger of our own (no harness code),
+    coupled by hand at h = 1e-3 s for two steps (the loop diverges at this step: the plant refuses a
+    third); the controller's log lines (status >= Warning) and whether each controller step succeeded."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi1 import FMICallException as CallError
+    logged: list[str] = []
+    slaves = {}
+    for kind, path in (("plant", PLANTS[fmi]), ("controller", CONTROLLERS[fmi])):
+        md = read_model_description(str(path))
+        unzip = extract(str(path), unzipdir=str(tmp / kind))
+        vr = {v.name: v.valueReference for v in md.modelVariables}
+        if fmi == 2:
+            from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, defaultCallbacks
+            s = FMU2Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=md.coSimulation.modelIdentifier,
+                          instanceName=kind)
+
+            def log2(env, name, status, category, message, kind=kind):  # noqa: ANN001
+                if status >= 1 and kind == "controller":
+                    logged.append(message.decode())
+            cb = fmi2CallbackFunctions()
+            cb.logger = fmi2CallbackLoggerTYPE(log2)
+            cb.allocateMemory, cb.freeMemory = defaultCallbacks.allocateMemory, defaultCallbacks.freeMemory
+            s.instantiate(callbacks=cb)
+            s._keep = cb
+            s.setupExperiment(startTime=0.0)
+        else:
+            from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
+            s = FMU3Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=md.coSimulation.modelIdentifier,
+                          instanceName=kind)
+
+            def log3(env, status, category, message, kind=kind):  # noqa: ANN001
+                if status >= 1 and kind == "controller":
+                    logged.append(message.decode())
+            s.instantiate(logMessage=log3)
+        slaves[kind] = (s, vr)
+    (P, pv), (C, cv) = slaves["plant"], slaves["controller"]
+    get = (lambda s, v, names: s.getReal([v[n] for n in names])) if fmi == 2 else \
+        (lambda s, v, names: s.getFloat64([v[n] for n in names]))
+    put = (lambda s, v, d: s.setReal([v[n] for n in d], list(d.values()))) if fmi == 2 else \
+        (lambda s, v, d: s.setFloat64([v[n] for n in d], list(d.values())))
+    P.enterInitializationMode()
+    u_hold = get(P, pv, ["u_hold[1]", "u_hold[2]"])
+    P.exitInitializationMode()
+    put(C, cv, {"u_bar[1]": u_hold[0], "u_bar[2]": u_hold[1], "strict_step": 1.0 if strict else 0.0})
+    C.enterInitializationMode()
+    ins = ["q[1]", "q[2]", "I_P[1]", "I_P[2]"]
+    y0 = get(P, pv, ins)
+    put(C, cv, {**dict(zip(ins, y0)), "q_d[1]": y0[0], "q_d[2]": y0[1]})   # hold the arm where it rests
+    C.exitInitializationMode()
+    ok = []
+    h = 1e-3
+    for k in range(2):
+        put(C, cv, dict(zip(ins, get(P, pv, ins))))
+        put(P, pv, dict(zip(["u_P[1]", "u_P[2]"], get(C, cv, ["u_P[1]", "u_P[2]"]))))
+        try:
+            C.doStep(k * h, h)
+            ok.append(True)
+        except CallError:
+            ok.append(False)
+            break
+        P.doStep(k * h, h)
+    for s in (C, P):
+        s.terminate() if ok and ok[-1] else None
+        s.freeInstance()
+    return logged, ok
+
+
+def test_a_plain_fmpy_loop_gets_the_warning_at_the_first_step(fmi: int, tmp_path: Path) -> None:
+    logged, ok = plain_fmpy_pair(fmi, tmp_path, strict=False)
+    assert ok == [True, True]
+    assert len(logged) == 1, logged   # once, at the first step
+    assert "h = 0.001 s exceeds h_lim_hat = 8.17082e-06 s" in logged[0] and "harness design" in logged[0]
+
+
+def test_a_plain_fmpy_loop_with_strict_step_gets_an_error(fmi: int, tmp_path: Path) -> None:
+    logged, ok = plain_fmpy_pair(fmi, tmp_path, strict=True)
+    assert ok == [False]
+    assert any("strict_step = 1" in m and "refused" in m for m in logged)

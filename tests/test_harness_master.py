@@ -163,7 +163,10 @@ def test_divergence_from_the_cli_leaves_no_summary(tmp_path, capsys):
                    "--h-fraction", "3", "--allow-unstable-step", "-o", str(out)])
     err = capsys.readouterr().err
     assert rc == 1
-    assert err.count("\n") == 1 and "diverged at t = " in err
+    # one line for the failure, after the controller FMU's own warning (h above its h_lim_hat)
+    *before, last = err.splitlines()
+    assert "diverged at t = " in last and "h_lim_hat" in last
+    assert len(before) == 1 and before[0].startswith("harness: warning: ") and "h_lim_hat" in before[0]
     assert not (out / "summary.json").exists()  # the old complete summary is gone too
     assert not list(out.glob(".*.tmp"))
     with pytest.raises(results.ResultsError):

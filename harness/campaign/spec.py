@@ -13,6 +13,10 @@
     [controller]            # the same for controller parameters (design uncertainty), optional
     [case]
     q_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }   # or a fixed [e1, e2] (default [0, 0])
+    [drive]                 # optional: the drive's keys (scenario "drive", docs/drive.md), each
+    u_max_V = { uniform = [24, 300] }   # sampled, or a fixed value; the counts (encoder_bits,
+    sample_period_s = 5e-5              # noise_seed, delay_samples) are rounded to integers
+                                        # (a sample_period_s needs coupling = "gauss-seidel")
     [analysis]              # optional
     bound = false           # per sample: eps_q, V(0) and delta of (40) for every beta (~1 s a sample)
     theorem2 = false        # per sample: Theorem 2's hypotheses (35)-(38) (~2 s a sample)
@@ -23,7 +27,7 @@
     max_evals = 40          # co-simulations per search (0: no search)
 
 Every sampled quantity is one column of samples.csv: ``plant.m_e``, ``plant.R[1]``,
-``case.q_tilde0_deg[1]``... A unit-cube point u (one coordinate per column, in that order) maps
+``case.q_tilde0_deg[1]``, ``drive.u_max_V``... A unit-cube point u (one coordinate per column, in that order) maps
 to lo + u (hi - lo). Any problem is a CampaignError (one line, exit 2) before anything runs.
 """
 from __future__ import annotations
@@ -44,7 +48,8 @@ from harness.execution import scenario as scen_mod
 METHODS = ("sobol", "lhs", "random")
 METRICS = ("max_q_tilde_deg", "q_tilde_T_deg", "peak_u_P_V", "peak_I_P_A")
 TOP_KEYS = {"base", "samples", "seed", "method", "betas", "T", "coupling", "plant", "controller", "case",
-            "analysis", "worst_case"}
+            "drive", "analysis", "worst_case"}
+DRIVE_COUNTS = ("encoder_bits", "noise_seed", "delay_samples")   # sampled as reals, run rounded
 ANALYSIS = {"bound": False, "theorem2": False, "worst": 3}
 WORST_CASE = {"metric": "max_q_tilde_deg", "starts": 2, "max_evals": 40}
 MAX_SAMPLES = 10_000_000
@@ -68,7 +73,7 @@ class Dim:
     """One sampled coordinate: its column name, the scenario part and key, its range."""
 
     column: str
-    part: str          # "plant", "controller" or "case"
+    part: str          # "plant", "controller", "case" or "drive"
     key: str           # the FMU parameter or "q_tilde0_deg"
     index: int | None  # the vector component (0-based) or None
     lo: float
@@ -114,8 +119,9 @@ class Spec:
         return u[:, :len(self.dims)]
 
     def values(self, u: np.ndarray) -> list[float]:
-        """A unit-cube point to the sampled values (one per column)."""
-        return [float(dm.lo + float(x) * (dm.hi - dm.lo)) for dm, x in zip(self.dims, u)]
+        """A unit-cube point to the sampled values (one per column; a drive's counts rounded: the value run)."""
+        out = [float(dm.lo + float(x) * (dm.hi - dm.lo)) for dm, x in zip(self.dims, u)]
+        return [float(round(v)) if dm.part == "drive" and dm.key in DRIVE_COUNTS else v for dm, v in zip(self.dims, out)]
 
     def sample_values(self) -> list[list[float]]:
         return [self.values(u) for u in self.unit_points()]
@@ -127,6 +133,8 @@ class Spec:
         for dm, v in zip(self.dims, values):
             if dm.part == "case":
                 qt0[dm.index or 0] = v
+            elif dm.part == "drive":
+                d["drive"][dm.key] = int(v) if dm.key in DRIVE_COUNTS else v
             else:
                 d[dm.part][dm.key] = v
         d["name"] = name
@@ -250,6 +258,8 @@ def parse(raw: dict[str, Any], src: str, base_dir: Path | None, params: dict[str
             if max(abs(lo), abs(hi)) > 180:
                 raise CampaignError(f"{where}.uniform: initial errors within +-180 deg, got [{lo:g}, {hi:g}]")
             dims.append(Dim(f"case.q_tilde0_deg[{i + 1}]", "case", key, i, lo, hi))
+    base_d = base.to_dict()
+    dims += _drive(raw.get("drive", {}), src, base_d, name)
     analysis = _table(raw.get("analysis", {}), ANALYSIS, f"{src}: analysis")
     worst_case = _table(raw.get("worst_case", {}), WORST_CASE, f"{src}: worst_case")
     if worst_case["metric"] not in METRICS:
@@ -260,8 +270,38 @@ def parse(raw: dict[str, Any], src: str, base_dir: Path | None, params: dict[str
     norm = {**raw, "base": base_name, "samples": samples, "seed": seed, "method": method, "betas": betas,
             "analysis": analysis, "worst_case": worst_case}
     norm.pop("coupling", None)
-    return Spec(norm, base.to_dict(), str(base.base_dir) if base.base_dir else None, samples, seed, method,
+    return Spec(norm, base_d, str(base.base_dir) if base.base_dir else None, samples, seed, method,
                 betas, name, dims, fixed, analysis, worst_case)
+
+
+def _drive(table: Any, src: str, base: dict[str, Any], coupling: str) -> list[Dim]:
+    """The [drive] table: fixed values into the base scenario's drive, ranges as dimensions;
+    every value the runs can take is checked as a scenario's drive table."""
+    if not isinstance(table, dict):
+        raise CampaignError(f"{src}: [drive]: expected a table")
+    dims: list[Dim] = []
+    drive = dict(base.get("drive", {}))
+    ends: list[dict[str, Any]] = [{}, {}]
+    for key, dist in table.items():
+        where = f"{src}: drive.{key}"
+        if key not in scen_mod.DRIVE_KEYS:
+            raise CampaignError(f"{where}: unknown key (allowed: {', '.join(sorted(scen_mod.DRIVE_KEYS))})")
+        if isinstance(dist, dict):
+            lo, hi = _range(dist, where, float(drive.get(key, 0.0)))
+            dims.append(Dim(f"drive.{key}", "drive", key, None, lo, hi))
+            for e, v in zip(ends, (lo, hi)):
+                e[key] = int(round(v)) if key in DRIVE_COUNTS else v
+        else:
+            drive[key] = dist
+    try:
+        base["drive"] = scen_mod.normalise_drive(drive, src, "drive")
+        for e in ends:
+            scen_mod.normalise_drive({**base["drive"], **e}, src, "drive")
+        if "sample_period_s" in base["drive"] or any("sample_period_s" in e for e in ends):
+            scen_mod.refuse_sampled(coupling, src)
+    except scen_mod.ScenarioError as exc:
+        raise CampaignError(str(exc)) from None
+    return dims
 
 
 def _range(dist: Any, where: str, base_v: float) -> tuple[float, float]:

@@ -80,6 +80,9 @@ def metrics(sim: Simulated) -> dict[str, Any]:
         "peak_u_P_V": float(max(ex["peak_abs_u_P"])),
         "peak_I_P_A": float(max(ex["peak_abs_I_P"])),
     }
+    for k in ("saturated_fraction", "u_P_rms_V", "max_q_tilde_late_deg"):   # on a drive
+        if k in s:
+            out[k] = s[k]
     for k, v in sorted(s.get("counts", {}).items()):
         out[f"count.{k}"] = int(v)
     return out

@@ -49,6 +49,24 @@ class Scheme(ABC):
             raise InputError(f"{plan.name}: loop = {plan.loop!r}: expected one of {', '.join(LOOPS)}")
 
 
+def sampled_step(T: float, period: float, h_lim: float, what: str, scheme: str) -> tuple[float, int, str, list[str]]:
+    """(h, n_steps, note, warnings) of a sampled drive: h is the drive's period, a fact of the
+    hardware, so a period above h_lim is a warning, not a refusal; the run ends at n h <= T."""
+    n = max(1, math.floor(T / period * (1.0 + 1e-12)))
+    if n > MAX_STEPS:
+        raise InputError(f"{what}: T / h = {T:g} / {period:.3g} needs {n:.3g} steps, more than {MAX_STEPS:.0e}")
+    note = f"the drive's sample period {period:.6g} s"
+    if n * period < T * (1.0 - 1e-12):
+        note += f", the run ends at {n} h = {n * period:.9g} s"
+    warnings = []
+    if period > h_lim:
+        warnings.append(f"{what}: the drive's sample period h = {period:.4g} s is {period / h_lim:.3g} x the "
+                        f"stability limit of the {scheme} coupling with these gains, h_lim = {h_lim:.4g} s: the "
+                        f"sampled current loop is not stable; running anyway (a runaway ends the run), and "
+                        f"'python -m harness design' gives gains for this period")
+    return period, n, note, warnings
+
+
 def choose_step(T: float, h_lim: float, h_requested: float | None, h_fraction: float,
                 allow_unstable: bool, what: str = "", scheme: str = "explicit") -> tuple[float, int, str]:
     """(h, n_steps, note): h = T / n <= the target, n an integer; InputError above h_lim

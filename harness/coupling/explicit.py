@@ -49,8 +49,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from harness.coupling.base import Scheme, choose_step
-from harness.coupling.limits import h_limit, h_limit_jacobi
+from harness.coupling.base import Scheme, choose_step, sampled_step
+from harness.coupling.limits import h_limit, h_limit_delayed, h_limit_jacobi
 from harness.coupling.kernels import fastloop
 from harness.coupling.kernels.build import KernelError
 from harness.observe.block import Block
@@ -58,8 +58,7 @@ from harness.observe.observers import Observer, recording_stride
 from harness.system import trajectory as trajmod
 from harness.system.errors import InputError, RunError
 from harness.system.fmu import STATUS_NAMES, Fmu
-from harness.system.layout import (BUF, CTRL_IN, CTRL_OUT, OFF_CTRL_IN, OFF_CTRL_OUT, OFF_PLANT_OUT,
-                                   OFF_REFERENCE, PLANT_IN, PLANT_OUT, W)
+from harness.system.layout import CTRL_IN, CTRL_OUT, DRIVE_LAYOUT, IDEAL_LAYOUT, PLANT_IN, BufferLayout
 from harness.system.pair import Coupled
 from harness.system.plan import CasePlan
 
@@ -97,12 +96,22 @@ class Explicit(Scheme):
     phrase = "explicit"
 
     def limit(self, cp: Coupled) -> float:
-        return (h_limit_jacobi if self.jacobi else h_limit)(cp.L, cp.R, cp.gamma_I)
+        """h_lim of the sampled current loop; the controller's delay_samples delays it further."""
+        delay = int(self.jacobi) + int(cp.controller_parameters.get("delay_samples", 0.0))
+        if delay <= 1:   # the closed forms, as they always were
+            return (h_limit_jacobi if delay else h_limit)(cp.L, cp.R, cp.gamma_I)
+        return h_limit_delayed(cp.L, cp.R, cp.gamma_I, delay)
 
     def plan(self, plan: CasePlan, cp: Coupled) -> None:
         plan.h_lim = self.limit(cp)
-        plan.h, plan.n_steps, plan.step_note = choose_step(plan.T, plan.h_lim, plan.h_requested, plan.h_fraction,
-                                                           plan.allow_unstable, plan.name, self.phrase)
+        if plan.sample_period is not None:   # a sampled drive: one step per sample
+            plan.h, plan.n_steps, plan.step_note, warnings = sampled_step(plan.T, plan.sample_period, plan.h_lim,
+                                                                          plan.name, self.phrase)
+            plan.warnings += warnings
+        else:
+            plan.h, plan.n_steps, plan.step_note = choose_step(plan.T, plan.h_lim, plan.h_requested,
+                                                               plan.h_fraction, plan.allow_unstable, plan.name,
+                                                               self.phrase)
         plan.stride = recording_stride(plan.T, plan.h, plan.max_rows, plan.max_dt)
 
     def divergence_hint(self, plan: CasePlan) -> str:
@@ -110,11 +119,16 @@ class Explicit(Scheme):
             return f"; h = {plan.h:.4g} s is {plan.h / plan.h_lim:.3g} x h_lim = {plan.h_lim:.4g} s"
         return ""
 
-    def partial(self, call: int) -> tuple[str, ...]:
+    def partial(self, call: int, lay: BufferLayout = IDEAL_LAYOUT) -> tuple[str, ...]:
         """The columns of a row already valid when its call `call` failed: the plant's outputs after
         call 0, the controller's after its get (Jacobi's call 3 comes before that row)."""
         ctrl_from = 4 if self.jacobi else 3
-        return (PLANT_OUT if call >= 1 else ()) + (CTRL_OUT if call >= ctrl_from else ())
+        return (lay.plant_out if call >= 1 else ()) + (CTRL_OUT if call >= ctrl_from else ())
+
+    @staticmethod
+    def layout(plan: CasePlan) -> BufferLayout:
+        """The buffer row: on a drive the controller reads the sensors' q_m, I_m (layout.SENSED)."""
+        return DRIVE_LAYOUT if plan.drive else IDEAL_LAYOUT
 
     def run(self, cp: Coupled, plan: CasePlan, observers: Observer,
             block_hook: Callable[[int, np.ndarray, Any], None] | None = None) -> dict[str, Any]:
@@ -124,6 +138,8 @@ class Explicit(Scheme):
         P, C = cp.plant, cp.controller
         n, h = plan.n_steps, plan.h
         traj = plan.make_trajectory()
+        lay = self.layout(plan)
+        BUF, W, PLANT_OUT = lay.index, lay.width, lay.plant_out
         N = min(BLOCK, n + 1)
         buf = (ctypes.c_double * (N * W))()
         arr = np.ctypeslib.as_array(buf).reshape(N, W)
@@ -132,16 +148,16 @@ class Explicit(Scheme):
         if plan.loop == "c":
             try:
                 kern = fastloop.Kernel(P, C, (P.vrs(PLANT_OUT), C.vrs(CTRL_IN), C.vrs(CTRL_OUT), P.vrs(PLANT_IN)),
-                                       W, (OFF_PLANT_OUT, OFF_CTRL_IN, OFF_CTRL_OUT, 0), h, self.jacobi)
+                                       W, (lay.off_pout, lay.off_cin, lay.off_cout, 0), h, self.jacobi)
             except KernelError as exc:
                 raise InputError(f"{plan.name}: {exc}") from None
             # the kernel copies the reference into the rows and takes the per-block abs-maxima and
             # ||q_tilde|| while stepping (the Python loop's numpy passes below, bitwise the same)
-            kern.with_stats(OFF_REFERENCE, (BUF["q[1]"], BUF["q[2]"]), (BUF["q_d[1]"], BUF["q_d[2]"]), N)
+            kern.with_stats(lay.off_ref, (BUF["q[1]"], BUF["q[2]"]), (BUF["q_d[1]"], BUF["q_d[2]"]), N)
             k_amax = np.ctypeslib.as_array(kern.amax)
             k_nrm = np.ctypeslib.as_array(kern.nrm)
         else:
-            py_block = self.python_block(cp, h, arr, base, N)
+            py_block = self.python_block(cp, h, arr, base, N, lay)
         i_q, i_qd = (BUF["q[1]"], BUF["q[2]"]), (BUF["q_d[1]"], BUF["q_d[2]"])
         k0 = 0
         while k0 <= n:
@@ -159,8 +175,8 @@ class Explicit(Scheme):
                 valid = m if failed is None else failed.j
             else:
                 qd, qdd = traj.evaluate(ts)
-                arr[:m, OFF_REFERENCE:OFF_REFERENCE + 2] = qd
-                arr[:m, OFF_REFERENCE + 2:OFF_REFERENCE + 4] = qdd
+                arr[:m, lay.off_ref:lay.off_ref + 2] = qd
+                arr[:m, lay.off_ref + 2:lay.off_ref + 4] = qdd
                 failed = py_block(steps, m, ts.tolist())
                 valid = m if failed is None else failed.j
                 # one pass for the divergence check and the peaks: NaN propagates into the maxima
@@ -173,7 +189,7 @@ class Explicit(Scheme):
                 block_hook(k0, blk.copy(), None if failed is None else (failed.j, failed.call, failed.status))
             b = Block(t=ts, k=ks, rows=blk, index=BUF, amax=amax, q_tilde_norm=nrm, j_max=jm, valid=valid,
                       final=k1 == n + 1 and failed is None, steps=steps, t_done=float(ts[-1]),
-                      partial=() if failed is None else self.partial(failed.call))
+                      partial=() if failed is None else self.partial(failed.call, lay), csv_cols=lay.csv_from_buf)
             if failed is not None:
                 observers.block_failed(b)   # a runaway value before the failure is the better diagnosis
                 plant, role = CALLS[failed.call]
@@ -187,14 +203,16 @@ class Explicit(Scheme):
                 "counts": {"plant_steps": n, "controller_steps": n, "macro_steps": n, "rollbacks": 0,
                            "newton_iterations": 0, "halvings": 0}}
 
-    def python_block(self, cp: Coupled, h: float, arr: np.ndarray, base: int, N: int) -> Callable:
+    def python_block(self, cp: Coupled, h: float, arr: np.ndarray, base: int, N: int,
+                     lay: BufferLayout = IDEAL_LAYOUT) -> Callable:
         """The reference loop over one block (the C kernel makes exactly these calls)."""
         P, C = cp.plant, cp.controller
-        p_pout = [base + 8 * (W * j + OFF_PLANT_OUT) for j in range(N)]
-        p_cin = [base + 8 * (W * j + OFF_CTRL_IN) for j in range(N)]
-        p_cout = [base + 8 * (W * j + OFF_CTRL_OUT) for j in range(N)]
+        W, n_pout = lay.width, len(lay.plant_out)
+        p_pout = [base + 8 * (W * j + lay.off_pout) for j in range(N)]
+        p_cin = [base + 8 * (W * j + lay.off_cin) for j in range(N)]
+        p_cout = [base + 8 * (W * j + lay.off_cout) for j in range(N)]
         VR = ctypes.c_uint
-        keep = [(VR * 6)(*P.vrs(PLANT_OUT)), (VR * 8)(*C.vrs(CTRL_IN)), (VR * 4)(*C.vrs(CTRL_OUT)),
+        keep = [(VR * n_pout)(*P.vrs(lay.plant_out)), (VR * 8)(*C.vrs(CTRL_IN)), (VR * 4)(*C.vrs(CTRL_OUT)),
                 (VR * 2)(*P.vrs(PLANT_IN))]
         v_pout, v_cin, v_cout, v_pin = (ctypes.addressof(a) for a in keep)
         pget, pset, pstep = raw_functions(P)
@@ -207,7 +225,7 @@ class Explicit(Scheme):
         def block(steps: int, m: int, tl: list[float]) -> Failure | None:
             _ = (keep, u_prev)  # the value-reference arrays and u_prev live as long as this function
             for j in range(steps):
-                st = pget(pc, v_pout, 6, p_pout[j])
+                st = pget(pc, v_pout, n_pout, p_pout[j])
                 if st > 1:
                     return Failure(j, 0, st)
                 if jacobi:  # libcosim's scheme: u_P of the controller's state at t_k, inputs of t_(k-1)
@@ -236,7 +254,7 @@ class Explicit(Scheme):
                     return Failure(j, 5, st)
             if steps < m:  # the final point t_n = T: outputs and u_P(T), no step
                 j = m - 1
-                st = pget(pc, v_pout, 6, p_pout[j])
+                st = pget(pc, v_pout, n_pout, p_pout[j])
                 if st > 1:
                     return Failure(j, 0, st)
                 st = cset(cc, v_cin, 8, p_cin[j])

@@ -14,8 +14,8 @@ from typing import Any, Callable
 import numpy as np
 
 from harness import coupling
-from harness.observe.observers import (DivergenceGuard, Extrema, Observers, ProgressReporter, Recorder,
-                                       StepRecorder, TimeRecorder)
+from harness.observe.observers import (DivergenceGuard, DriveStats, Extrema, Observers, ProgressReporter,
+                                       Recorder, StepRecorder, TimeRecorder)
 from harness.output.results import write_csv
 from harness.system.errors import RunError
 from harness.system.pair import Coupled, initialise
@@ -39,7 +39,8 @@ def observers(plan: CasePlan, cp: Coupled, progress: Callable[[float], None] | N
     sch = coupling.scheme(plan.coupling)
     rec = recorder(plan, sch.fixed_steps, record_every_step)
     guard = DivergenceGuard(plan.name, cp.runaway_limits(plan.divergence), sch.divergence_hint(plan))
-    obs = Observers(guard, Extrema(), rec, ProgressReporter(progress, plan.n_steps, plan.T, sch.fixed_steps))
+    drive = [DriveStats(float(plan.drive.get("u_max_V", 0.0)), plan.T)] if plan.drive else []
+    obs = Observers(guard, Extrema(), *drive, rec, ProgressReporter(progress, plan.n_steps, plan.T, sch.fixed_steps))
     return obs, rec
 
 
@@ -56,7 +57,13 @@ def simulate(plan: CasePlan, progress: Callable[[float], None] | None = None,
         if abs(h_lim - plan.h_lim) > 1e-12 * plan.h_lim:
             raise RunError(f"{plan.name}: h_lim changed between planning and running ({plan.h_lim} vs {h_lim})")
         obs, rec = observers(plan, cp, progress, record_every_step)
-        ran = sch.run(cp, plan, obs, **run_options)
+        try:
+            ran = sch.run(cp, plan, obs, **run_options)
+        except RunError as exc:   # what the FMUs warned of first belongs with the failure
+            said = cp.fmu_warnings()
+            if said:
+                raise type(exc)(f"{exc} (after the FMUs' warnings: {'; '.join(said)})") from None
+            raise
         seen = obs.summary()
     finally:
         warnings = cp.fmu_warnings()
@@ -77,6 +84,9 @@ def simulate(plan: CasePlan, progress: Callable[[float], None] | None = None,
         "h_first": ran["h_first"], "h_max": ran["h_max"], "counts": {"rejections": 0, **ran["counts"]},
         "tolerance": ran.get("tolerance"),   # an error-controlled scheme's tolerance (else None)
     }
+    if plan.drive:
+        summary["drive"] = dict(plan.drive)
+        summary.update({k: v for k, v in seen["drive"].items() if k != "rows_after_settling"})
     return Simulated(summary, rows)
 
 

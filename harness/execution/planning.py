@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from harness import coupling as registry
-from harness.execution.scenario import Scenario, case_name
+from harness.execution.scenario import Scenario, case_name, drive_parameters, refuse_sampled
 from harness.system import trajectory as trajmod
 from harness.system.errors import InputError
 from harness.system.pair import Coupled, initialise
@@ -42,6 +42,13 @@ def make_plans(scenario: Scenario, out_dir: Path, plant_path: str | Path, contro
     else:
         desc = traj.describe()
     q_d0 = np.asarray(traj(0.0)[0], dtype=float)  # exactly what the controller gets at t = 0
+    drive = dict(d.get("drive", {}))
+    if "sample_period_s" in drive:
+        try:
+            refuse_sampled(name, scenario.source)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+    drive_plant, drive_controller = drive_parameters(drive)
     plans = []
     for case in d["cases"]:
         if "q_tilde0_deg" in case:
@@ -57,14 +64,15 @@ def make_plans(scenario: Scenario, out_dir: Path, plant_path: str | Path, contro
                 q_tilde0_deg=[float(x) for x in qt0_deg], q0=[float(x) for x in q0],
                 q_d0=q_d0.tolist(), T=float(d["T"]),
                 plant_path=str(plant_path), controller_path=str(controller_path),
-                plant_overrides={**d["plant"], "q0[1]": q0[0], "q0[2]": q0[1]},
-                controller_overrides={**d["controller"], "beta": float(beta)},
+                plant_overrides={**d["plant"], **drive_plant, "q0[1]": q0[0], "q0[2]": q0[1]},
+                controller_overrides={**d["controller"], **drive_controller, "beta": float(beta)},
                 tau_dist=list(d["tau_dist"]), trajectory_spec=dict(spec), trajectory_base=base,
                 trajectory_description=desc, divergence=dict(d["divergence"]),
                 h_requested=d["step"]["h"], h_fraction=d["step"]["h_fraction"],
                 allow_unstable=d["step"]["allow_unstable"], max_rows=d["recording"]["max_rows"],
                 max_dt=d["recording"]["max_dt"], log_per_decade=d["recording"]["log_per_decade"],
-                csv=str(Path(out_dir) / f"{cname}.csv"), coupling=name, loop=loop, step=dict(d["step"])))
+                csv=str(Path(out_dir) / f"{cname}.csv"), coupling=name, loop=loop, step=dict(d["step"]),
+                drive=drive))
     if prepared:
         for plan in plans:
             prepare(plan)
@@ -84,7 +92,12 @@ def prepare_pair(plan: CasePlan) -> Coupled:
     cp = initialise(plan, "_plan")
     try:
         plan.gamma_I, plan.warnings = cp.gamma_I, list(cp.warnings)
-        registry.scheme(plan.coupling).plan(plan, cp)
+        sch = registry.scheme(plan.coupling)
+        sch.plan(plan, cp)
+        # a step above the controller's own limit: its warning (or, with strict_step, its error)
+        # before the run, in its words
+        if sch.fixed_steps and plan.h > cp.controller_parameters.get("h_lim_hat", math.inf):
+            plan.warnings += [f"{plan.name}: the controller FMU: {m}" for m in cp.controller_step_messages(plan.h)]
     except BaseException:
         cp.free()
         raise

@@ -43,6 +43,16 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
                  index k, log-spaced (k = 1, 2, ..., so the initial transient, which lives in the
                  first microseconds, is resolved), plus the last step; at most about
                  max_rows + 7 log_per_decade rows. Extrema are taken over every step.
+    drive        {}  the drive and the sensors (docs/drive.md); every key optional, absent = ideal:
+                 sample_period_s  the drive's sample period: the explicit schemes step at it (a period
+                                  above h_lim warns and runs; --coupling newton is refused)
+                 u_max_V          the amplifier's voltage limit (the plant's u_max; 0 = none)
+                 encoder_bits     encoder counts per turn = 2^encoder_bits (0 = ideal angle)
+                 current_noise_A  standard deviation of the current sensor's Gaussian noise
+                 noise_seed       its seed (an integer)
+                 delay_samples    0 or 1: the controller's output applies one sample late
+                 The controller gets the measured q_m, I_m; it limits its own output only when
+                 "controller" sets its u_max (then with anti-windup).
     divergence   {"max_abs_I_P": 1e5, "max_abs_u_P": 1e10, "max_abs_q": 100, "scale_factor": 100}
                  runaway limits: the run stops with an error at the first non-finite value or
                  when |u_P| > max(max_abs_u_P, scale_factor |u_P(0)|) V,
@@ -89,11 +99,25 @@ DEFAULTS: dict[str, Any] = {
              "rtol": newton.RTOL, "atol": newton.ATOL},
     "recording": {"max_rows": 10000, "max_dt": 1e-3, "log_per_decade": 100},
     "divergence": {"max_abs_I_P": 1e5, "max_abs_u_P": 1e10, "max_abs_q": 100.0, "scale_factor": 100.0},
+    "drive": {},
 }
 
-RESERVED_PLANT = {"q0[1]": "the cases", "q0[2]": "the cases"}
+# the drive's keys: the FMU parameter each sets ((fmu, name)) and its check
+DRIVE_KEYS: dict[str, tuple[str, str]] = {
+    "sample_period_s": ("", ""),                       # the master's step, no FMU parameter
+    "u_max_V": ("plant", "u_max"),
+    "encoder_bits": ("plant", "encoder_bits"),
+    "current_noise_A": ("plant", "current_noise"),
+    "noise_seed": ("plant", "noise_seed"),
+    "delay_samples": ("controller", "delay_samples"),
+}
+MAX_ENCODER_BITS = 52
+
+RESERVED_PLANT = {"q0[1]": "the cases", "q0[2]": "the cases", "u_max": "drive.u_max_V",
+                  "encoder_bits": "drive.encoder_bits", "current_noise": "drive.current_noise_A",
+                  "noise_seed": "drive.noise_seed"}
 RESERVED_CONTROLLER = {"beta": "\"betas\"", "u_bar[1]": "the plant's u_hold[1]",
-                       "u_bar[2]": "the plant's u_hold[2]"}
+                       "u_bar[2]": "the plant's u_hold[2]", "delay_samples": "drive.delay_samples"}
 NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 MAX_T = 1e4
 
@@ -286,8 +310,41 @@ def normalise(raw: Any, src: str = "scenario", base_dir: Path | None = None) -> 
         dv = _mapping(raw["divergence"], src, "divergence", set(DEFAULTS["divergence"]))
         for k, v in dv.items():
             out["divergence"][k] = _number(v, src, f"divergence.{k}", positive=True)
+    if "drive" in raw:
+        out["drive"] = normalise_drive(raw["drive"], src, "drive")
     check_step(out, src)
     return out
+
+
+def normalise_drive(raw: Any, src: str, key: str) -> dict[str, Any]:
+    """The drive table checked (DRIVE_KEYS): numbers in range, counts as integers."""
+    dr = _mapping(raw, src, key, set(DRIVE_KEYS))
+    out: dict[str, Any] = {}
+    for k, v in dr.items():
+        where = f"{key}.{k}"
+        if k == "sample_period_s":
+            out[k] = _number(v, src, where, positive=True)
+        elif k in ("encoder_bits", "noise_seed", "delay_samples"):
+            out[k] = _number(v, src, where, integer=True, nonneg=True)
+        else:
+            out[k] = _number(v, src, where, nonneg=True)
+    if out.get("encoder_bits", 0) > MAX_ENCODER_BITS:
+        raise ScenarioError(f"{src}: {key}.encoder_bits: at most {MAX_ENCODER_BITS}, got {out['encoder_bits']}")
+    if out.get("delay_samples", 0) > 1:
+        raise ScenarioError(f"{src}: {key}.delay_samples: 0 or 1, got {out['delay_samples']}")
+    if out.get("noise_seed", 0) > 2 ** 53:
+        raise ScenarioError(f"{src}: {key}.noise_seed: at most 2^53, got {out['noise_seed']}")
+    return out
+
+
+def drive_parameters(drive: dict[str, Any]) -> tuple[dict[str, float], dict[str, float]]:
+    """The FMU parameters a drive table sets: (plant's, controller's)."""
+    out: dict[str, dict[str, float]] = {"plant": {}, "controller": {}}
+    for k, v in drive.items():
+        fmu, name = DRIVE_KEYS[k]
+        if fmu:
+            out[fmu][name] = float(v)
+    return out["plant"], out["controller"]
 
 
 def _tolerance(v: Any, src: str, what: str) -> float:
@@ -310,6 +367,21 @@ def check_step(d: dict[str, Any], src: str) -> None:
                             f"refused without allow_unstable (--allow-unstable-step)")
     if st["h"] is not None and st["h"] > d["T"]:
         raise ScenarioError(f"{src}: step.h = {st['h']:g} s is longer than T = {d['T']:g} s")
+    period = d.get("drive", {}).get("sample_period_s")
+    if period is not None:
+        if st["h"] is not None and st["h"] != period:
+            raise ScenarioError(f"{src}: step.h = {st['h']:g} s and drive.sample_period_s = {period:g} s: "
+                                f"a sampled drive steps at its own period (give one of them)")
+        if period > d["T"]:
+            raise ScenarioError(f"{src}: drive.sample_period_s = {period:g} s is longer than T = {d['T']:g} s")
+        refuse_sampled(st["coupling"], src)
+
+
+def refuse_sampled(scheme: str, src: str) -> None:
+    """A sampled drive runs with a fixed-step (explicit) coupling: that is the loop it models."""
+    if not coupling.scheme(scheme).fixed_steps:
+        raise ScenarioError(f"{src}: --coupling {scheme} with drive.sample_period_s: a sampled drive is the "
+                            f"explicit coupling's loop exactly (one step per sample); use --coupling gauss-seidel")
 
 
 @dataclass

@@ -31,6 +31,7 @@ class Block:
     steps: int
     t_done: float
     partial: tuple[str, ...] = ()
+    csv_cols: tuple[int, ...] = CSV_FROM_BUF   # the buffer columns of COLUMNS[1:-1] (layout.BufferLayout)
 
     def recorded(self, sel: np.ndarray) -> np.ndarray:
         """The selected rows in the layout of a recorded row (layout.COLUMNS)."""
@@ -38,7 +39,7 @@ class Block:
             return self.rows[sel]
         rec = np.empty((sel.size, N_COLUMNS))
         rec[:, 0] = self.t[sel]
-        rec[:, 1:-1] = self.rows[sel[:, None], np.array(CSV_FROM_BUF, dtype=np.intp)]
+        rec[:, 1:-1] = self.rows[sel[:, None], np.array(self.csv_cols, dtype=np.intp)]
         rec[:, -1] = self.q_tilde_norm[sel]
         return rec
 

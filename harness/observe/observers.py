@@ -137,6 +137,42 @@ class Extrema(Observer):
         return {"extrema": ex}
 
 
+T_SETTLED = 0.1   # s: DriveStats judges the voltage after the start's transient
+
+
+class DriveStats(Observer):
+    """On a drive, over every row (every sample of a fixed-step run): the fraction of the rows
+    after T_SETTLED in which a channel's commanded u_P is at or beyond the amplifier's limit u_max
+    (None without a limit), the RMS of the commanded u_P over both channels after T_SETTLED, and
+    max ||q_tilde|| over the last half of [0, T]."""
+
+    def __init__(self, u_max: float, T: float) -> None:
+        self.u_max, self.T = u_max, T
+        self.n = self.n_sat = 0
+        self.sum_sq = 0.0
+        self.late = -math.inf
+
+    def block(self, b: Block) -> None:
+        rows = b.rows[:b.valid]
+        t = b.t[:b.valid]
+        ix = b.index
+        u = rows[:, [ix["u_P[1]"], ix["u_P[2]"]]][t > T_SETTLED]
+        self.n += len(u)
+        self.sum_sq += float(np.sum(u * u))
+        if self.u_max > 0.0:
+            self.n_sat += int(np.count_nonzero(np.any(np.abs(u) >= self.u_max, axis=1)))
+        late = b.q_tilde_norm[:b.valid][t >= 0.5 * self.T]
+        if late.size:
+            self.late = max(self.late, float(late.max()))
+
+    def summary(self) -> dict[str, Any]:
+        sat = self.n_sat / self.n if self.n and self.u_max > 0.0 else None
+        rms = math.sqrt(self.sum_sq / (2 * self.n)) if self.n else None
+        late = math.degrees(self.late) if math.isfinite(self.late) else None
+        return {"drive": {"saturated_fraction": sat, "u_P_rms_V": rms, "max_q_tilde_late_deg": late,
+                          "rows_after_settling": self.n}}
+
+
 def log_indices(n: int, per_decade: int) -> np.ndarray:
     """About per_decade log-spaced step indices in 1 .. n (sorted, unique)."""
     if per_decade <= 0 or n < 1:

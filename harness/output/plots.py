@@ -7,6 +7,8 @@
   carry the bound curve (``Check.curves['bound']``); skipped otherwise.
 - ``inputs_<case>.svg``: u_P and I_P against t on a log time axis, symmetric-log values (the
   initial transient, microseconds long, is orders of magnitude above the tracking phase).
+- ``drive_<case>.svg``: on a drive, commanded against applied voltage and the true against the
+  measured tracking error (harness/output/drive.py).
 
 Each file is written atomically. ``make_plots`` returns the list of Plot entries for the report;
 ``parts`` selects some of the four kinds (PARTS), so that a caller can draw the ones that need no
@@ -20,11 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from harness.output import drive
 from harness.output.results import Case, Results, atomic_write_text, remove_files
 from harness.output.svg import GENERATOR, Figure
 
 DEG = 180.0 / math.pi
-PARTS = ("trajectory", "q_tilde", "bound", "inputs")  # in the report's order
+PARTS = ("trajectory", "q_tilde", "bound", "inputs", "drive")  # in the report's order
 
 
 @dataclass
@@ -40,7 +43,7 @@ def in_report_order(plots: list[Plot]) -> list[Plot]:
 
 
 # the figure files this module writes (and, as PNG, the versions that drew with matplotlib)
-FIGURE_FILES = ("fig3_trajectory", "q_tilde_*", "bound_*", "inputs_*")
+FIGURE_FILES = ("fig3_trajectory", "q_tilde_*", "bound_*", "inputs_*", "drive_*")
 
 
 def remove_figures(out: str | Path, results: Results | None = None) -> None:
@@ -63,6 +66,7 @@ def remove_figures(out: str | Path, results: Results | None = None) -> None:
 
 def _figure_names(results: Results) -> list[str]:
     stems = ["fig3_trajectory"] + [f"{kind}_{g}" for g in results.groups() for kind in ("q_tilde", "bound", "inputs")]
+    stems += [f"drive_{c.name}" for c in drive.on_drive(results)]
     return [s + suffix for s in stems for suffix in (".svg", ".png")]
 
 
@@ -239,4 +243,9 @@ def tolerance_text(case) -> str:  # noqa: ANN001
     return f"; {case.extra.get('coupling', 'newton')}, rtol = {tol['rtol']:g}, atol = {tol['atol']:g}"
 
 
-_DRAW = {"trajectory": _trajectory, "q_tilde": _q_tilde, "bound": _bound, "inputs": _inputs}
+def _drive(results: Results, out: Path, checks: list | None) -> list[Plot]:
+    """On a drive: commanded against applied voltage, measured against true angle (output/drive.py)."""
+    return [Plot(f, title, caption, "drive") for f, title, caption in drive.figures(results, out)]
+
+
+_DRAW = {"trajectory": _trajectory, "q_tilde": _q_tilde, "bound": _bound, "inputs": _inputs, "drive": _drive}

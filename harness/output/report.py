@@ -10,6 +10,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from harness.output import drive
 from harness.output.plots import Plot
 from harness.output.results import Results, atomic_write_text
 
@@ -165,6 +166,7 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
     L += ["## Cases", "", "Extrema are taken over every communication step, not only the recorded rows.", "",
           md_table(cases_rows(results)), "", "Gains (29) and the step limit per beta:", "",
           md_table(gains_rows(results)), ""]
+    L += drive.section(results, md_table)
     if plots:
         L += ["## Plots", ""]
         for p in plots:

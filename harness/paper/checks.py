@@ -212,8 +212,18 @@ def electrical_rows(case, t: np.ndarray, sol: dict[str, np.ndarray]) -> list[dic
 
 
 def _mono_case(case) -> dict[str, Any]:  # noqa: ANN001
-    from harness.paper import monolithic
     t = np.asarray(case.data["t"])
+    if case.extra.get("drive"):   # the reference loop with the same drive: a sampled loop, not the ODE
+        from harness.paper import drive_loop
+        sol = drive_loop.simulate(case, t)
+        qt_c = _qt(case)
+        err = float(np.max(np.linalg.norm(qt_c - sol["q_tilde"], axis=1)))
+        scale = float(np.max(np.linalg.norm(sol["q_tilde"], axis=1)))
+        return {"case": case.name, "beta": case.beta, "reference": "reference loop on the drive (Python)",
+                "max_error_deg": math.degrees(err), "max_q_tilde_deg": math.degrees(scale),
+                "relative": err / scale if scale > 0 else math.inf, "agrees": err <= MONO_TOL * scale,
+                "electrical": []}
+    from harness.paper import monolithic
     sol = monolithic.simulate_case(case, t)
     qt_c = _qt(case)
     err = float(np.max(np.linalg.norm(qt_c - sol["q_tilde"], axis=1)))
@@ -231,14 +241,20 @@ def check_monolithic(results, workers: int = 1, rows: list | None = None) -> Che
     elif rows is None:
         rows = [_mono_case(c) for c in results.cases]
     ok = all(r["agrees"] for r in rows)
-    return Check("monolithic agreement", ok,
-                 f"max |q_tilde_cosim - q_tilde_mono| <= {MONO_TOL:g} max |q_tilde_mono| in every case",
-                 [{k: v for k, v in r.items() if k != "electrical"} for r in rows])
+    detail = f"max |q_tilde_cosim - q_tilde_mono| <= {MONO_TOL:g} max |q_tilde_mono| in every case"
+    if any("reference" in r for r in rows):
+        detail += ("; on a drive the reference is not the continuous-time closed loop but the same sampled loop "
+                   "with the same drive, in Python (harness/paper/drive_loop.py)")
+    return Check("monolithic agreement", ok, detail, [{k: v for k, v in r.items() if k != "electrical"} for r in rows])
 
 
 def check_electrical(mono_rows: list[dict[str, Any]]) -> Check:
     """u_P, I_P against the monolithic solution, window by window (the rows of check_monolithic)."""
     rows = [e for r in mono_rows for e in r.get("electrical", [])]
+    if mono_rows and all("reference" in r for r in mono_rows):
+        return Check("monolithic agreement, electrical", True, "not applicable on a drive: u_P and I_P are "
+                     "judged against the continuous-time loop, which a sampled drive is not (its reference loop "
+                     "is compared on q_tilde above)", applicable=False)
     if not rows:
         return Check("monolithic agreement, electrical", True, "not applicable: no recorded row after "
                      f"{ELEC_FROM:g} s", applicable=False)
@@ -262,6 +278,46 @@ def check_hypotheses(results) -> Check:  # noqa: ANN001
     return Check(HYPOTHESES, ok, theorem2.describe(rows), theorem2.summary_rows(rows), kind="hypothesis",
                  extra={"holds": ok, "holds_every_reading": ok_all,
                         "default_reading": theorem2.DEFAULT.label(), "rows": rows})
+
+
+# the checks whose hypotheses are the ideal loop: continuous-time control, exact measurements, no limit
+IDEAL_LOOP = GUARANTEED + (HYPOTHESES, "monolithic agreement, electrical")
+
+
+def drive_departures(results) -> str:  # noqa: ANN001
+    """How the runs' drives depart from the ideal loop, one clause per kind ('' without a drive)."""
+    parts: list[str] = []
+    for c in results.cases:
+        d = c.extra.get("drive") or {}
+        if not d:
+            continue
+        if c.h_lim and c.h > c.h_lim:
+            parts.append(f"a sample period of {c.h / c.h_lim:.3g} h_lim")
+        elif "sample_period_s" in d:
+            parts.append(f"a sample period of {c.h:.3g} s")
+        if d.get("u_max_V"):
+            sat = c.extra.get("saturated_fraction")
+            parts.append(f"a {d['u_max_V']:g} V limit" + (f" ({100 * sat:.3g} % of the samples saturated)"
+                                                            if sat is not None else ""))
+        if d.get("encoder_bits"):
+            parts.append(f"a {d['encoder_bits']}-bit encoder")
+        if d.get("current_noise_A"):
+            parts.append(f"{d['current_noise_A']:g} A current noise")
+        if d.get("delay_samples"):
+            parts.append("a one-sample delay")
+    return ", ".join(dict.fromkeys(parts))
+
+
+def on_drive(checks: list[Check], results) -> None:  # noqa: ANN001
+    """On a drive the paper's results assume a loop the run does not have: say how it departs."""
+    how = drive_departures(results)
+    if not how:
+        return
+    for c in checks:
+        if c.name in IDEAL_LOOP and c.applicable:
+            c.detail = (f"on a drive ({how}), outside the ideal loop (continuous time, exact measurements, "
+                        f"no voltage limit) that this assumes, so the result says how the drive departs from "
+                        f"the paper, not whether the law is right: " + c.detail)
 
 
 def qualify(checks: list[Check], hyp: Check) -> None:
@@ -306,4 +362,5 @@ def run_checks(results, workers: int = 1, executor=None, ready=None) -> list[Che
         check_electrical(mono_rows),
     ]
     qualify(out, hyp)
+    on_drive(out, results)
     return out

@@ -17,6 +17,8 @@ layout.h) and the buffer's offsets and width from their caller.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 PLANT_OUT = ("q_dot[1]", "q_dot[2]", "q[1]", "q[2]", "I_P[1]", "I_P[2]")
 PLANT_IN = ("u_P[1]", "u_P[2]")
 REFERENCE = ("q_d[1]", "q_d[2]", "q_d_dot[1]", "q_d_dot[2]")
@@ -36,6 +38,54 @@ OFF_PLANT_OUT, OFF_CTRL_IN, OFF_CTRL_OUT = BUF["q_dot[1]"], BUF["q[1]"], BUF["u_
 OFF_REFERENCE = BUF["q_d[1]"]
 # the buffer columns of COLUMNS[1:-1] (t and ||q_tilde|| are not in the buffer)
 CSV_FROM_BUF = tuple(BUF[n] for n in COLUMNS[1:-1])
+
+# On a drive (a scenario's "drive" table) the controller reads what the sensors measure, the
+# plant's q_m and I_m, not its true q and I_P: the buffer row then has them after the plant's
+# outputs, so that the controller's inputs (q_m, I_m, the reference) are again one slice. The
+# recorded row (COLUMNS) is the same: the true q and I_P, the commanded u_P.
+SENSED = ("q_m[1]", "q_m[2]", "I_m[1]", "I_m[2]")
+
+
+@dataclass(frozen=True)
+class BufferLayout:
+    """One row of the explicit schemes' block buffer: the plant's outputs read every step (in
+    that order), the reference, the controller's outputs; the offsets of the FMI calls' slices."""
+
+    plant_out: tuple[str, ...]
+    cols: tuple[str, ...]
+
+    @property
+    def index(self) -> dict[str, int]:
+        return {n: i for i, n in enumerate(self.cols)}
+
+    @property
+    def width(self) -> int:
+        return len(self.cols)
+
+    @property
+    def off_pout(self) -> int:
+        return self.cols.index(self.plant_out[0])
+
+    @property
+    def off_cin(self) -> int:
+        """the controller's inputs: the last four plant outputs read, then the reference"""
+        return self.cols.index(self.plant_out[-4])
+
+    @property
+    def off_cout(self) -> int:
+        return self.cols.index(CTRL_OUT[0])
+
+    @property
+    def off_ref(self) -> int:
+        return self.cols.index(REFERENCE[0])
+
+    @property
+    def csv_from_buf(self) -> tuple[int, ...]:
+        return tuple(self.cols.index(n) for n in COLUMNS[1:-1])
+
+
+IDEAL_LAYOUT = BufferLayout(PLANT_OUT, BUF_COLS)
+DRIVE_LAYOUT = BufferLayout(PLANT_OUT + SENSED, PLANT_OUT + SENSED + REFERENCE + CTRL_OUT)
 
 # what the divergence guard checks: the FMUs' outputs, each group with its runaway limit
 CHECKED = PLANT_OUT + CTRL_OUT

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from harness.system.errors import InputError
+from harness.system.errors import InputError, RunError
 from harness.system.fmu import REAL_TYPES, Fmu, FmuFileError, load
-from harness.system.layout import CTRL_IN, CTRL_OUT, PLANT_OUT
+from harness.system.layout import CTRL_IN, CTRL_OUT, PLANT_OUT, SENSED
 from harness.system.plan import CasePlan
 
 PLANT_ID = "rled_plant"
@@ -172,7 +172,27 @@ class Coupled:
                 "max_abs_q": div["max_abs_q"]}
 
     def fmu_warnings(self) -> list[str]:
-        return [str(r) for f in (self.plant, self.controller) for r in f.log if r.status == 1]
+        return list(dict.fromkeys(str(r) for f in (self.plant, self.controller) for r in f.log if r.status == 1))
+
+    def controller_step_messages(self, h: float) -> list[str]:
+        """What the controller logs (Warning and above) at a first step of h from t = 0: its own
+        stability warning (h above h_lim_hat), before the run. The step is undone (FMU state) and its
+        log lines dropped, so the run starts as if it had not been taken. InputError when the step
+        fails (strict_step: the controller refuses a step above h_lim_hat)."""
+        C = self.controller
+        state = fmi_call(C, C.function_name("get_state"), C.get_fmu_state, RunError)
+        n = len(C.log)
+        try:
+            try:
+                C.do_step(0.0, h)
+            except Exception:  # noqa: BLE001 (fmpy's FMICallException): the FMU logged why
+                raise InputError(f"{C.path.name}: {C.function_name('step')}(0, {h:g}) failed: "
+                                 f"{C.last_error()}") from None
+            return [str(r) for r in C.log[n:] if r.status >= 1]
+        finally:
+            del C.log[n:]
+            fmi_call(C, C.function_name("set_state"), lambda: C.set_fmu_state(state), RunError)
+            C.free_fmu_state(state)
 
     def free(self) -> None:
         for f in (self.controller, self.plant):
@@ -206,13 +226,17 @@ def initialise(plan: CasePlan, instance_suffix: str = "", logging_on: bool = Fal
         raise
     try:
         coupling_order(P, C)
+        missing = [n for n in SENSED if plan.drive and n not in P.vr]
+        if missing:
+            raise InputError(f"{P.path}: a drive needs the plant FMU's measured outputs; it has no {missing[0]}")
         # the plant: parameters (true plant unless overridden) and q0, at rest holding q0
         set_parameters(P, "plant", plan.plant_overrides)
         fmi_call(P, P.function_name("setup_experiment"), lambda: P.setup_experiment(0.0))
         fmi_call(P, f"{P.function_name('enter_initialization')} (plant parameters refused?)",
                  P.enter_initialization_mode)
         fmi_call(P, "setting tau_dist", lambda: P.set({"tau_dist[1]": plan.tau_dist[0], "tau_dist[2]": plan.tau_dist[1]}))
-        y0 = dict(zip(PLANT_OUT + ("u_hold[1]", "u_hold[2]"), P.get(list(PLANT_OUT) + ["u_hold[1]", "u_hold[2]"])))
+        read = PLANT_OUT + ("u_hold[1]", "u_hold[2]") + (SENSED if plan.drive else ())
+        y0 = dict(zip(read, P.get(list(read))))
         fmi_call(P, P.function_name("exit_initialization"), P.exit_initialization_mode)
         u_hold = [y0["u_hold[1]"], y0["u_hold[2]"]]
         pnames = parameter_names(P)
@@ -225,8 +249,10 @@ def initialise(plan: CasePlan, instance_suffix: str = "", logging_on: bool = Fal
                  C.enter_initialization_mode)
         traj = plan.make_trajectory()
         qd0, qdd0 = traj(0.0)
+        # on a drive the controller latches what the sensors measure, as it reads them afterwards
+        q_in, I_in = ("q_m", "I_m") if plan.drive else ("q", "I_P")
         fmi_call(C, "setting the inputs at t = 0", lambda: C.set({
-            "q[1]": y0["q[1]"], "q[2]": y0["q[2]"], "I_P[1]": y0["I_P[1]"], "I_P[2]": y0["I_P[2]"],
+            "q[1]": y0[f"{q_in}[1]"], "q[2]": y0[f"{q_in}[2]"], "I_P[1]": y0[f"{I_in}[1]"], "I_P[2]": y0[f"{I_in}[2]"],
             "q_d[1]": float(qd0[0]), "q_d[2]": float(qd0[1]),
             "q_d_dot[1]": float(qdd0[0]), "q_d_dot[2]": float(qdd0[1])}))
         fmi_call(C, C.function_name("exit_initialization"), C.exit_initialization_mode)

@@ -42,6 +42,7 @@ class CasePlan:
     coupling: str = "gauss-seidel"   # a name of harness.coupling.SCHEMES
     loop: str = "c"                  # "c": the scheme's C kernel; "python": its reference loop
     step: dict[str, Any] = field(default_factory=dict)   # the scenario's step table, for the scheme
+    drive: dict[str, Any] = field(default_factory=dict)  # the scenario's drive table ({}: the ideal loop)
     # filled in by the scheme's step policy (Scheme.plan)
     h: float = 0.0
     h_lim: float = 0.0
@@ -51,6 +52,11 @@ class CasePlan:
     step_note: str = ""
     warnings: list[str] = field(default_factory=list)
     options: dict[str, Any] = field(default_factory=dict)  # the scheme's own, from its step policy
+
+    @property
+    def sample_period(self) -> float | None:
+        """The drive's sample period (the explicit schemes' step), or None."""
+        return self.drive.get("sample_period_s")
 
     def make_trajectory(self) -> trajmod.Trajectory:
         base = Path(self.trajectory_base) if self.trajectory_base else None
