@@ -10,8 +10,15 @@ gamma_0 also keeps (39) for the scenario's betas (beta > sqrt(5 / gamma_0)); bet
 gain. The output is a JSON object {controller parameter: value}, a scenario's "controller" table
 as it is.
 
+With --for-drive: instead, for the scenario's drive (its "drive" table: sample period and
+delay), the gains gamma_s1..4, gamma_e1..5 and gamma_I1..5 all scaled by the largest factor
+s <= 1 with which the sampled current loop is stable with a margin: the drive's period at most
+--drive-fraction (0.5) of the controller's h_lim_hat at every beta (harness/coupling/limits.py's
+law on the nominal motor, the FMU's own). Such gains trade Theorem 2's hypotheses for a loop the
+drive can run; the run says how well it tracks.
+
 With --run OUT: the scenario with those gains into OUT/designed (checks with
---require-guarantee), the scenario as given into OUT/given (or --baseline: an existing results
+--require-guarantee, not with --for-drive), the scenario as given into OUT/given (or --baseline: an existing results
 folder of it), and OUT/comparison.md comparing the two designs (also appended to the designed
 run's report.md). The exit status is the designed run's.
 """
@@ -71,6 +78,49 @@ def design_gains(inputs: dict[str, Any], margin: float = MARGIN) -> tuple[dict[s
         strict = g == "gamma_0" and given <= 5.0 / min(inputs["betas"]) ** 2
         gains[g] = given if given >= need[g] and not strict else (1 + margin) * need[g]
     return gains, rows
+
+
+DRIVE_FRACTION = 0.5
+SCALED_GAINS = tuple(f"gamma_s{i}" for i in range(1, 5)) + tuple(f"gamma_e{i}" for i in range(1, 6)) + \
+    tuple(f"gamma_I{i}" for i in range(1, 6))
+
+
+def h_lim_hat(controller: dict[str, float], beta: float, delay: int, scale: float = 1.0) -> float:
+    """The controller FMU's h_lim_hat for these parameters, the gains of SCALED_GAINS x scale."""
+    from harness.coupling.limits import h_limit
+    from harness.paper.oya_reference import GE_NAMES, GI_NAMES, GS_NAMES, gains_29
+    c = controller
+    L = [c["L_hat[1]"], c["L_hat[2]"]]
+    rho_l = c.get("rho_l", 0.0) or max(L)
+    _, _, g_I = gains_29(beta, c["gamma_0"], [scale * c[n] for n in GS_NAMES], [scale * c[n] for n in GE_NAMES],
+                         [scale * c[n] for n in GI_NAMES], rho_l)
+    h = h_limit(L, [c["R_hat[1]"], c["R_hat[2]"]], g_I)
+    return h / 2 if delay else h
+
+
+def drive_gains(inputs: dict[str, Any], period: float, delay: int,
+                fraction: float = DRIVE_FRACTION) -> tuple[float, dict[str, float]]:
+    """(s, gains): the largest s <= 1 (to 1e-9 relative) with period <= fraction h_lim_hat at every
+    beta when SCALED_GAINS are scaled by s, and the scaled gains. gamma_I is not monotone in s (its
+    term gamma_I5 / gamma_s^2 grows as s falls): a grid from 1 down to 1e-6 finds the first scale
+    that fits, a bisection the edge above it."""
+    c = inputs["controller"]
+
+    def fits(s: float) -> bool:
+        return all(period <= fraction * h_lim_hat(c, b, delay, s) for b in inputs["betas"])
+    grid = np.geomspace(1.0, 1e-6, 601)
+    ok = [k for k, g in enumerate(grid) if fits(float(g))]
+    if not ok:
+        raise ValueError(f"no scale of the gains in [1e-6, 1] makes the sampled loop stable at {period:g} s")
+    k = ok[0]
+    s = float(grid[k])
+    if k > 0:
+        lo, hi = s, float(grid[k - 1])
+        while hi / lo > 1.0 + 1e-9:
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+        s = lo
+    return s, {g: s * float(c[g]) for g in SCALED_GAINS}
 
 
 def check_design(inputs: dict[str, Any], gains: dict[str, float]) -> list[dict[str, Any]]:
@@ -136,6 +186,11 @@ def add_parser(sub: Any, debug_default: Any) -> None:
     sp.add_argument("-o", "--out", metavar="GAINS.json", required=True, help="the gains to write")
     sp.add_argument("--margin", type=float, default=MARGIN,
                     help=f"a gain that must change becomes its requirement x (1 + margin) (default {MARGIN})")
+    sp.add_argument("--for-drive", action="store_true",
+                    help="gains the scenario's drive can run: gamma_s, gamma_e, gamma_I scaled down until its sample "
+                         "period is at most --drive-fraction of h_lim_hat (Theorem 2's hypotheses then fail)")
+    sp.add_argument("--drive-fraction", type=float, default=DRIVE_FRACTION,
+                    help=f"with --for-drive: the period as a fraction of h_lim_hat (default {DRIVE_FRACTION})")
     sp.add_argument("--run", metavar="OUT", help="then run the scenario with these gains and as given, and compare")
     sp.add_argument("--baseline", metavar="DIR", help="with --run: an existing results folder of the given design")
     sp.add_argument("--coupling", choices=coupling.NAMES, help="with --run: coupling scheme")
@@ -166,6 +221,8 @@ def cli_main(args: Any, harness_main: Callable[[list[str]], int]) -> int:
     check_fmus(args.plant, args.controller)
     scen = load_scenario(Path(args.scenario) if args.scenario else PAPER_SCENARIO)
     inputs = scenario_inputs(scen, args.plant, args.controller)
+    if getattr(args, "for_drive", False):
+        return drive_main(args, scen, inputs, harness_main)
     gains, given_rows = design_gains(inputs, args.margin)
     rows = check_design(inputs, gains)
     bad = [r for r in rows if not r["holds"]]
@@ -200,6 +257,60 @@ def cli_main(args: Any, harness_main: Callable[[list[str]], int]) -> int:
     except Exception as exc:  # noqa: BLE001 (a failed run: its own message is above)
         print(f"harness: no comparison: {exc}")
         return rc or 1
+    return compared(run_dir, base, text, rc)
+
+
+def write_gains(out: Path, gains: dict[str, float]) -> None:
+    from harness.output.results import atomic_write_text
+    from harness.system.errors import InputError
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
+    atomic_write_text(out, json.dumps(gains, indent=1) + "\n")
+
+
+def drive_main(args: Any, scen: Any, inputs: dict[str, Any], harness_main: Callable[[list[str]], int]) -> int:
+    """--for-drive: the gains scaled for the scenario's drive, written (and with --run, run and compared)."""
+    from harness.output.results import read_results
+    from harness.system.errors import InputError
+    drive = scen.data.get("drive", {})
+    if "sample_period_s" not in drive:
+        raise InputError(f"{scen.source}: --for-drive needs a drive.sample_period_s in the scenario")
+    if not (0 < args.drive_fraction <= 1):
+        raise InputError(f"--drive-fraction: expected a number in (0, 1], got {args.drive_fraction!r}")
+    period, delay = float(drive["sample_period_s"]), int(drive.get("delay_samples", 0))
+    try:
+        s, gains = drive_gains(inputs, period, delay, args.drive_fraction)
+    except ValueError as exc:
+        raise InputError(f"{scen.source}: {exc}") from None
+    out = Path(args.out)
+    write_gains(out, gains)
+    worst = min(h_lim_hat(inputs["controller"], b, delay, s) for b in inputs["betas"])
+    print(f"scenario {scen.name}: gamma_s1..4, gamma_e1..5, gamma_I1..5 x {s:.6g}: h_lim_hat = {worst:.4g} s "
+          f"(the drive's period {period:g} s is {period / worst:.3g} of it{', one-sample delay' if delay else ''}); "
+          f"Theorem 2's hypotheses are not checked for them")
+    print(f"{out}: the gains (a scenario's \"controller\" table)")
+    if not args.run:
+        return 0
+    run_dir = Path(args.run)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    data = scen.to_dict()
+    designed = {**data, "name": f"{data['name']}-for-drive", "controller": {**data["controller"], **gains}}
+    rc = _run(designed, run_dir / "designed.json", run_dir / "designed", args, False, harness_main)
+    base = Path(args.baseline) if args.baseline else run_dir / "given"
+    if not args.baseline:
+        _run(data, run_dir / "given.json", base, args, False, harness_main)
+    try:
+        text = comparison_md(read_results(base), read_results(run_dir / "designed"), gains, 0.0)
+    except Exception as exc:  # noqa: BLE001 (a failed run: its own message is above)
+        print(f"harness: no comparison: {exc}")
+        return rc or 1
+    return compared(run_dir, base, text, rc)
+
+
+def compared(run_dir: Path, base: Path, text: str, rc: int) -> int:
+    from harness.output.results import atomic_write_text
     atomic_write_text(run_dir / "comparison.md", text)
     rep = run_dir / "designed" / "report.md"
     if rep.is_file():
