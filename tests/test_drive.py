@@ -360,3 +360,28 @@ def test_a_plain_fmpy_loop_with_strict_step_gets_an_error(fmi: int, tmp_path: Pa
     logged, ok = plain_fmpy_pair(fmi, tmp_path, strict=True)
     assert ok == [False]
     assert any("strict_step = 1" in m and "refused" in m for m in logged)
+
+
+def test_controller_state_keeps_the_delay_and_the_warning(fmi: int, made: list[Fmu]) -> None:
+    f = instance("controller", fmi, made, {"delay_samples": 1, "u_max": 1e5}, REST)
+    h = 5e-5   # above h_lim_hat: the warning is part of what the state restores
+    seq = [MOVE, REST] * 4
+    controller_outputs(f, seq[:3], h)
+    state = f.get_fmu_state()
+    n_warn = len(f.messages(1))
+    first = [r for r in controller_outputs_from(f, seq[3:], h, 3 * h)]
+    f.set_fmu_state(state)
+    again = [r for r in controller_outputs_from(f, seq[3:], h, 3 * h)]
+    f.free_fmu_state(state)
+    assert np.array(first).tobytes() == np.array(again).tobytes()
+    assert n_warn == 1 and len(f.messages(1)) == 1   # warned at the first step, not again after the restore
+
+
+def controller_outputs_from(f: Fmu, steps: list[dict[str, float]], h: float, t: float) -> list[list[float]]:
+    out = []
+    for inputs in steps:
+        f.set(inputs)
+        out.append(f.get(["u_P[1]", "u_P[2]", "int_s_hat[1]", "int_s_hat[2]", "s_hat[1]"]))
+        f.do_step(t, h)
+        t += h
+    return out
