@@ -130,7 +130,11 @@ def test_without_a_limit_the_loop_diverges_after_the_warning(tmp_path: Path) -> 
     assert "h_lim_hat" in msg   # the controller's own warning travels with the failure
 
 
-def test_scaled_gains_track_on_profile_a(tmp_path: Path) -> None:
+def test_profile_a(tmp_path: Path) -> None:
+    """The paper's gains chatter at the limit (the controller warns); gains x 0.1 track."""
+    paper = case_run.simulate(plan_of(tmp_path, profile()))
+    assert paper.summary["saturated_fraction"] > 0.9
+    assert any("h_lim_hat" in w for w in paper.summary["warnings"])
     sim = case_run.simulate(plan_of(tmp_path, {**profile(), "controller": SCALED}))
     assert sim.summary["extrema"]["q_tilde_norm_T_deg"] <= 0.15
     assert sim.summary["saturated_fraction"] <= 0.01
