@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import math
 import platform
 import shutil
 import zipfile
@@ -74,12 +75,29 @@ def packaged_experiment(path: Path, ident: str) -> tuple[list[str], np.ndarray, 
     return in_names[1:], table, out_names[1:]
 
 
+def grid(stop: float, step: float, variable_step: bool) -> list[float]:
+    """The communication points after 0: k step while below the stop time, then the stop time
+    itself when the step does not divide it and the FMU can take a shorter last step (FMPy's
+    simulate_fmu takes the same points)."""
+    points: list[float] = []
+    t, k = 0.0, 0
+    while not (t > stop or math.isclose(t, stop)):
+        nxt = (k + 1) * step
+        if nxt > stop and not math.isclose(nxt, stop):
+            if not variable_step:
+                break
+            nxt = stop
+        points.append(nxt)
+        t, k = nxt, k + 1
+    return points
+
+
 def simulate(path: Path, in_names: list[str], table: np.ndarray, out_names: list[str], stop: float,
              step: float) -> np.ndarray:
-    """Rows (time, outputs...) of the fixed-step experiment, t_k = k step (k = 0 .. n)."""
+    """Rows (time, outputs...) of the fixed-step experiment, at 0 and every point of grid()."""
     f = fmu_mod.load(path, "crosscheck")
     try:
-        n = int(round(stop / step))
+        points = grid(stop, step, bool(f.model_description.coSimulation.canHandleVariableCommunicationStepSize))
         in_vrs, out_vrs = f.vrs(in_names), f.vrs(out_names)
 
         def inputs_at(t: float) -> list[float]:
@@ -91,9 +109,8 @@ def simulate(path: Path, in_names: list[str], table: np.ndarray, out_names: list
         f.exit_initialization_mode()
         rows = [[0.0, *f.get_real(out_vrs)]]
         t = 0.0
-        for k in range(n):
+        for t_next in points:
             f.set_real(in_vrs, inputs_at(t))
-            t_next = (k + 1) * step
             f.do_step(t, t_next - t)
             t = t_next
             rows.append([t, *f.get_real(out_vrs)])
@@ -124,7 +141,8 @@ def readme(md: Any, ident: str, kind: str, in_names: list[str], out_names: list[
             f"Exported by {TOOL} {md.version} ({md.generationTool}).\n\n"
             f"## The reference result\n\n"
             f"- Experiment: the FMU's DefaultExperiment, 0 to {stop!r} s with the fixed communication step "
-            f"{step!r} s (`{ident}_ref.opt`); every parameter at its start value.\n"
+            f"{step!r} s (a last, shorter step ends at the stop time where the step does not divide it; "
+            f"`{ident}_ref.opt`); every parameter at its start value.\n"
             f"- Inputs: {', '.join(in_names)} from `{ident}_in.csv`, linear between its rows, set before each "
             f"step; any other input keeps its start value.\n"
             f"- Outputs in `{ident}_ref.csv`: {', '.join(out_names)}, read after each step (the first row after "
@@ -150,6 +168,7 @@ def export(path: Path, kind: str, other: str, out: Path) -> Path:
     stop, step = float(exp.stopTime), float(exp.stepSize)
     in_names, table, out_names = packaged_experiment(path, ident)
     rows = simulate(path, in_names, table, out_names, stop, step)
+    stop = float(rows[-1, 0])   # the last communication point (the stop time, or the last whole step)
     folder = out / "fmus" / f"{fmi}.0" / "cs" / platform_folder(fmi) / TOOL / str(md.version) / ident
     folder.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(path, folder / f"{ident}.fmu")
