@@ -34,13 +34,13 @@ dist/oya_controller.fmu). It couples the two FMUs with fmpy, FMI 2.0 by default 
 reproduces the paper's Section IV, and checks the paper's guarantees (error bound (40), Remark 2, Corollary 1, (39),
 agreement with an independent monolithic solution)."""
 
-EPILOG = """\
-commands:
+COMMANDS = """\
+commands (python -m harness COMMAND --help for each one's options):
   paper     the whole of Section IV (harness/scenarios/paper.json: 3 initial errors x
             beta in {2, 4, 10}, T = 5 s) into results/paper/, then the checks, the plots and
             results/paper/report.md (and checks.json). With the explicit coupling beta = 10
-            needs ~1.3e7 steps of 0.39 us per case; --coupling newton takes about 1/5 of
-            its time (README, Performance).
+            needs ~1.3e7 steps of 0.39 us per case; --coupling newton is much faster
+            (python -m harness bench measures both).
   main      the same as paper (what ./build.sh run calls).
   run       any scenario file (JSON or TOML; see harness/execution/scenario.py for every key) into
             results/<scenario name>/ or -o OUT, then the checks, plots and report.
@@ -51,23 +51,26 @@ commands:
   ssp       one case as an SSP 1.0 archive with both FMUs and every parameter value.
   campaign  a robustness campaign: the spec's uncertainty set (payload, parameters, initial
             errors) sampled, every run on Dask (a local cluster or --scheduler), resumable;
-            samples.csv, the worst case, report.md (python -m harness campaign -h).
+            samples.csv, the worst case, report.md.
   design    the smallest gains that satisfy Theorem 2's hypotheses (35)-(38) for a scenario
             under every reading of the text, as a "controller" table (-o gains.json); with
-            --run OUT, the scenario run with them and with its own gains, compared.
+            --run OUT, the scenario run with them and with its own gains, compared."""
 
+SCHEMES = """\
 coupling schemes (--coupling): gauss-seidel (default, explicit, h <= h_lim), jacobi (libcosim's,
 h <= about h_lim/2), newton (strong coupling with rollback, error-controlled macro steps:
---rtol, --atol).
+--rtol, --atol)."""
 
+EXAMPLES = """\
 examples:
   python -m harness paper                        # everything (the explicit master)
-  python -m harness paper --coupling newton      # the same with the Newton master, about 5x faster
+  python -m harness paper --coupling newton      # the same with the Newton master, much faster
   python -m harness paper --T 0.2 -o /tmp/quick  # a quick look: first 0.2 s only
   python -m harness paper --fmi 3                # the same with the FMI 3.0 FMUs (bitwise the same CSVs)
   python -m harness run my.json --betas 2,4 --cases zero
-  python -m harness check results/paper
+  python -m harness check results/paper"""
 
+EXIT_RUN = """\
 exit status:
   0  every check passed (the observed ones; with --require-guarantee Theorem 2's hypotheses
      (35)-(38) too)
@@ -77,6 +80,16 @@ exit status:
      folder; one line on stderr says what and where
   130 interrupted (Ctrl-C): the cases that finished are named, no summary.json is written"""
 
+EXIT_CHECK = """\
+exit status:
+  0  every check passed (the observed ones; with --require-guarantee Theorem 2's hypotheses
+     (35)-(38) too)
+  1  a check failed or the checks are unavailable
+  2  bad input: not a results folder (no summary.json), or a corrupt one"""
+
+EPILOG = "\n\n".join((COMMANDS, SCHEMES, EXAMPLES, EXIT_RUN))   # python -m harness --help
+RUN_EPILOG = "\n\n".join((SCHEMES, EXAMPLES, EXIT_RUN))         # run, paper, main
+
 
 REQUIRE_HELP = ("exit 1 also when Theorem 2's hypotheses (35)-(38) fail (by default the observed checks "
                 "alone decide the exit status)")
@@ -84,7 +97,7 @@ REQUIRE_HELP = ("exit 1 also when Theorem 2's hypotheses (35)-(38) fail (by defa
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2
-        sys.stderr.write(f"harness: error: {message} (see python -m harness --help)\n")
+        sys.stderr.write(f"harness: error: {message} (see {self.prog} --help)\n")
         raise SystemExit(EXIT_BAD_INPUT)
 
 
@@ -166,18 +179,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("run", help="run a scenario file, then check, plot, report",
                         description="Run every case of a scenario file, then the checks, plots and report.",
-                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=RUN_EPILOG)
     sp.add_argument("scenario", help="scenario file (.json or .toml)")
     run_options(sp, "results/<scenario name>")
     for name, text in (("paper", "the paper's Section IV into results/paper, then check, plot, report"),
                        ("main", "the same as paper (./build.sh run)")):
         sp = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
-                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=RUN_EPILOG)
         run_options(sp, "results/paper")
     for name, text in (("check", "run the checks on a results folder (read-only)"),
                        ("report", "checks, plots and report.md of a results folder again")):
         sp = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
-                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EXIT_CHECK)
         sp.add_argument("results", help="results folder (with summary.json)")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks")
         sp.add_argument("--require-guarantee", action="store_true", help=REQUIRE_HELP)
@@ -484,6 +497,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from harness.tools import bench
         try:
             return bench.main(argv[1:])
+        except SystemExit as exc:   # its --help, or a bad option (argparse's exit 2)
+            return int(exc.code or 0)
         except (MasterError, ValueError, OSError) as exc:
             sys.stderr.write(f"harness: error: {exc}\n")
             return EXIT_BAD_INPUT

@@ -77,6 +77,30 @@ def test_help_explains_commands_and_exit_status(capsys):
     assert rc == 0 and "--allow-unstable-step" in out and "--plant" in out
 
 
+COMMANDS = ("paper", "main", "run", "check", "report", "bench", "ssp", "campaign", "design")
+
+
+def test_the_command_list_is_in_the_top_level_help_only(capsys):
+    """python -m harness --help lists every command; a command's own --help gives its options,
+    not the whole list again."""
+    rc, top, _ = run(capsys, "--help")
+    assert rc == 0
+    listed = [ln.split()[0] for ln in top.split("commands (")[1].split("\n\n")[0].splitlines()[1:]
+              if ln.startswith("  ") and not ln.startswith("   ")]
+    assert sorted(listed) == sorted(COMMANDS)
+    for cmd in COMMANDS:
+        rc, out, _ = run(capsys, cmd, "--help")
+        assert rc == 0 and f"usage: python -m harness {cmd}" in out, cmd
+        others = [c for c in COMMANDS if c != cmd and any(ln.startswith(f"  {c} ") for ln in out.splitlines())]
+        assert not others, f"{cmd} --help lists the commands {others}"
+        assert "commands (" not in out, cmd
+
+
+def test_a_bad_option_of_a_command_points_to_that_commands_help(capsys):
+    rc, _, err = run(capsys, "check", "--checks-workers", "zero", "x")
+    assert rc == 2 and "(see python -m harness check --help)" in one_line(err)
+
+
 def test_bad_option_is_one_line_exit_2(capsys):
     rc, _, err = run(capsys, "paper", "--betas", "two")
     assert rc == 2 and "--betas" in one_line(err)

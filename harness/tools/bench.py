@@ -1,5 +1,5 @@
 """``python -m harness bench``: the cost per communication step of several masters on the RLED
-pair, and the FMUs' own compute (issue 5).
+pair, and the FMUs' own compute.
 
 Setup: the paper's case "caption" at beta = 2, h = 0.5 h_lim rounded DOWN to whole nanoseconds
 (libcosim's clock is an integer number of ns; every master gets the same h), N steps (default
@@ -581,16 +581,17 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m harness bench", description=__doc__.split("\n\n")[0])
     p.add_argument("-o", "--out", default=str(DEFAULT_OUT), help="JSON output (default: results/bench.json)")
-    p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition")
-    p.add_argument("--reps", type=int, default=5, help="repetitions per master (at least 5 for the issue)")
-    p.add_argument("--beta", type=float, default=2.0)
+    p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition (default 200000)")
+    p.add_argument("--reps", type=int, default=5, help="repetitions per master (default 5)")
+    p.add_argument("--beta", type=float, default=2.0, help="beta of the benchmarked case (default 2)")
     p.add_argument("--fmi", type=int, choices=sorted(paths.DEFAULT_FMUS), default=2,
                    help="the FMI version of the FMUs benchmarked (dist/*.fmu or dist/*_fmi3.fmu; default 2)")
     p.add_argument("--only", help=f"comma-separated subset of "
                                   f"{', '.join(MASTERS + tuple(END_TO_END) + ('newton_convergence',))}, campaign "
                                   "(the campaign engine: harness/tools/campaign_bench.py; not in the default run)")
-    p.add_argument("--paper-runs", type=int, default=3, help="runs of each end-to-end paper (0: none)")
-    p.add_argument("--dostep-calls", type=int, default=1_000_000)
+    p.add_argument("--paper-runs", type=int, default=3, help="runs of each end-to-end paper (default 3; 0: none)")
+    p.add_argument("--dostep-calls", type=int, default=1_000_000,
+                   help="DoStep calls of each FMU in the FMU compute timing (default 1000000)")
     p.add_argument("--campaign-samples", type=int, default=100,
                    help="samples (x 2 betas) of the campaign engine's scaling and overhead runs (--only campaign)")
     p.add_argument("--campaign-full", type=int, default=1000,
