@@ -422,6 +422,38 @@ def remove_temp(out: Path) -> None:
             pass
 
 
+def print_plans(scen: Any, plans: list, fmus: dict[str, Any], jobs: int, cores: int, out: Path) -> None:
+    """The run's header: what each case will do. A fixed-step scheme's steps are known now; a
+    variable-step one's are not (its h is a cap; the steps taken are printed per case when it
+    ends)."""
+    fixed = [coupling.scheme(p.coupling).fixed_steps for p in plans]
+    if all(fixed):
+        steps = f"{sum(p.n_steps for p in plans):,} steps"
+    else:
+        steps = ("variable steps (the steps taken are printed per case when it ends)" if not any(fixed)
+                 else f"{sum(p.n_steps for p, f in zip(plans, fixed) if f):,} fixed steps and variable ones")
+    print(f"scenario {scen.name} ({scen.source}): {len(plans)} case(s), T = {scen.T:g} s, {steps}, "
+          f"{jobs} worker(s) on {cores} core(s) -> {out}")
+    print("FMUs: " + ", ".join(f"{k} FMI {f['fmiVersion']} ({f['path']})" for k, f in fmus.items() if k != "order"))
+    notes = list(dict.fromkeys(p.step_note for p in plans))
+    if len(notes) == 1:   # the same for every case (e.g. the Newton master's): once
+        print(f"step: {notes[0]}")
+    for p, f in zip(plans, fixed):
+        step = (f"h = {p.h * 1e6:8.4f} us  steps = {p.n_steps:,}" if f
+                else f"h <= {p.h * 1e6:g} us (a cap: the steps taken are printed when the case ends)")
+        print(f"  {p.name:<20} beta = {p.beta:<5g} h_lim = {p.h_lim * 1e6:8.4f} us  {step}"
+              + (f"  ({p.step_note})" if len(notes) > 1 else ""))
+    sys.stdout.flush()
+
+
+def steps_taken(s: dict[str, Any]) -> str:
+    """'N steps' of a finished case ('N macro steps (k rejected)' for a variable-step scheme)."""
+    if coupling.scheme(s["coupling"]).fixed_steps:
+        return f"{int(s['n_steps']):,} steps"
+    rej = int((s.get("counts") or {}).get("rejections", 0))
+    return f"{int(s['n_steps']):,} macro steps" + (f" ({rej:,} rejected)" if rej else "")
+
+
 def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: str | None) -> int:
     from harness.system import pair
     from harness.execution import planning
@@ -451,14 +483,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     cores = available_cores()
     jobs = args.jobs or cores
     jobs = max(1, min(jobs, len(plans)))
-    total = sum(p.n_steps for p in plans)
-    print(f"scenario {scen.name} ({scen.source}): {len(plans)} case(s), T = {scen.T:g} s, {total:,} steps, "
-          f"{jobs} worker(s) on {cores} core(s) -> {out}")
-    print("FMUs: " + ", ".join(f"{k} FMI {f['fmiVersion']} ({f['path']})" for k, f in fmus.items() if k != "order"))
-    for p in plans:
-        print(f"  {p.name:<20} beta = {p.beta:<5g} h_lim = {p.h_lim * 1e6:8.4f} us  h = {p.h * 1e6:8.4f} us "
-              f"({p.step_note})  steps = {p.n_steps:,}")
-    sys.stdout.flush()
+    print_plans(scen, plans, fmus, jobs, cores, out)
     for msg in dict.fromkeys(w for p in plans for w in p.warnings):
         sys.stderr.write(f"harness: warning: {msg}\n")
     t0 = time.perf_counter()
@@ -479,8 +504,9 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
         ex = s["extrema"]
         print(f"  {s['name']:<20} max ||q_tilde|| = {ex['max_q_tilde_norm_deg']:8.4f} deg at t = "
               f"{ex['t_max_q_tilde_norm']:.4g} s, ||q_tilde(T)|| = {ex['q_tilde_norm_T_deg']:.4g} deg, "
-              f"{s['wall_s']:.1f} s ({s['us_per_step']:.2f} us/step)")
-    print(f"co-simulation wall time: {wall:.1f} s ({len(plans)} cases, {total:,} steps, {jobs} worker(s))")
+              f"{steps_taken(s)}, {s['wall_s']:.1f} s ({s['us_per_step']:.2f} us/step)")
+    taken = sum(int(s["n_steps"]) for s in summaries)
+    print(f"co-simulation wall time: {wall:.1f} s ({len(plans)} cases, {taken:,} steps taken, {jobs} worker(s))")
     sys.stdout.flush()
     if args.no_check:
         return EXIT_OK

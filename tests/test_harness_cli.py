@@ -178,6 +178,30 @@ def test_paper_run_end_to_end_exit_0(tmp_path, capsys, monkeypatch):
     assert doc["all_pass"] is True and [c["name"] for c in doc["checks"]]
 
 
+def test_the_console_gives_the_steps_taken_not_the_newton_step_cap(tmp_path, capsys):
+    """A variable-step run's header cannot know its steps: it prints h as a cap, and each case's
+    line at the end gives the steps it took (summary.json's); a fixed-step run's header gives
+    its steps, which are the ones taken."""
+    out = tmp_path / "n"
+    rc, stdout, err = run(capsys, "paper", "--T", "0.05", "--betas", "2,4", "--cases", "caption", "--no-progress",
+                          "--coupling", "newton", "--no-check", "-o", str(out))
+    assert rc == 0, err
+    cases = json.loads((out / "summary.json").read_text())["cases"]
+    head = stdout.split("\n  caption_beta2")[0]
+    assert "steps = " not in stdout and "variable steps" in head
+    for c in cases:
+        plan_line, end_line = [ln for ln in stdout.splitlines() if ln.startswith(f"  {c['name']} ")]
+        assert f"h <= {c['h_max'] * 1e6:g} us (a cap" in plan_line
+        assert f", {c['n_steps']:,} macro steps" in end_line and c["n_steps"] > 10
+    assert f"{sum(c['n_steps'] for c in cases):,} steps taken" in stdout
+    out = tmp_path / "e"
+    rc, stdout, err = run(capsys, "paper", *SHORT, "--no-check", "-o", str(out))
+    assert rc == 0, err
+    (c,) = json.loads((out / "summary.json").read_text())["cases"]
+    assert f"1 case(s), T = 0.003 s, {c['n_steps']:,} steps," in stdout and f"steps = {c['n_steps']:,}" in stdout
+    assert f", {c['n_steps']:,} steps, " in stdout.splitlines()[-2]
+
+
 # ----------------------------------------------------------------------------------- bad inputs
 
 def test_step_above_the_limit_refused_with_both_numbers(tmp_path, capsys):
