@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+import markdown
 from harness import cli
 from harness.campaign import spec as spec_mod
 from harness.campaign import store
@@ -235,10 +236,53 @@ def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     got = rows(out)
     assert all(r["bound_ok"] in ("true", "false") and float(r["delta"]) >= 0 for r in got)
     wc = json.loads((out / "worst_case.json").read_text())["best"]
-    start = max(float(r["max_q_tilde_deg"]) for r in got if float(r["beta"]) == wc["beta"])
+    start = max(float(r[wc["metric"]]) for r in got if float(r["beta"]) == wc["beta"])
     assert wc["value"] >= start  # the search starts from the worst sample and keeps the best
+    markdown.assert_tables_well_formed((out / "report.md").read_text(), at_least=2)
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"] == 6 and s["worst_runs"][0]["status"] == "ok" and "thm2_default" in s["worst_runs"][0]
+
+
+WORST_SPEC = """base = "paper"
+samples = 8
+seed = 7
+method = "sobol"
+betas = [10]
+T = 2.0
+[plant]
+m_e = { uniform = [1.0, 3.0] }
+[case]
+q_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }
+[analysis]
+worst = 1
+[worst_case]
+starts = 1
+max_evals = 8
+"""
+
+
+def test_the_default_worst_case_search_looks_past_the_initial_error(tmp_path):
+    """On a box where the largest initial error is not the largest error at T (beta = 10 has
+    forgotten q_tilde(0) by T = 2 s), the default search maximises ||q_tilde(T)||: it starts from
+    the sample worst at T and ends at least as bad as every sample. Maximising max ||q_tilde||
+    (= ||q_tilde(0)|| here) it started from the largest initial error and climbed to a larger one."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text(WORST_SPEC)
+    out = tmp_path / "out"
+    r = campaign(spec, out, "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    got = rows(out)
+    by_q0 = max(got, key=lambda r: float(r["max_q_tilde_deg"]))     # the largest initial error
+    by_T = max(got, key=lambda r: float(r["q_tilde_T_deg"]))
+    assert by_q0["sample"] != by_T["sample"], "the spec no longer separates the two objectives"
+    doc = json.loads((out / "worst_case.json").read_text())
+    assert doc["metric"] == "q_tilde_T_deg"
+    best = doc["best"]
+    assert best["start_sample"] == int(by_T["sample"])
+    assert best["record"]["q_tilde_T_deg"] >= float(by_T["q_tilde_T_deg"]) > float(by_q0["q_tilde_T_deg"])
+    rep = (out / "report.md").read_text()
+    assert "maximising ||q_tilde(T)|| (`q_tilde_T_deg`" in rep and "by ||q_tilde(T)||" in rep
+    markdown.assert_tables_well_formed(rep, at_least=2)
 
 
 def _twice(x: int, shared: int) -> int:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import markdown
 from harness import cli
 from harness.paper import theorem2
 from harness.tools import design
@@ -89,3 +90,10 @@ def test_require_guarantee_exits_0_with_the_design_and_1_with_the_papers(tmp_pat
     bound_row = next(c for c in doc["checks"] if c["name"] == "bound (40)")
     assert bound_row["detail"].startswith("observed on these runs, not guaranteed")
     assert np.isfinite([r["required"] for r in hyp["rows"]]).all()
+    # every report's tables are tables: the run reports' and the comparison of the two designs
+    from harness.output.results import read_results
+    for rep in (paper / "report.md", ours / "report.md"):
+        markdown.assert_tables_well_formed(rep.read_text(), at_least=5)
+    text = design.comparison_md(read_results(paper), read_results(ours), gains, design.MARGIN)
+    tabs = markdown.assert_tables_well_formed(text, at_least=3)
+    assert "max \\|\\|q_tilde\\|\\| given [deg]" in tabs[2][0]

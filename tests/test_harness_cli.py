@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import markdown
 from harness import cli
 from harness.system import paths
 from harness.output.results import read_results
@@ -51,7 +52,8 @@ def fake_checks(monkeypatch, passed: bool, with_bound: bool = False) -> types.Mo
     def run_checks(results, workers=1):  # noqa: ANN001
         rows = [{"case": c.name, "beta": c.beta, "eps_q": 12.5, "V0": 0.1, "delta_beta": 0.02} for c in results.cases]
         curves = {"bound": {c.name: np.full(len(c.data["t"]), 1.0) for c in results.cases}} if with_bound else {}
-        return [FakeCheck("preconditions (39)", True, "beta >= 2", [{"beta": 2.0, "holds": True}]),
+        return [FakeCheck("preconditions (39)", True, "beta >= 2 and ||q_tilde|| | |u_P| fine",
+                          [{"beta": 2.0, "holds": True, "max |x| [V]": "a | b"}]),
                 FakeCheck("bound (40)", passed, "delta serves every beta", rows, curves)]
 
     mod.run_checks = run_checks
@@ -161,6 +163,8 @@ def test_report_renders_the_checks_and_plots(results_dir, tmp_path, capsys, monk
     assert "**FAIL**: 1 of 2 checks pass" in rep
     assert "| bound (40) | **FAIL** |" in rep and "eps_q" in rep and "delta_beta" in rep
     assert "| caption_beta2 | 2 |" in rep and "h_lim [us]" in rep and "Wall time" in rep
+    tabs = markdown.assert_tables_well_formed(rep, at_least=4)   # a pipe in a cell is escaped
+    assert any("max \\|x\\| [V]" in head for head, _ in tabs)
     for f in ("fig3_trajectory.svg", "q_tilde_caption.svg", "bound_caption.svg", "inputs_caption.svg"):
         assert (out / f).is_file() and f"]({f})" in rep
         ET.fromstring((out / f).read_bytes())   # well-formed XML

@@ -22,6 +22,9 @@ SPEC (TOML or JSON; every key in harness/campaign/spec.py), e.g.:
   "R[1]" = { relative = 0.2 }
   [case]
   q_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }
+  [worst_case]              # the local search of the box after the samples
+  metric = "q_tilde_T_deg"  # its objective: ||q_tilde(T)|| (default; max ||q_tilde|| would be
+                            # the initial error), or max_q_tilde_deg, peak_u_P_V, peak_I_P_A
 
 OUT: campaign.json, runs/ (one file per finished run), samples.csv, worst_case.json,
 summary.json, report.md and its figures. Rerunning the same command (or --resume) on the same

@@ -15,12 +15,18 @@ from typing import Any
 import numpy as np
 
 from harness.campaign.spec import METRICS, Spec
+from harness.output.report import md_table
 from harness.output.results import atomic_write_text, remove_files
 from harness.output.svg import Figure
 from harness.system.layout import COLUMNS
 
 LABELS = {"max_q_tilde_deg": "max ||q_tilde|| [deg]", "q_tilde_T_deg": "||q_tilde(T)|| [deg]",
           "peak_u_P_V": "peak |u_P| [V]", "peak_I_P_A": "peak |I_P| [A]"}
+OBJECTIVE = {"q_tilde_T_deg": "||q_tilde(T)|| (`q_tilde_T_deg`, the error at the horizon: the initial error "
+                              "excluded, the spec's default)",
+             "max_q_tilde_deg": "max ||q_tilde|| (`max_q_tilde_deg`: with an initial error this is "
+                                "||q_tilde(0)||, so the search finds the largest initial error)",
+             "peak_u_P_V": "peak |u_P| (`peak_u_P_V`)", "peak_I_P_A": "peak |I_P| (`peak_I_P_A`)"}
 LOG = {"peak_u_P_V", "peak_I_P_A", "q_tilde_T_deg"}
 FIGURES = ("histograms", "metrics_vs_parameters", "worst_runs")
 
@@ -138,6 +144,29 @@ def _g(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
 
 
+def stats_rows(st: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The main table: runs and each metric's min / median / max per beta (md_table escapes the
+    pipes of ||q_tilde|| and |u_P|)."""
+    rows = []
+    for r in st:
+        row = {k: r[k] for k in ("beta", "runs", "ok", "diverged", "failed")}
+        for m in METRICS:
+            row[f"{LABELS[m]} min / median / max"] = (" / ".join(_g(r[m][k]) for k in ("min", "median", "max"))
+                                                      if r[m] else "-")
+        rows.append(row)
+    return rows
+
+
+def worst_rows(worst: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    rows = []
+    for w in worst:
+        thm = ("holds" if w.get("thm2_default") else f"fails: {w.get('thm2_failing', '')}") if "thm2_default" in w else "-"
+        rows.append({"run": w["label"], "status": f"{w['status']} {w.get('reason', '')}".strip(),
+                     **{LABELS[m]: _g(w.get(m, "-")) for m in METRICS},
+                     "delta of (40)": _g(w.get("delta", "-")), "Theorem 2 (default reading)": thm})
+    return rows
+
+
 def write(out: Path, spec: Spec, records: list[dict[str, Any]], worst: list[dict[str, Any]],
           wc: dict[str, Any] | None) -> dict[str, Any]:
     """The figures, report.md; the summary's analysis fields."""
@@ -148,23 +177,14 @@ def write(out: Path, spec: Spec, records: list[dict[str, Any]], worst: list[dict
              f"{spec.samples} samples ({spec.method}, seed {spec.seed}) x betas {spec.betas}, {spec.coupling} coupling, "
              f"T = {spec.base['T']:g} s, base scenario `{spec.raw['base']}`.", "",
              "Sampled: " + (", ".join(f"`{d.column}` in [{d.lo:.6g}, {d.hi:.6g}]" for d in spec.dims) or "nothing"), "",
-             "| beta | runs | ok | diverged | failed | " + " | ".join(f"{LABELS[m]} min / median / max" for m in METRICS) + " |",
-             "|" + " --- |" * (5 + len(METRICS))]
-    for r in st:
-        cells = [" / ".join(_g(r[m][k]) for k in ("min", "median", "max")) if r[m] else "-" for m in METRICS]
-        lines.append(f"| {r['beta']:g} | {r['runs']} | {r['ok']} | {r['diverged']} | {r['failed']} | " + " | ".join(cells) + " |")
-    lines += ["", "## The worst runs (re-run)", "",
-              "| run | status | max \\|\\|q_tilde\\|\\| [deg] | \\|\\|q_tilde(T)\\|\\| [deg] | peak \\|u_P\\| [V] | "
-              "peak \\|I_P\\| [A] | delta of (40) | Theorem 2 (default reading) |", "|" + " --- |" * 8]
-    for w in worst:
-        thm = ("holds" if w.get("thm2_default") else f"fails: {w.get('thm2_failing', '')}") if "thm2_default" in w else "-"
-        lines.append(f"| {w['label']} | {w['status']} {w.get('reason', '')} | {_g(w.get('max_q_tilde_deg', '-'))} | "
-                     f"{_g(w.get('q_tilde_T_deg', '-'))} | {_g(w.get('peak_u_P_V', '-'))} | {_g(w.get('peak_I_P_A', '-'))} | "
-                     f"{_g(w.get('delta', '-'))} | {thm} |")
+             md_table(stats_rows(st)), "",
+             f"## The worst runs (re-run), by {LABELS[spec.worst_case['metric']]}", "",
+             md_table(worst_rows(worst)), ""]
     if wc and wc.get("best"):
         b = wc["best"]
         lines += ["", "## Worst case found", "",
-                  f"Nelder-Mead from the {len(wc['searches'])} worst sample(s), maximising `{wc['metric']}`: "
+                  f"Nelder-Mead from the {len(wc['searches'])} worst sample(s), maximising "
+                  f"{OBJECTIVE.get(wc['metric'], '`' + wc['metric'] + '`')}: "
                   f"{_g(b['value'])} at beta = {b['beta']:g} (the start had {_g(b['start_value'])}, "
                   f"{b['evaluations']} co-simulations):", ""]
         lines += [f"- `{c}` = {v!r}" for c, v in zip(spec.columns, b["values"])]

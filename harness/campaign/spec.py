@@ -18,7 +18,7 @@
     theorem2 = false        # per sample: Theorem 2's hypotheses (35)-(38) (~2 s a sample)
     worst = 3               # the worst runs re-run and drawn (their bound and hypotheses always computed)
     [worst_case]            # optional: the search of the box after the samples
-    metric = "max_q_tilde_deg"   # or q_tilde_T_deg, peak_u_P_V, peak_I_P_A
+    metric = "q_tilde_T_deg"     # ||q_tilde(T)|| (default), or max_q_tilde_deg, peak_u_P_V, peak_I_P_A
     starts = 2              # local searches (Nelder-Mead), from the worst samples
     max_evals = 40          # co-simulations per search (0: no search)
 
@@ -46,7 +46,10 @@ METRICS = ("max_q_tilde_deg", "q_tilde_T_deg", "peak_u_P_V", "peak_I_P_A")
 TOP_KEYS = {"base", "samples", "seed", "method", "betas", "T", "coupling", "plant", "controller", "case",
             "analysis", "worst_case"}
 ANALYSIS = {"bound": False, "theorem2": False, "worst": 3}
-WORST_CASE = {"metric": "max_q_tilde_deg", "starts": 2, "max_evals": 40}
+# the search's default objective: the error at the horizon. Not max ||q_tilde||: that is
+# ||q_tilde(0)|| whenever the initial error dominates, so its search only finds the corner of
+# the largest initial error, whatever the plant does after it.
+WORST_CASE = {"metric": "q_tilde_T_deg", "starts": 2, "max_evals": 40}
 MAX_SAMPLES = 10_000_000
 
 
