@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+import figures
 import markdown
 from harness import cli
 from harness.campaign import spec as spec_mod
@@ -239,6 +240,15 @@ def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     start = max(float(r[wc["metric"]]) for r in got if float(r["beta"]) == wc["beta"])
     assert wc["value"] >= start  # the search starts from the worst sample and keeps the best
     markdown.assert_tables_well_formed((out / "report.md").read_text(), at_least=2)
+    # figures: overlaps mix no colours (step outlines, hollow markers), the legend says which is which
+    for f in ("histograms.svg", "metrics_vs_parameters.svg", "worst_runs.svg"):
+        doc = (out / f).read_text()
+        figures.assert_every_line_visible(doc)
+        assert "fill-opacity" not in doc.replace('fill-opacity="0.8" stroke="#cccccc"', ""), f   # (legend frames)
+    hist = (out / "histograms.svg").read_text()
+    assert "beta = 2 (solid outline)" in hist and "beta = 10 (dashed outline)" in hist
+    assert "beta = 10 (squares)" in (out / "metrics_vs_parameters.svg").read_text()
+    assert 'class="left-edge"' in (out / "worst_runs.svg").read_text()   # t = 0 on the log time axis
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"] == 6 and s["worst_runs"][0]["status"] == "ok" and "thm2_default" in s["worst_runs"][0]
 

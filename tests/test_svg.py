@@ -237,3 +237,112 @@ def test_long_x_labels_get_fewer_ticks_rather_than_overlapping() -> None:
     fs = 10.0 * svg.PX_PER_PT
     for (xa, la), (xb, lb) in zip(below, below[1:]):
         assert xb - xa >= (len(la) + len(lb)) / 2 * svg.CHAR_EM * fs   # no overlap, by the width estimate
+
+
+# ------------------------------------------------------------------ what a reader can always see
+
+def _styles(doc: str) -> tuple[list[tuple[str, str | None, np.ndarray]], list[tuple[str, str | None]]]:
+    """(polylines as (stroke, dasharray, points), legend line samples as (stroke, dasharray))."""
+    root = ET.fromstring(doc)
+    lines = [(pl.get("stroke"), pl.get("stroke-dasharray"),
+              np.array([tuple(map(float, p.split(","))) for p in pl.get("points").split()]))
+             for pl in root.iter("{http://www.w3.org/2000/svg}polyline")]
+    legend = [(p.get("stroke"), p.get("stroke-dasharray")) for p in root.iter("{http://www.w3.org/2000/svg}path")
+              if p.get("d", "").count("h") == 1 and p.get("d", "").startswith("M") and p.get("stroke") != "black"
+              and "V" not in p.get("d", "")]
+    return lines, legend
+
+
+def test_a_line_lying_on_an_earlier_one_gets_a_dash_and_so_does_its_legend_entry() -> None:
+    fig = svg.Figure(6, 3)
+    ax = fig.subplots(1, 1)[0, 0]
+    t = np.linspace(0.0, 5.0, 500)
+    y = 4 * t * np.exp(-2 * t)
+    ax.plot(t, y, label="q_d_dot1")
+    ax.plot(t, y.copy(), label="q_d_dot2")       # the same curve (the trajectory's two joints)
+    ax.plot(t, y + 0.3, label="apart")           # well apart: stays solid
+    ax.legend()
+    lines, legend = _styles(fig.svg())
+    (c1, d1, _), (c2, d2, _), (c3, d3, _) = lines
+    assert d1 is None and d2 is not None and d3 is None
+    assert legend == [(c1, None), (c2, d2), (c3, None)]
+    # a dashed line on a dashed one gets another pattern
+    fig = svg.Figure(6, 3)
+    ax = fig.subplots(1, 1)[0, 0]
+    ax.plot(t, y, dashed=True)
+    ax.plot(t, y, dashed=True)
+    (_, d1, _), (_, d2, _) = _styles(fig.svg())[0]
+    assert d1 and d2 and d1 != d2
+
+
+def test_a_restyle_in_an_axes_without_legend_reaches_the_legend_of_another() -> None:
+    fig = svg.Figure(6, 5)
+    a, b = fig.subplots(2, 1, sharex=True)[:, 0]
+    t = np.linspace(0.0, 1.0, 300)
+    a.plot(t, t, label="run 1")
+    a.plot(t, 1 - t, label="run 2")
+    b.plot(t, t ** 2)
+    b.plot(t, t ** 2)                            # run 2 lies on run 1 in the lower axes only
+    a.legend()
+    lines, legend = _styles(fig.svg())
+    assert [d is None for _, d, _ in lines] == [True, False, True, False]
+    assert legend[0][1] is None and legend[1][1] == lines[3][1]
+
+
+def test_a_point_the_log_time_axis_cannot_show_is_a_marker_on_its_left_edge() -> None:
+    fig = svg.Figure(6, 3)
+    ax = fig.subplots(1, 1)[0, 0]
+    ax.set_xscale("log")
+    ax.set_yscale("symlog", linthresh=10.0)
+    t = np.array([0.0, 1e-6, 1e-5, 1e-3, 1.0])
+    ax.plot(t, [-5e7, -3485.0, -100.0, 5.0, 2.0], label="beta = 10")
+    ax.plot(t, [-5e7, -50.0, -10.0, 1.0, 2.0], label="beta = 2")     # the same u_P(0)
+    ax.edge_label = "t = 0 (on the left edge)"
+    ax.legend()
+    doc = fig.svg()
+    root = ET.fromstring(doc)
+    marks = [p for p in root.iter("{http://www.w3.org/2000/svg}path") if p.get("class") == "left-edge"]
+    assert len(marks) == 3   # one per line, and one in the legend
+    x0, y0, w, h = ax.box
+    ya, yb = ax.limits("y")
+    assert ya < ax.yscale.forward(np.array([-5e7]))[0]    # the autoscale covers u_P(0)
+    for p, colour in zip(marks[:2], svg.COLOURS):
+        xs, ys = zip(*[tuple(map(float, q.split())) for q in p.get("d")[1:-1].replace("L", "M").split("M")])
+        cx, cy = (min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2
+        assert cx == pytest.approx(x0, abs=0.01) and p.get("fill") == colour
+        assert ya + (y0 + h - cy) / h * (yb - ya) == pytest.approx(ax.yscale.forward(np.array([-5e7]))[0], abs=1e-3)
+    sizes = [max(map(float, p.get("d")[1:-1].replace("L", " ").split()[1::2])) for p in marks[:2]]   # lowest y
+    assert sizes[0] > sizes[1]   # equal values nest: the first line's marker around the second's
+    assert "t = 0 (on the left edge)" in [t.text for t in root.iter("{http://www.w3.org/2000/svg}text")]
+
+
+def test_overlapping_histograms_and_scatters_mix_no_colours() -> None:
+    fig = svg.Figure(8, 3)
+    a, b = fig.subplots(1, 2)[0]
+    v = np.random.default_rng(1).normal(size=200)
+    h1 = a.hist(v, 20, label="beta = 2")
+    h2 = a.hist(v, 20, label="beta = 10")        # the same values: the outlines lie on each other
+    s1 = b.scatter(v[:20], v[20:40], label="beta = 2")
+    s2 = b.scatter(v[:20], v[20:40], label="beta = 10")
+    a.legend()
+    b.legend()
+    doc = fig.svg()
+    root = ET.fromstring(doc)
+    assert (h1.dash, h2.dash) == (0, 1) and svg.DASH_NAMES[h2.dash] == "dashed"
+    assert (s1.marker, s2.marker) == (0, 1)
+    data = [p for p in root.iter("{http://www.w3.org/2000/svg}path") if p.get("stroke") in svg.COLOURS[:4]]
+    assert data and all(p.get("fill") == "none" for p in data)                  # outlines, hollow markers
+    assert "fill-opacity" not in doc.replace('fill-opacity="0.8" stroke="#cccccc"', "")   # (the legend frame)
+    bars = [p for p in data if "H" in p.get("d") and "a" not in p.get("d") and p.get("d").count("V") > 5]
+    assert len(bars) == 2 and bars[0].get("stroke-dasharray") is None and bars[1].get("stroke-dasharray")
+    legend_boxes = [r for r in root.iter("{http://www.w3.org/2000/svg}rect") if r.get("stroke") in svg.COLOURS[:2]]
+    assert [r.get("fill") for r in legend_boxes] == ["none", "none"] and legend_boxes[1].get("stroke-dasharray")
+    circles = [p for p in data if "a" in p.get("d")]
+    squares = [p for p in data if "h" in p.get("d") and "a" not in p.get("d") and "V" not in p.get("d")]
+    assert circles and squares and circles[0].get("stroke") != squares[0].get("stroke")
+
+
+def test_plain_numbers_between_2s_and_5s_not_a_lone_power() -> None:
+    labels = [lab for _, lab in svg.LogScale().ticks(4.0, 25.0, 9)]
+    assert labels == ["5", "10", "20"]
+    assert [lab for _, lab in svg.LogScale().ticks(1e-3, 1e2, 9)][:2] == ["10\u207b\u00b3", "10\u207b\u00b2"]

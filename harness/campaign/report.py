@@ -1,10 +1,11 @@
 """A campaign's figures (SVG, harness/output/svg.py) and report.md.
 
-- ``histograms.svg``: each metric's distribution over the runs, one colour per beta.
+- ``histograms.svg``: each metric's distribution over the runs, one step outline (colour and
+  dash pattern) per beta.
 - ``metrics_vs_parameters.svg``: each metric against each sampled quantity (rows: metrics,
-  columns: parameters), one colour per beta.
+  columns: parameters), one colour and hollow marker shape per beta.
 - ``worst_runs.svg``: the worst runs (and the worst case found) re-run: ||q_tilde||(t), |u_P|, |I_P|
-  on a log time axis.
+  on a log time axis, the values at t = 0 on its left edge.
 """
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ import numpy as np
 from harness.campaign.spec import METRICS, Spec
 from harness.output.report import md_table
 from harness.output.results import atomic_write_text, remove_files
-from harness.output.svg import Figure
+from harness.output.plots import T0_LABEL
+from harness.output.svg import DASH_NAMES, MARKERS, Figure
 from harness.system.layout import COLUMNS
 
 LABELS = {"max_q_tilde_deg": "max ||q_tilde|| [deg]", "q_tilde_T_deg": "||q_tilde(T)|| [deg]",
@@ -59,11 +61,13 @@ def histograms(out: Path, spec: Spec, records: list[dict[str, Any]]) -> str:
                 a.set_xscale("log")
             else:
                 bins = 30
-            a.hist(v, bins=bins, alpha=0.6, label=f"beta = {beta:g}")
+            ln = a.hist(v, bins=bins)   # a step outline, one dash pattern per beta: overlaps stay readable
+            ln.label = f"beta = {beta:g} ({DASH_NAMES[ln.dash]} outline)"
         a.xlabel = LABELS[m]
         a.ylabel = "runs"
         a.legend(fontsize=8)
-    fig.suptitle(f"{spec.samples} samples x {len(spec.betas)} betas: distribution of each metric")
+    fig.suptitle(f"{spec.samples} samples x {len(spec.betas)} betas: distribution of each metric\n"
+                 "(each beta's histogram is a step outline of its own dash pattern)")
     _save(fig, out / "histograms.svg")
     return "histograms.svg"
 
@@ -78,9 +82,10 @@ def scatter(out: Path, spec: Spec, records: list[dict[str, Any]]) -> str | None:
         for j, col in enumerate(cols):
             a = axes[i, j]
             a.label_pt = 8.0
-            for beta in spec.betas:
+            for beta in spec.betas:   # hollow markers, one shape per beta
                 rs = [r for r in records if r["beta"] == beta and r.get("status") == "ok"]
-                a.scatter([r[col] for r in rs], [r[m] for r in rs], label=f"beta = {beta:g}")
+                pts = a.scatter([r[col] for r in rs], [r[m] for r in rs])
+                pts.label = f"beta = {beta:g} ({MARKERS[pts.marker]}s)"
             if m in LOG:
                 a.set_yscale("log")
             if i == len(METRICS) - 1:
@@ -101,18 +106,18 @@ def worst_figure(out: Path, worst: list[dict[str, Any]]) -> str | None:
     col = {c: i for i, c in enumerate(COLUMNS)}
     fig = Figure(11, 8)
     axes = fig.subplots(3, 1, left=0.9, right=0.2, bottom=0.6, top=0.5, hspace=0.35, sharex=True)[:, 0]
-    for w in runs:
+    for w in runs:   # (t = 0 included: the log time axis draws it on its left edge)
         r = np.asarray(w["rows"])
         t = r[:, col["t"]]
-        keep = t > 0
-        axes[0].plot(t[keep], np.degrees(r[keep, col["q_tilde_norm"]]), label=w["label"])
-        axes[1].plot(t[keep], np.max(np.abs(r[keep][:, [col["u_P[1]"], col["u_P[2]"]]]), axis=1))
-        axes[2].plot(t[keep], np.max(np.abs(r[keep][:, [col["I_P[1]"], col["I_P[2]"]]]), axis=1))
+        axes[0].plot(t, np.degrees(r[:, col["q_tilde_norm"]]), label=w["label"])
+        axes[1].plot(t, np.max(np.abs(r[:, [col["u_P[1]"], col["u_P[2]"]]]), axis=1))
+        axes[2].plot(t, np.max(np.abs(r[:, [col["I_P[1]"], col["I_P[2]"]]]), axis=1))
     axes[0].ylabel = "||q_tilde|| [deg]"
     axes[1].ylabel = "max_i |u_P,i| [V]"
     axes[2].ylabel = "max_i |I_P,i| [A]"
     for a in axes:
         a.set_xscale("log")
+        a.edge_label = T0_LABEL
     axes[1].set_yscale("log")
     axes[2].set_yscale("log")
     axes[2].xlabel = "t [s] (log)"

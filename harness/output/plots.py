@@ -6,7 +6,8 @@
 - ``bound_<case>.svg``: ||q_tilde||^2 against the bound (40) for each beta, when the checks
   carry the bound curve (``Check.curves['bound']``); skipped otherwise.
 - ``inputs_<case>.svg``: u_P and I_P against t on a log time axis, symmetric-log values (the
-  initial transient, microseconds long, is orders of magnitude above the tracking phase).
+  initial transient, microseconds long, is orders of magnitude above the tracking phase); the
+  values at t = 0 (5e7 V at beta = 10) as markers on the axis' left edge.
 
 Each file is written atomically. ``make_plots`` returns the list of Plot entries for the report;
 ``parts`` selects some of the four kinds (PARTS), so that a caller can draw the ones that need no
@@ -25,6 +26,7 @@ from harness.output.svg import GENERATOR, Figure
 
 DEG = 180.0 / math.pi
 PARTS = ("trajectory", "q_tilde", "bound", "inputs")  # in the report's order
+T0_LABEL = "t = 0 (on the left edge)"   # the legend entry of the t = 0 samples on a log time axis
 
 
 @dataclass
@@ -214,20 +216,22 @@ def _inputs(results: Results, out: Path, checks: list | None) -> list[Plot]:
             axs[1, i].set_yscale("symlog", linthresh=1.0)
         for a in axs.flat:
             a.set_xscale("log")
+        for a in axs.flat:
+            a.edge_label = T0_LABEL
         for c in cases:
-            d = c.data
-            pos = d["t"] > 0
+            d = c.data   # (t = 0 included: the log time axis draws it on its left edge)
             for i in range(2):
-                axs[0, i].plot(d["t"][pos], d[f"u_P[{i + 1}]"][pos], label=f"beta = {c.beta:g}", lw=0.9)
-                axs[1, i].plot(d["t"][pos], d[f"I_P[{i + 1}]"][pos], label=f"beta = {c.beta:g}", lw=0.9)
+                axs[0, i].plot(d["t"], d[f"u_P[{i + 1}]"], label=f"beta = {c.beta:g}", lw=0.9)
+                axs[1, i].plot(d["t"], d[f"I_P[{i + 1}]"], label=f"beta = {c.beta:g}", lw=0.9)
         axs[0, 0].legend(fontsize=8)  # one legend: the same lines in the four axes
         fig.suptitle(f"Armature voltages and currents, case {g}: q_tilde(0) = {_qt0(cases[0])}\n"
-                     f"(log time, symmetric-log values; u_P(0) is in the cases table){tolerance_text(cases[0])}")
+                     f"(log time, the values at t = 0 as diamonds on its left edge; symmetric-log values)"
+                     f"{tolerance_text(cases[0])}")
         f = f"inputs_{g}.svg"
         _save(fig, out / f)
-        plots.append(Plot(f, f"u_P and I_P, case {g}", "log time axis from the first step, symmetric-log "
-                                                          "values; the peaks over every step are in the cases table",
-                          "inputs"))
+        plots.append(Plot(f, f"u_P and I_P, case {g}", "log time axis, the values at t = 0 as diamonds on its "
+                                                          "left edge; symmetric-log values; the peaks over every "
+                                                          "step are in the cases table", "inputs"))
     return plots
 
 

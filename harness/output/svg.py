@@ -10,6 +10,16 @@ What a line keeps: its points in pixel coordinates, reduced per column of half a
 first, last, lowest and highest point of the column (M4 aggregation; Jugel et al., VLDB 2014).
 A line drawn through those covers exactly the pixels the full line covers, so a transient of one
 step is drawn, not skipped, whatever the number of rows (``m4_keep``; tests/test_svg.py).
+
+What a reader can always see:
+- a line that would lie on an earlier one (q_d_dot1 = q_d_dot2, say) over almost all of the
+  earlier one's length is drawn with the next dash pattern, and so is its legend entry (in
+  every axes, when the legend is another axes'): both show, and no legend entry names an
+  invisible line (``COVERED``);
+- a point a log x axis cannot show (x <= 0: t = 0 on a log time axis) is a marker on the
+  axis' left edge, with a legend entry saying so (``Axes.edge_label``), not dropped;
+- histograms are step outlines, one dash pattern per data set, and scatter markers are hollow,
+  one shape per data set: nothing is translucent, so overlaps mix no colours.
 """
 from __future__ import annotations
 
@@ -31,6 +41,14 @@ MAX_TICKS = 9               # major ticks on a log axis (every other decade or s
 X_TICK_PX, Y_TICK_PX = 60.0, 30.0   # the least room between tick labels along x, along y
 GENERATOR = "written by harness/output/svg.py"   # in every file: what a clean-up may delete
 MARGIN = 0.05               # autoscale margin, a fraction of the data span (matplotlib's too)
+# dash patterns in line widths (matplotlib's), and their names for a legend
+DASHES = ((), (3.7, 1.6), (1.0, 1.65), (6.4, 1.6, 1.0, 1.6), (2.5, 2.5))
+DASH_NAMES = ("solid", "dashed", "dotted", "dash-dot", "open dashed")
+RESTYLE = (4, 2, 3, 1)      # the patterns for a line that would hide another: the widest gaps first
+MARKERS = ("circle", "square", "diamond", "large circle")   # a scatter's k-th data set: hollow MARKERS[k]
+COVERED = 0.9               # a line that lies within a line width of a later one over this share
+                            # of its length would be hidden by it: the later one gets a dash
+EDGE_LABEL = "x <= 0: on the left edge"   # the legend entry of the points a log x axis cannot show
 
 
 # --------------------------------------------------------------------------------- tick labels
@@ -38,16 +56,17 @@ MARGIN = 0.05               # autoscale margin, a fraction of the data span (mat
 _SUPERSCRIPT = str.maketrans("-0123456789", "\u207b\u2070\u00b9\u00b2\u00b3\u2074\u2075\u2076\u2077\u2078\u2079")
 
 
-def power_label(v: float, _pos: object = None) -> str:
+def power_label(v: float, _pos: object = None, plain: bool = False) -> str:
     """A log-axis tick label as plain text, 10 with a Unicode superscript exponent ("10\u207b\u2076",
     "-10\u00b3", "0"; the 2 and 5 between powers, on an axis spanning less than two decades:
-    "2", "0.05", "5\u00d710\u2076")."""
+    "2", "0.05", "5\u00d710\u2076"). plain: the powers from 0.01 to 100 as plain numbers too (on
+    an axis that labels 2 and 5 plainly: "5, 10, 20", not "5, 10\u00b9, 20")."""
     if v == 0 or not math.isfinite(v):
         return "0" if v == 0 else ""
     k = math.floor(math.log10(abs(v)) + 1e-9)
     m = abs(v) / 10.0 ** k
     sign = "-" if v < 0 else ""
-    if abs(m - 1.0) < 1e-9:
+    if abs(m - 1.0) < 1e-9 and not (plain and -2 <= k <= 2):
         return sign + "10" + str(k).translate(_SUPERSCRIPT)
     if -2 <= k <= 2:
         return f"{v:g}"
@@ -183,7 +202,10 @@ def _or_linear(powers: list[float], lo: float, hi: float, room: int) -> list[tup
     """Power ticks, or, when fewer than two fall in [lo, hi] (31 to 47, say), evenly spaced ones:
     an axis always gets labels."""
     if len(powers) >= 2 or not (math.isfinite(lo) and math.isfinite(hi)):
-        return [(v, power_label(v)) for v in powers]
+        def mantissa(v: float) -> float:
+            return abs(v) / 10.0 ** math.floor(math.log10(abs(v)) + 1e-9)
+        plain = any(v != 0 and abs(mantissa(v) - 1.0) > 1e-9 for v in powers)   # 2s or 5s among them
+        return [(v, power_label(v, plain=plain)) for v in powers]
     vals, step = linear_ticks(lo, hi, max(2, min(5, room)))
     return [(v, linear_label(v, step)) for v in vals]
 
@@ -224,15 +246,16 @@ def m4_keep(x: np.ndarray, y: np.ndarray, columns_per_px: float = COLUMNS_PER_PX
 @dataclass
 class Line:
     """A drawn data set: a line through (x, y); kind "bars": a histogram (x the bin edges, y the
-    counts); kind "points": unconnected markers."""
+    counts), drawn as a step outline; kind "points": unconnected hollow markers. dash: an index
+    of DASHES (0: solid); marker: an index of MARKERS."""
     x: np.ndarray
     y: np.ndarray
     label: str | None
     colour: str
     width: float
-    dashed: bool
+    dash: int = 0
     kind: str = "line"
-    alpha: float = 1.0
+    marker: int = 0
 
 
 @dataclass
@@ -252,6 +275,7 @@ class Axes:
     legend_pt: float | None = None
     show_xticklabels: bool = True
     share_x: list["Axes"] | None = None
+    edge_label: str = EDGE_LABEL   # the legend's words for the markers on the left edge
 
     def set_xscale(self, name: str, linthresh: float | None = None) -> None:
         self.xscale = scale(name, linthresh)
@@ -260,21 +284,31 @@ class Axes:
         self.yscale = scale(name, linthresh)
 
     def plot(self, x, y, label: str | None = None, lw: float = 1.0, dashed: bool = False,  # noqa: ANN001
-             colour: str | None = None) -> None:
+             colour: str | None = None) -> Line:
         c = colour or COLOURS[len(self.lines) % len(COLOURS)]
-        self.lines.append(Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, lw, dashed))
+        ln = Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, lw, 1 if dashed else 0)
+        self.lines.append(ln)
+        return ln
 
-    def hist(self, values, bins, label: str | None = None, alpha: float = 0.6) -> None:  # noqa: ANN001
-        """A histogram of values over bins (a count or the edges), filled bars."""
+    def hist(self, values, bins, label: str | None = None) -> Line:  # noqa: ANN001
+        """A histogram of values over bins (a count or the edges): a step outline, the k-th of
+        the axes with the dash pattern DASHES[k] (DASH_NAMES[line.dash] names it)."""
         v = np.asarray(values, dtype=float)
         counts, edges = np.histogram(v[np.isfinite(v)], bins=bins)
         c = COLOURS[len(self.lines) % len(COLOURS)]
-        self.lines.append(Line(edges.astype(float), counts.astype(float), label, c, 1.0, False, "bars", alpha))
+        k = sum(1 for ln in self.lines if ln.kind == "bars")
+        ln = Line(edges.astype(float), counts.astype(float), label, c, 1.2, k % len(DASHES), "bars")
+        self.lines.append(ln)
+        return ln
 
-    def scatter(self, x, y, label: str | None = None, size_px: float = 2.5, alpha: float = 0.5) -> None:  # noqa: ANN001
+    def scatter(self, x, y, label: str | None = None, size_px: float = 2.5) -> Line:  # noqa: ANN001
+        """Hollow markers, the k-th data set of the axes as MARKERS[k]."""
         c = COLOURS[len(self.lines) % len(COLOURS)]
-        self.lines.append(Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, size_px, False,
-                               "points", alpha))
+        k = sum(1 for ln in self.lines if ln.kind == "points")
+        ln = Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, size_px, 0, "points",
+                  k % len(MARKERS))
+        self.lines.append(ln)
+        return ln
 
     def legend(self, fontsize: float = 10.0) -> None:
         self.legend_pt = fontsize
@@ -288,12 +322,18 @@ class Axes:
                 u = sc.forward(ln.x if axis == "x" else np.r_[0.0, ln.y])
             else:
                 u = sc.forward(ln.x if axis == "x" else ln.y)
-                if axis == "y":   # only the points whose x is on the axis
-                    u = np.where(np.isfinite(self.xscale.forward(ln.x)), u, np.nan)
+                if axis == "y":   # only the points drawn: x on the axis, or on its left edge
+                    u = np.where(np.isfinite(self.xscale.forward(ln.x)) | self.at_left_edge(ln), u, np.nan)
             u = u[np.isfinite(u)]
             if u.size:
                 lo, hi = min(lo, float(u.min())), max(hi, float(u.max()))
         return (lo, hi) if lo <= hi else None
+
+    def at_left_edge(self, ln: Line) -> np.ndarray:
+        """The points of a line that a log x axis cannot show (x <= 0): drawn on its left edge."""
+        if ln.kind != "line" or self.xscale.name != "log":
+            return np.zeros(len(ln.x), dtype=bool)
+        return np.isfinite(ln.x) & (ln.x <= 0) & np.isfinite(self.yscale.forward(ln.y))
 
     def limits(self, axis: str) -> tuple[float, float]:
         """The axis limits in scale space: the set ones, or the data's with a 5 % margin."""
@@ -352,6 +392,30 @@ class Figure:
     def suptitle(self, text: str, fontsize: float = 10.0) -> None:
         self.suptitle_text, self.suptitle_pt = text, fontsize
 
+    def dashes(self) -> dict[int, int]:
+        """id(line) -> the dash pattern it is drawn with: its own, or, for a line that would hide
+        an earlier line of the same pattern (within a line width over COVERED of the earlier
+        one's length), the first pattern of RESTYLE none of the lines it covers has. In an axes without a
+        legend of its own (another axes' legend names its colours: a colour is a data set), that
+        pattern then for every line of its colour in the figure, so the legend shows it."""
+        dash = {id(ln): ln.dash for ax in self.axes for ln in ax.lines}
+        by_colour: dict[str, int] = {}   # restyled in an axes whose colours another one's legend names
+        for ax in self.axes:
+            drawn = [(ln, *_pixels(ax, ln)) for ln in ax.lines if ln.kind == "line"]
+            for j, (lj, xj, yj) in enumerate(drawn):
+                under = [li for li, xi, yi in drawn[:j]
+                         if covered(xi, yi, xj, yj, 0.5 * (li.width + lj.width) * PX_PER_PT + 0.5) >= COVERED]
+                if any(dash[id(li)] == dash[id(lj)] for li in under):
+                    taken = {dash[id(li)] for li in under}
+                    dash[id(lj)] = next((k for k in RESTYLE if k not in taken and k != lj.dash), 1)
+                    if ax.legend_pt is None:
+                        by_colour[lj.colour] = dash[id(lj)]
+        for ax in self.axes:
+            for ln in ax.lines:
+                if ln.kind == "line" and ln.colour in by_colour and ln.dash == 0:
+                    dash[id(ln)] = by_colour[ln.colour]
+        return dash
+
     def svg(self) -> str:
         out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{self.w:.0f}" height="{self.h:.0f}" '
                f'viewBox="0 0 {self.w:.0f} {self.h:.0f}" font-family="{FONT}">',
@@ -361,13 +425,34 @@ class Figure:
             fs = self.suptitle_pt * PX_PER_PT
             for k, line in enumerate(self.suptitle_text.split("\n")):
                 out.append(_text(self.w / 2, 0.15 * PX_PER_IN + fs * (0.9 + 1.25 * k), line, fs, "middle"))
+        dashes = self.dashes()
         for n, ax in enumerate(self.axes):
-            out += _draw_axes(ax, f"clip-@-{n}")
+            out += _draw_axes(ax, f"clip-@-{n}", dashes)
         out.append("</svg>\n")
         doc = "\n".join(out)
         # clip-path ids unique across figures (a page that inlines several SVGs shares one id
         # space) and the same for the same figure: a hash of the drawing
         return doc.replace("clip-@-", f"clip-{zlib.crc32(doc.encode()):08x}-")
+
+
+def _pixels(ax: Axes, ln: Line) -> tuple[np.ndarray, np.ndarray]:
+    """A line's drawable points in the pixel coordinates of its axes (finite ones only)."""
+    x0, y0, w, h = ax.box
+    xl, yl = ax.limits("x"), ax.limits("y")
+    px = x0 + (ax.xscale.forward(ln.x) - xl[0]) / (xl[1] - xl[0]) * w
+    py = y0 + h - (ax.yscale.forward(ln.y) - yl[0]) / (yl[1] - yl[0]) * h
+    ok = np.isfinite(px) & np.isfinite(py)
+    return px[ok], py[ok]
+
+
+def covered(xa: np.ndarray, ya: np.ndarray, xb: np.ndarray, yb: np.ndarray, tol: float) -> float:
+    """The share of line a's length, in columns of one pixel, where line b passes within tol
+    pixels of it (lines with x going back and forth: 0, not judged)."""
+    if len(xa) < 2 or len(xb) < 2 or np.any(np.diff(xa) < 0) or np.any(np.diff(xb) < 0):
+        return 0.0
+    cols = np.arange(float(xa[0]), float(xa[-1]) + 1.0, 1.0)
+    near = (cols >= xb[0]) & (cols <= xb[-1]) & (np.abs(np.interp(cols, xa, ya) - np.interp(cols, xb, yb)) <= tol)
+    return float(np.count_nonzero(near)) / len(cols)
 
 
 _CONTROL = {c: None for c in range(32) if c not in (9, 10, 13)}   # not allowed in XML 1.0
@@ -380,30 +465,58 @@ def _text(x: float, y: float, s: str, fs: float, anchor: str = "start", rotate: 
 
 
 def _marks(ln: Line, to_px, ax: Axes, drawn: list) -> str:  # noqa: ANN001 (to_px: scale space to pixels)
-    """A histogram's bars or a scatter's markers, as one filled path."""
-    fill = f'fill="{ln.colour}" fill-opacity="{ln.alpha:g}" stroke="none"'
+    """A histogram's step outline or a scatter's hollow markers, as one stroked path."""
+    stroke = f'fill="none" stroke="{ln.colour}"'
     if ln.kind == "bars":
         ux = ax.xscale.forward(ln.x)
         x_px, top = to_px(ux, ax.yscale.forward(np.r_[ln.y, 0.0]))
         base = top[-1] if math.isfinite(top[-1]) else ax.box[1] + ax.box[3]   # (log y: no 0)
-        d = "".join(f"M{a:.2f} {base:.2f}H{b:.2f}V{t:.2f}H{a:.2f}Z"
-                    for a, b, t, n in zip(x_px[:-1].tolist(), x_px[1:].tolist(), top[:-1].tolist(), ln.y.tolist())
-                    if n > 0 and math.isfinite(a) and math.isfinite(b))
+        tops = np.where(np.isfinite(top[:-1]) & (ln.y > 0), top[:-1], base)
+        d, up = "", False
+        for a, b, t in zip(x_px[:-1].tolist(), x_px[1:].tolist(), tops.tolist()):
+            if not (math.isfinite(a) and math.isfinite(b)):
+                up = False
+                continue
+            d += (f"V{t:.2f}" if up else f"M{a:.2f} {base:.2f}V{t:.2f}") + f"H{b:.2f}"
+            up = True
+        d += f"V{base:.2f}" if up else ""
         drawn.append(((x_px[:-1] + x_px[1:]) / 2, top[:-1]))
-        return f'<path d="{d}" {fill}/>'
+        return f'<path d="{d}" {stroke} stroke-width="{ln.width * PX_PER_PT:.2f}"{_dash(ln, ln.dash)}/>'
     px, py = to_px(ax.xscale.forward(ln.x), ax.yscale.forward(ln.y))
     ok = np.isfinite(px) & np.isfinite(py)
-    r = ln.width
-    d = "".join(f"M{a - r:.2f} {b:.2f}a{r:g} {r:g} 0 1 0 {2 * r:g} 0a{r:g} {r:g} 0 1 0 {-2 * r:g} 0"
-                for a, b in zip(px[ok].tolist(), py[ok].tolist()))
+    d = "".join(_marker(ln.marker, a, b, ln.width) for a, b in zip(px[ok].tolist(), py[ok].tolist()))
     drawn.append((px[ok], py[ok]))
-    return f'<path d="{d}" {fill}/>'
+    return f'<path d="{d}" {stroke} stroke-width="1"/>'
 
 
-def _dash(ln: Line) -> str:
-    """A dashed line's pattern: 3.7 on, 1.6 off, in line widths (matplotlib's)."""
+def _marker(kind: int, x: float, y: float, r: float) -> str:
+    """The path of a hollow marker MARKERS[kind] of radius r px at (x, y); each shape around the
+    ones before it, so that the points of several data sets at one place nest, all visible."""
+    name = MARKERS[kind % len(MARKERS)]
+    if name in ("circle", "large circle"):
+        r = r if name == "circle" else 3.2 * r      # (around the diamond: its corners at 3 r)
+        return f"M{x - r:.2f} {y:.2f}a{r:g} {r:g} 0 1 0 {2 * r:g} 0a{r:g} {r:g} 0 1 0 {-2 * r:g} 0Z"
+    if name == "square":
+        q = 1.45 * r                                 # (around the circle)
+        return f"M{x - q:.2f} {y - q:.2f}h{2 * q:.2f}v{2 * q:.2f}h{-2 * q:.2f}Z"
+    q = 3.0 * r                                      # diamond: around the square's corners
+    return f"M{x:.2f} {y - q:.2f}L{x + q:.2f} {y:.2f}L{x:.2f} {y + q:.2f}L{x - q:.2f} {y:.2f}Z"
+
+
+def _edge_mark(x: float, y: float, colour: str, size: float) -> str:
+    """A filled diamond on the left edge of an axes (a point the log x axis cannot show)."""
+    q = size
+    return (f'<path d="M{x:.2f} {y - q:.2f}L{x + q:.2f} {y:.2f}L{x:.2f} {y + q:.2f}L{x - q:.2f} {y:.2f}Z" '
+            f'fill="{colour}" stroke="black" stroke-width="0.6" class="left-edge"/>')
+
+
+def _dash(ln: Line, k: int) -> str:
+    """The stroke-dasharray of pattern DASHES[k], in line widths (matplotlib's)."""
+    pat = DASHES[k % len(DASHES)]
+    if not pat:
+        return ""
     u = ln.width * PX_PER_PT
-    return f' stroke-dasharray="{3.7 * u:.2f},{1.6 * u:.2f}"' if ln.dashed else ""
+    return ' stroke-dasharray="' + ",".join(f"{v * u:.2f}" for v in pat) + '"'
 
 
 def _points(px: np.ndarray, py: np.ndarray) -> str:
@@ -413,7 +526,7 @@ def _points(px: np.ndarray, py: np.ndarray) -> str:
     return ("%.2f,%.2f " * len(px) % tuple(xy.tolist()))[:-1]
 
 
-def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
+def _draw_axes(ax: Axes, clip_id: str, dashes: dict[int, int]) -> list[str]:
     x0, y0, w, h = ax.box
     xl, yl = ax.limits("x"), ax.limits("y")
 
@@ -464,7 +577,7 @@ def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
         ok = np.isfinite(px) & np.isfinite(py)
         # a gap (a value the scale cannot show) breaks the line
         breaks = np.flatnonzero(np.diff(ok.astype(np.int8)) != 0) + 1
-        dash = _dash(ln)
+        dash = _dash(ln, dashes.get(id(ln), ln.dash))
         for seg in np.split(np.arange(len(px)), breaks):
             if seg.size == 0 or not ok[seg[0]]:
                 continue
@@ -478,6 +591,15 @@ def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
     out.append(f'<path d="{"".join(marks)}" stroke="black" stroke-width="0.8" fill="none"/>')
     out.append(f'<rect x="{x0:.2f}" y="{y0:.2f}" width="{w:.2f}" height="{h:.2f}" fill="none" '
                f'stroke="black" stroke-width="0.8"/>')
+    # over the frame: the points a log x axis cannot show, on its left edge; the first line's
+    # the largest, so that equal values (I_P(0) of every beta) nest and every colour shows
+    at_edge = [(ln, at) for ln in ax.lines for at in (ax.at_left_edge(ln),) if at.any()]
+    for k, (ln, at) in enumerate(at_edge):
+        _, ey = to_px(np.zeros(int(at.sum())), ax.yscale.forward(ln.y[at]))
+        size = 0.3 * fs * (1.0 + 0.6 * (len(at_edge) - 1 - k))
+        out += [_edge_mark(x0, y, ln.colour, size) for y in ey.tolist() if y0 - 1 <= y <= y0 + h + 1]
+        drawn.append((np.full(len(ey), x0), ey))
+    edge = bool(at_edge)
     out += labels
     if ax.title:
         out.append(_text(x0 + w / 2, y0 - 6.0, ax.title, ax.title_pt * PX_PER_PT, "middle"))
@@ -486,19 +608,24 @@ def _draw_axes(ax: Axes, clip_id: str) -> list[str]:
     if ax.ylabel:
         out.append(_text(x0 - 10.0 - widest - 0.3 * fs, y0 + h / 2, ax.ylabel, fs, "middle", rotate=True))
     if ax.legend_pt is not None:
-        out += _legend(ax, drawn)
+        out += _legend(ax, drawn, dashes, edge)
     return out
 
 
-def _legend(ax: Axes, drawn: list[tuple[np.ndarray, np.ndarray]]) -> list[str]:
-    """A framed legend in the corner of the axes that hides the fewest drawn points."""
-    entries = [ln for ln in ax.lines if ln.label]
+def _legend(ax: Axes, drawn: list[tuple[np.ndarray, np.ndarray]], dashes: dict[int, int],
+            edge: bool) -> list[str]:
+    """A framed legend in the corner of the axes that hides the fewest drawn points (edge: one
+    more entry for the markers on the left edge)."""
+    entries: list[Line | None] = [ln for ln in ax.lines if ln.label]
+    if edge:
+        entries.append(None)
     if not entries:
         return []
     x0, y0, w, h = ax.box
     fs = ax.legend_pt * PX_PER_PT
     row = 1.35 * fs
-    bw = 2.6 * fs + max(len(ln.label or "") for ln in entries) * CHAR_EM * fs + 0.8 * fs
+    words = [ln.label if ln is not None else ax.edge_label for ln in entries]
+    bw = 2.6 * fs + max(len(t or "") for t in words) * CHAR_EM * fs + 0.8 * fs
     bh = row * len(entries) + 0.6 * fs
     pad = 6.0
     xs = {"left": x0 + pad, "center": x0 + (w - bw) / 2, "right": x0 + w - pad - bw}
@@ -523,16 +650,20 @@ def _legend(ax: Axes, drawn: list[tuple[np.ndarray, np.ndarray]]) -> list[str]:
     lx, ly = min(((xs[hx], ys[vy]) for vy, hx in places), key=hidden)   # the first of the least hidden
     out = [f'<rect x="{lx:.2f}" y="{ly:.2f}" width="{bw:.2f}" height="{bh:.2f}" rx="3" fill="white" '
            f'fill-opacity="0.8" stroke="#cccccc" stroke-width="0.8"/>']
-    for k, ln in enumerate(entries):
+    for k, (ln, text) in enumerate(zip(entries, words)):
         yk = ly + 0.3 * fs + row * (k + 0.5)
-        if ln.kind == "bars":
+        if ln is None:
+            out.append(_edge_mark(lx + 1.3 * fs, yk, "#808080", 0.3 * fs))
+        elif ln.kind == "bars":
             out.append(f'<rect x="{lx + 0.7 * fs:.2f}" y="{yk - 0.35 * fs:.2f}" width="{1.2 * fs:.2f}" '
-                       f'height="{0.7 * fs:.2f}" fill="{ln.colour}" fill-opacity="{ln.alpha:g}"/>')
+                       f'height="{0.7 * fs:.2f}" fill="none" stroke="{ln.colour}" '
+                       f'stroke-width="{ln.width * PX_PER_PT:.2f}"{_dash(ln, ln.dash)}/>')
         elif ln.kind == "points":
-            out.append(f'<circle cx="{lx + 1.3 * fs:.2f}" cy="{yk:.2f}" r="{max(ln.width, 2.5):g}" '
-                       f'fill="{ln.colour}" fill-opacity="{ln.alpha:g}"/>')
+            out.append(f'<path d="{_marker(ln.marker, lx + 1.3 * fs, yk, max(ln.width, 2.5))}" fill="none" '
+                       f'stroke="{ln.colour}" stroke-width="1"/>')
         else:
             out.append(f'<path d="M{lx + 0.5 * fs:.2f} {yk:.2f}h{1.6 * fs:.2f}" stroke="{ln.colour}" '
-                       f'stroke-width="{ln.width * PX_PER_PT:.2f}"{_dash(ln)} fill="none"/>')
-        out.append(_text(lx + 2.6 * fs, yk + 0.35 * fs, ln.label or "", fs, "start"))
+                       f'stroke-width="{ln.width * PX_PER_PT:.2f}"{_dash(ln, dashes.get(id(ln), ln.dash))} '
+                       f'fill="none"/>')
+        out.append(_text(lx + 2.6 * fs, yk + 0.35 * fs, text or "", fs, "start"))
     return out
