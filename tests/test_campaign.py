@@ -10,6 +10,7 @@ import csv
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -229,8 +230,15 @@ def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     spec = write_spec(tmp_path, samples=3, extra="[analysis]\nworst = 1\nbound = true\n"
                                                  "[worst_case]\nstarts = 1\nmax_evals = 4\n")
     out = tmp_path / "out"
-    r = campaign(spec, out, "--workers", "2")
+    with socket.socket() as taken:   # Dask's default HTTP port in use (a notebook's cluster): no warning
+        try:
+            taken.bind(("127.0.0.1", 8787))
+            taken.listen()
+        except OSError:
+            pass   # (in use already)
+        r = campaign(spec, out, "--workers", "2")
     assert r.returncode == 0, r.stderr
+    assert "already in use" not in r.stderr and "warn" not in r.stderr.lower(), r.stderr
     for f in ("report.md", "summary.json", "worst_case.json", "histograms.svg", "metrics_vs_parameters.svg",
               "worst_runs.svg"):
         assert (out / f).is_file(), f

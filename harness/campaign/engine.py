@@ -38,8 +38,11 @@ def client(scheduler: str | None, workers: int) -> Iterator[Any]:
             except (OSError, TimeoutError, ValueError) as exc:
                 raise CampaignError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
         else:
+            # the scheduler's HTTP server on a free port of 127.0.0.1, no dashboard (its default
+            # port 8787, when taken, made distributed warn on stderr)
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                   dashboard_address=None, silence_logs=40, worker_dashboard_address=None)
+                                   dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
+                                   silence_logs=40, worker_dashboard_address=None)
             c = Client(cluster)
         try:
             yield c
