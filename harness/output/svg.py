@@ -591,13 +591,17 @@ def _draw_axes(ax: Axes, clip_id: str, dashes: dict[int, int]) -> list[str]:
     out.append(f'<path d="{"".join(marks)}" stroke="black" stroke-width="0.8" fill="none"/>')
     out.append(f'<rect x="{x0:.2f}" y="{y0:.2f}" width="{w:.2f}" height="{h:.2f}" fill="none" '
                f'stroke="black" stroke-width="0.8"/>')
-    # over the frame: the points a log x axis cannot show, on its left edge; the first line's
-    # the largest, so that equal values (I_P(0) of every beta) nest and every colour shows
-    at_edge = [(ln, at) for ln in ax.lines for at in (ax.at_left_edge(ln),) if at.any()]
-    for k, (ln, at) in enumerate(at_edge):
-        _, ey = to_px(np.zeros(int(at.sum())), ax.yscale.forward(ln.y[at]))
-        size = 0.3 * fs * (1.0 + 0.6 * (len(at_edge) - 1 - k))
-        out += [_edge_mark(x0, y, ln.colour, size) for y in ey.tolist() if y0 - 1 <= y <= y0 + h + 1]
+    # over the frame: the points a log x axis cannot show, on its left edge; a marker that a later
+    # one would cover (equal values: I_P(0) of every beta) is drawn larger, so they nest and
+    # every colour shows
+    base = 0.3 * fs
+    at_edge = [(ln, to_px(np.zeros(int(at.sum())), ax.yscale.forward(ln.y[at]))[1])
+               for ln in ax.lines for at in (ax.at_left_edge(ln),) if at.any()]
+    for k, (ln, ey) in enumerate(at_edge):
+        for y in ey.tolist():
+            over = sum(int(np.any(np.abs(later - y) < 2 * base)) for _, later in at_edge[k + 1:])
+            if y0 - 1 <= y <= y0 + h + 1:
+                out.append(_edge_mark(x0, y, ln.colour, base * (1.0 + 0.6 * over)))
         drawn.append((np.full(len(ey), x0), ey))
     edge = bool(at_edge)
     out += labels
