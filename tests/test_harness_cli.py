@@ -198,12 +198,19 @@ def test_the_console_gives_the_steps_taken_not_the_newton_step_cap(tmp_path, cap
         assert f"h <= {c['h_max'] * 1e6:g} us (a cap" in plan_line
         assert f", {c['n_steps']:,} macro steps" in end_line and c["n_steps"] > 10
     assert f"{sum(c['n_steps'] for c in cases):,} steps taken" in stdout
+    from harness.output.report import cases_rows   # the report's cases table says the same
+    rows = cases_rows(read_results(out))
+    assert [r["macro steps"] for r in rows] == [c["n_steps"] for c in cases]
+    assert all("longest h [us]" in r and r["Newton iterations"] > 0 for r in rows)
     out = tmp_path / "e"
     rc, stdout, err = run(capsys, "paper", *SHORT, "--no-check", "-o", str(out))
     assert rc == 0, err
     (c,) = json.loads((out / "summary.json").read_text())["cases"]
     assert f"1 case(s), T = 0.003 s, {c['n_steps']:,} steps," in stdout and f"steps = {c['n_steps']:,}" in stdout
     assert f", {c['n_steps']:,} steps, " in stdout.splitlines()[-2]
+    (row,) = cases_rows(read_results(out))
+    assert row["steps"] == c["n_steps"] and "h [us]" in row
+    assert not {"Newton iterations", "rollbacks", "halvings", "macro steps"} & set(row)   # not the explicit's zeros
 
 
 # ----------------------------------------------------------------------------------- bad inputs

@@ -96,21 +96,29 @@ def tolerance_lines(results: Results) -> list[str]:
               "(harness/coupling/newton.py)." for t in seen]
 
 
+NEWTON_WORK = ("rollbacks", "newton_iterations", "halvings", "rejections")
+
+
 def cases_rows(results: Results) -> list[dict[str, Any]]:
+    """One row per case. A run whose master did Newton work (rollbacks, iterations: variable
+    macro steps) gets its counts and its longest step; the explicit schemes' all-zero counts
+    are left out."""
+    newton = any(any((c.extra.get("counts") or {}).get(k) for k in NEWTON_WORK) for c in results.cases)
+    h, steps = ("longest h", "macro steps") if newton else ("h", "steps")
     rows = []
     for c in results.cases:
         ex = c.extrema
         rows.append({
             "case": c.name, "beta": c.beta, "q_tilde(0) [deg]": c.q_tilde0_deg,
-            "h [us]": c.h * 1e6, "h_lim [us]": c.h_lim * 1e6, "h/h_lim": c.h / c.h_lim if c.h_lim else math.nan,
-            "steps": c.n_steps, "wall [s]": c.wall_s,
-            "us/step": c.wall_s / c.n_steps * 1e6 if c.n_steps else math.nan,
+            f"{h} [us]": c.h * 1e6, "h_lim [us]": c.h_lim * 1e6, f"{h}/h_lim": c.h / c.h_lim if c.h_lim else math.nan,
+            steps: c.n_steps, "wall [s]": c.wall_s,
+            f"us/{steps[:-1]}": c.wall_s / c.n_steps * 1e6 if c.n_steps else math.nan,
             "max ||q_tilde|| [deg]": ex["max_q_tilde_norm"] * DEG, "at t [s]": ex["t_max_q_tilde_norm"],
             "||q_tilde(T)|| [deg]": ex["q_tilde_norm_T"] * DEG,
             "peak |u_P| [V]": ex["peak_abs_u_P"], "peak |I_P| [A]": ex["peak_abs_I_P"],
         })
         counts = c.extra.get("counts")
-        if counts:  # the Newton master's work
+        if counts and newton:  # the Newton master's work
             rows[-1].update({"plant steps": counts["plant_steps"], "rollbacks": counts["rollbacks"],
                              "Newton iterations": counts["newton_iterations"], "halvings": counts["halvings"],
                              "rejections": counts.get("rejections", 0)})

@@ -131,7 +131,8 @@ def add_parser(sub: Any, debug_default: Any) -> None:
     """The ``design`` subcommand (called by harness/cli.py)."""
     from harness.system import paths
     sp = sub.add_parser("design", help="gains that satisfy Theorem 2's hypotheses (35)-(38) (harness/tools/design.py)",
-                        description=__doc__.split("\n\n")[0] + " See harness/tools/design.py.")
+                        description=" ".join(__doc__.split("\n\n")[i] for i in (0, 2)).replace(
+                            ": ``python -m harness design``.", ".") + " See harness/tools/design.py.")
     sp.add_argument("scenario", nargs="?", help="scenario file (default: the paper's)")
     sp.add_argument("-o", "--out", metavar="GAINS.json", required=True, help="the gains to write")
     sp.add_argument("--margin", type=float, default=MARGIN,

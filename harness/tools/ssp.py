@@ -190,7 +190,7 @@ def plan_for(scenario_path: str | Path, case: str | None, beta: float | None,
 def add_parser(sub, parser_class, debug_default) -> None:  # noqa: ANN001, ARG001 (argparse objects)
     """The ``ssp`` subcommand (called by harness/cli.py)."""
     sp = sub.add_parser("ssp", help="export one case as an SSP archive (SystemStructure.ssd + both FMUs)",
-                        description=__doc__.split("\n\n")[0] + " See harness/tools/ssp.py.")
+                        description=__doc__.split("\n\n")[0].replace("``", "") + " See harness/tools/ssp.py.")
     sp.add_argument("scenario", help="scenario file (.json or .toml); its reference must be constant")
     sp.add_argument("-o", "--out", metavar="FILE.ssp", required=True, help="the archive to write")
     sp.add_argument("--case", metavar="NAME", help="initial-error case (default: the first)")
