@@ -101,6 +101,8 @@ def test_the_command_list_is_in_the_top_level_help_only(capsys):
 def test_a_bad_option_of_a_command_points_to_that_commands_help(capsys):
     rc, _, err = run(capsys, "check", "--checks-workers", "zero", "x")
     assert rc == 2 and "(see python -m harness check --help)" in one_line(err)
+    rc, _, err = run(capsys, "bench", "--no-such-option")   # bench parses its own options
+    assert rc == 2 and "--no-such-option (see python -m harness bench --help)" in one_line(err)
 
 
 def test_bad_option_is_one_line_exit_2(capsys):

@@ -578,8 +578,14 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
         shutil.rmtree(work, ignore_errors=True)
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2 (as the other commands)
+        sys.stderr.write(f"harness: error: {message} (see {self.prog} --help)\n")
+        raise SystemExit(2)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m harness bench", description=__doc__.split("\n\n")[0].replace("``python -m harness bench``: the", "The"))
+    p = _Parser(prog="python -m harness bench", description=__doc__.split("\n\n")[0].replace("``python -m harness bench``: the", "The"))
     p.add_argument("-o", "--out", default=str(DEFAULT_OUT), help="JSON output (default: results/bench.json)")
     p.add_argument("--steps", type=int, default=200_000, help="communication steps per repetition (default 200000)")
     p.add_argument("--reps", type=int, default=5, help="repetitions per master (default 5)")
