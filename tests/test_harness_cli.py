@@ -204,6 +204,9 @@ def test_the_console_gives_the_steps_taken_not_the_newton_step_cap(tmp_path, cap
     rows = cases_rows(read_results(out))
     assert [r["macro steps"] for r in rows] == [c["n_steps"] for c in cases]
     assert all("longest h [us]" in r and r["Newton iterations"] > 0 for r in rows)
+    from harness.output.report import render   # and "how the numbers were made" describes this master
+    how = render(read_results(out), None, "not run", []).split("## How the numbers were made")[1]
+    assert "harness/coupling/newton.py" in how and "h_fraction" not in how and "error control" in how
     out = tmp_path / "e"
     rc, stdout, err = run(capsys, "paper", *SHORT, "--no-check", "-o", str(out))
     assert rc == 0, err
@@ -213,6 +216,8 @@ def test_the_console_gives_the_steps_taken_not_the_newton_step_cap(tmp_path, cap
     (row,) = cases_rows(read_results(out))
     assert row["steps"] == c["n_steps"] and "h [us]" in row
     assert not {"Newton iterations", "rollbacks", "halvings", "macro steps"} & set(row)   # not the explicit's zeros
+    how = render(read_results(out), None, "not run", []).split("## How the numbers were made")[1]
+    assert "Gauss-Seidel coupling" in how and "h_fraction x h_lim" in how and "newton.py" not in how
 
 
 # ----------------------------------------------------------------------------------- bad inputs

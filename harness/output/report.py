@@ -103,7 +103,7 @@ def cases_rows(results: Results) -> list[dict[str, Any]]:
     """One row per case. A run whose master did Newton work (rollbacks, iterations: variable
     macro steps) gets its counts and its longest step; the explicit schemes' all-zero counts
     are left out."""
-    newton = any(any((c.extra.get("counts") or {}).get(k) for k in NEWTON_WORK) for c in results.cases)
+    newton = newton_run(results)
     h, steps = ("longest h", "macro steps") if newton else ("h", "steps")
     rows = []
     for c in results.cases:
@@ -139,6 +139,44 @@ def gains_rows(results: Results) -> list[dict[str, Any]]:
                      "gamma_I": cp.get("gamma_I"), "rho_Pm_hat": cp.get("rho_Pm_hat"),
                      "Gamma_I[1]": cp.get("Gamma_I[1]"), "h_lim [us]": c.h_lim * 1e6})
     return rows
+
+
+H_LIM = "h_lim = min_i (L_i/R_i) ln((gamma_I + R_i)/(gamma_I - R_i)) (plant L, R; controller gamma_I)"
+
+
+def master_lines(results: Results) -> list[str]:
+    """How the master of this run steps: the explicit schemes' sampled-data loop, or the Newton
+    master's macro steps (whose h is not h_fraction h_lim)."""
+    if not newton_run(results):
+        jacobi = str(results.summary.get("coupling", "")).startswith("jacobi")
+        order = ("Jacobi coupling (libcosim's): both FMUs step from the values of the previous communication "
+                 "point, the plant gets the controller's u_P one step late" if jacobi else
+                 "Gauss-Seidel coupling ordered by the declared dependencies. At each t_k = k h: read the plant's "
+                 "q, I_P; set them and the reference q_d(t_k), q_d_dot(t_k) on the controller; read its u_P(t_k) "
+                 "(direct feedthrough); set it on the plant; step both to t_k + h")
+        return ["- The master `harness/coupling/explicit.py` (fmpy's FMU2Slave / FMU3Slave level: FMI 2.0 "
+                f"or 3.0 FMUs, the version of each above): {order}. A sampled-data loop with zero-order hold.",
+                f"- Communication step: h = h_fraction x h_lim rounded down to T/n (or the requested h), with {H_LIM}."]
+    caps = sorted({float(c.extra["h_max"]) for c in results.cases if "h_max" in c.extra})
+    cap = f" (cap: {', '.join(f'{v:g}' for v in caps)} s, a safety limit)" if caps else ""
+    if all(c.extra.get("tolerance") is None for c in results.cases):   # --h: fixed macro steps
+        steps = ("- Macro steps: a fixed H (the requested h), halved where the iteration does not converge and "
+                 "doubled back; no error control.")
+    else:
+        steps = (f"- Macro steps: from h_lim up, each H chosen by the error control (step doubling){cap}; a step "
+                 "whose iteration does not converge is rolled back and halved.")
+    return ["- The master `harness/coupling/newton.py`: per macro step [t, t + H], both FMUs' states saved at t; "
+            "the plant steps with u_P held, the controller with q(t) over the step as the cubic Hermite curve "
+            "through q, q_dot at both ends (input derivatives); u_P at t + H is solved for by a quasi-Newton "
+            "iteration through rollback (fmi2SetFMUstate), so the coupling is implicit: it approximates the "
+            "continuous-time closed loop, not a sampled-data one.",
+            f"{steps} The cases table gives the longest H and the macro steps taken; h_lim (the explicit "
+            f"schemes' limit, the unit of H) is {H_LIM}."]
+
+
+def newton_run(results: Results) -> bool:
+    """Whether the run's master did Newton work (rollbacks, Newton iterations: variable macro steps)."""
+    return any(any((c.extra.get("counts") or {}).get(k) for k in NEWTON_WORK) for c in results.cases)
 
 
 def render(results: Results, checks: list | None, checks_note: str | None, plots: list[Plot]) -> str:
@@ -181,13 +219,7 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
     L += ["## How the numbers were made", "",
           f"- Coupling scheme of this run: {results.summary.get('coupling', 'gauss-seidel')}.",
           *tolerance_lines(results),
-          "- The default master `harness/coupling/explicit.py` (fmpy's FMU2Slave / FMU3Slave level: FMI 2.0 or 3.0 "
-          "FMUs, the version of each above): Gauss-Seidel coupling ordered by "
-          "the declared dependencies. At each t_k = k h: read the plant's q, I_P; set them and the reference "
-          "q_d(t_k), q_d_dot(t_k) on the controller; read its u_P(t_k) (direct feedthrough); set it on the "
-          "plant; step both to t_k + h. A sampled-data loop with zero-order hold.",
-          "- Communication step: h = h_fraction x h_lim rounded down to T/n, with "
-          "h_lim = min_i (L_i/R_i) ln((gamma_I + R_i)/(gamma_I - R_i)) (plant L, R; controller gamma_I).",
+          *master_lines(results),
           "- Initialisation in the paper's order: the plant at rest holding q(0) (u_hold = R I_P(0)); the "
           "controller gets u_bar = u_hold and latches q(0), I_P(0), q_d(0).",
           ]
