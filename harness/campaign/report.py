@@ -179,10 +179,13 @@ def write(out: Path, spec: Spec, records: list[dict[str, Any]], worst: list[dict
     figs = [f for f in (histograms(out, spec, records), scatter(out, spec, records), worst_figure(out, worst)) if f]
     st = stats(spec, records)
     lines = [f"# Robustness campaign {spec.digest()[:12]}", "",
-             f"{spec.samples} samples ({spec.method}, seed {spec.seed}) x betas {spec.betas}, {spec.coupling} coupling, "
+             f"{spec.samples} samples ({spec.method}, seed {spec.seed}) x betas "
+             f"{', '.join(f'{b:g}' for b in spec.betas)}, {spec.coupling} coupling, "
              f"T = {spec.base['T']:g} s, base scenario `{spec.raw['base']}`.", "",
              "Sampled: " + (", ".join(f"`{d.column}` in [{d.lo:.6g}, {d.hi:.6g}]" for d in spec.dims) or "nothing"), "",
              md_table(stats_rows(st)), "",
+             "max ||q_tilde|| is over the whole run, t = 0 included: with an initial error it is "
+             "||q_tilde(0)||, the same at every beta; ||q_tilde(T)|| is the error at the horizon.", "",
              f"## The worst runs (re-run), by {LABELS[spec.worst_case['metric']]}", "",
              md_table(worst_rows(worst)), ""]
     if wc and wc.get("best"):
