@@ -255,6 +255,10 @@ def test_the_papers_gains_fail_gamma_I4_gamma_I5_and_rho_l(consts) -> None:  # n
     assert failing == {"gamma_I4", "gamma_I5", "rho_l"}
     assert all(not r["holds"] for r in rows if r["gain"] in ("gamma_I5", "rho_l"))   # under every reading
     assert t2.verdict(rows) == (False, False)
+    cell = {s["gain"]: s["failing readings"] for s in t2.summary_rows(rows)}   # the report's cells: short
+    assert cell["gamma_I5"] == cell["rho_l"] == cell["gamma_I4"] == "every reading" and cell["gamma_s1"] == "none"
+    assert t2.readings_text(["a", "b", "c"], ["a", "b"]) == "2 of 3: all but c"
+    assert t2.readings_text(["a", "b", "c"], ["a"]) == "a"
 
 
 def test_the_list_shifted_by_one_satisfies_the_default_reading(consts) -> None:  # noqa: ANN001

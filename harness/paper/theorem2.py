@@ -447,12 +447,26 @@ def summary_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             s["holds (default)"] = r["holds"]
         lo, hi = s["required (min..max over readings)"]
         s["required (min..max over readings)"] = [min(lo, r["required"]), max(hi, r["required"])]
+        s.setdefault("readings", []).append(r["reading"])
         if not r["holds"]:
             s["holds (every reading)"] = False
             s["failing readings"].append(r["reading"])
     for s in out.values():
-        s["failing readings"] = "; ".join(s["failing readings"]) or "none"
+        s["failing readings"] = readings_text(s.pop("readings"), s["failing readings"])
     return list(out.values())
+
+
+def readings_text(every: list[str], failing: list[str]) -> str:
+    """The failing readings of a gain in a few words: "none", "every reading", the failing ones,
+    or, when most fail, the ones that hold (32 labels in one table cell were unreadable)."""
+    if not failing:
+        return "none"
+    holding = [r for r in every if r not in failing]
+    if not holding:
+        return "every reading"
+    if len(failing) > len(holding):
+        return f"{len(failing)} of {len(every)}: all but " + "; ".join(holding)
+    return "; ".join(failing)
 
 
 # ------------------------------------------------------------------------- on a results folder
