@@ -189,9 +189,10 @@ def test_the_console_gives_the_steps_taken_not_the_newton_step_cap(tmp_path, cap
     line at the end gives the steps it took (summary.json's); a fixed-step run's header gives
     its steps, which are the ones taken."""
     out = tmp_path / "n"
-    rc, stdout, err = run(capsys, "paper", "--T", "0.05", "--betas", "2,4", "--cases", "caption", "--no-progress",
+    rc, stdout, err = run(capsys, "paper", "--T", "0.05", "--betas", "2,4", "--cases", "caption", "--progress",
                           "--coupling", "newton", "--no-check", "-o", str(out))
     assert rc == 0, err
+    assert "finished caption_beta2" in err and "steps/s" not in err   # no rate of steps it cannot count
     cases = json.loads((out / "summary.json").read_text())["cases"]
     head = stdout.split("\n  caption_beta2")[0]
     assert "steps = " not in stdout and "variable steps" in head
@@ -208,8 +209,9 @@ def test_the_console_gives_the_steps_taken_not_the_newton_step_cap(tmp_path, cap
     how = render(read_results(out), None, "not run", []).split("## How the numbers were made")[1]
     assert "harness/coupling/newton.py" in how and "h_fraction" not in how and "error control" in how
     out = tmp_path / "e"
-    rc, stdout, err = run(capsys, "paper", *SHORT, "--no-check", "-o", str(out))
+    rc, stdout, err = run(capsys, "paper", *SHORT[:-1], "--progress", "--no-check", "-o", str(out))
     assert rc == 0, err
+    assert "Msteps/s" in err
     (c,) = json.loads((out / "summary.json").read_text())["cases"]
     assert f"1 case(s), T = 0.003 s, {c['n_steps']:,} steps," in stdout and f"steps = {c['n_steps']:,}" in stdout
     assert f", {c['n_steps']:,} steps, " in stdout.splitlines()[-2]

@@ -25,6 +25,7 @@ import signal
 import time
 from typing import Any, Callable
 
+from harness import coupling
 from harness.execution.case import run_case
 from harness.observe.progress import Progress
 from harness.system.errors import MasterError, RunError
@@ -92,7 +93,8 @@ def run_sweep(plans: list[CasePlan], jobs: int = 1, progress: bool | None = None
     on_started: called once the workers exist (after the fork; before the first case when serial);
     rows: a mapping that gets each case's recorded rows by name (what its CSV holds), so that the
     checks need not read the CSVs back."""
-    prog = Progress(sum(p.n_steps for p in plans), len(plans), progress)
+    prog = Progress(sum(p.n_steps for p in plans), len(plans), progress,
+                    fixed_steps=all(coupling.scheme(p.coupling).fixed_steps for p in plans))
     results: dict[int, dict[str, Any]] = {}
     jobs = max(1, min(jobs, len(plans)))
     try:

@@ -1,5 +1,5 @@
-"""A progress bar on stderr over the cases of a sweep: percent of the planned work, rate, time left,
-cases done. The work of a case is its planned steps (a variable-step scheme reports its share of
+"""A progress bar on stderr over the cases of a sweep: percent of the planned work, rate (steps
+per second, for fixed-step schemes), time left, cases done. The work of a case is its planned steps (a variable-step scheme reports its share of
 them by simulated time: harness.observe.observers.ProgressReporter)."""
 from __future__ import annotations
 
@@ -21,7 +21,10 @@ class Progress:
     """A progress bar on stderr: percent of steps, rate, time left, cases done."""
 
     def __init__(self, total_steps: int, n_cases: int, enabled: bool | None = None,
-                 stream: TextIO | None = None) -> None:
+                 stream: TextIO | None = None, fixed_steps: bool = True) -> None:
+        """fixed_steps False: the work is simulated time (a variable-step scheme), so no steps
+        per second: its planned steps are no step count."""
+        self.fixed_steps = fixed_steps
         self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.enabled = self.tty if enabled is None else enabled
@@ -51,7 +54,8 @@ class Progress:
         rate = self.done / el if el > 0 else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else float("inf")
         bar = "#" * int(frac * 24)
-        return (f"{100 * frac:5.1f}% [{bar:<24}] {rate / 1e6:6.3f} Msteps/s  "
+        speed = f"{rate / 1e6:6.3f} Msteps/s  " if self.fixed_steps else ""
+        return (f"{100 * frac:5.1f}% [{bar:<24}] {speed}"
                 f"elapsed {_fmt_time(el)}  left {_fmt_time(eta)}  cases {self.cases_done}/{self.n_cases}")
 
     def _line(self, s: str) -> None:
