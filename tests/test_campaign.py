@@ -257,6 +257,7 @@ def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     assert "beta = 2 (solid outline)" in hist and "beta = 10 (dashed outline)" in hist
     assert "beta = 10 (squares)" in (out / "metrics_vs_parameters.svg").read_text()
     assert 'class="left-edge"' in (out / "worst_runs.svg").read_text()   # t = 0 on the log time axis
+    assert "the worst runs by ||q_tilde(T)|| (and the worst case found)" in (out / "worst_runs.svg").read_text()
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"] == 6 and s["worst_runs"][0]["status"] == "ok" and "thm2_default" in s["worst_runs"][0]
 

@@ -99,7 +99,7 @@ def scatter(out: Path, spec: Spec, records: list[dict[str, Any]]) -> str | None:
     return "metrics_vs_parameters.svg"
 
 
-def worst_figure(out: Path, worst: list[dict[str, Any]]) -> str | None:
+def worst_figure(out: Path, worst: list[dict[str, Any]], metric: str) -> str | None:
     runs = [w for w in worst if "rows" in w]
     if not runs:
         return None
@@ -122,7 +122,7 @@ def worst_figure(out: Path, worst: list[dict[str, Any]]) -> str | None:
     axes[2].set_yscale("log")
     axes[2].xlabel = "t [s] (log)"
     axes[0].legend(fontsize=7)
-    fig.suptitle("the worst runs, re-run")
+    fig.suptitle(f"the worst runs by {LABELS[metric].rsplit(' [', 1)[0]} (and the worst case found), re-run")
     _save(fig, out / "worst_runs.svg")
     return "worst_runs.svg"
 
@@ -176,7 +176,8 @@ def write(out: Path, spec: Spec, records: list[dict[str, Any]], worst: list[dict
           wc: dict[str, Any] | None) -> dict[str, Any]:
     """The figures, report.md; the summary's analysis fields."""
     remove_figures(out)
-    figs = [f for f in (histograms(out, spec, records), scatter(out, spec, records), worst_figure(out, worst)) if f]
+    figs = [f for f in (histograms(out, spec, records), scatter(out, spec, records),
+                        worst_figure(out, worst, spec.worst_case["metric"])) if f]
     st = stats(spec, records)
     lines = [f"# Robustness campaign {spec.digest()[:12]}", "",
              f"{spec.samples} samples ({spec.method}, seed {spec.seed}) x betas "
