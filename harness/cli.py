@@ -407,6 +407,7 @@ def prepare_out(out: Path) -> None:
         raise
     except OSError as exc:
         raise InputError(f"{out}: cannot write the output folder ({exc.strerror or exc})") from None
+    not_a_campaign(out)   # (its summary.json and report.md would be overwritten)
     remove_stale(out)
     try:
         (out / "report.md").unlink()
@@ -513,6 +514,14 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     return finish(out, args.checks_workers or jobs, require_guarantee=args.require_guarantee, recorded=recorded)
 
 
+def not_a_campaign(folder: Path) -> None:
+    """InputError for a campaign's folder given to check or report (which read a run's results)."""
+    from harness.campaign.store import META
+    if (folder / META).is_file():
+        raise InputError(f"{folder}: a campaign folder (its report is {folder / 'report.md'}), not the results "
+                         "folder of a run")
+
+
 _DEBUG = False
 
 
@@ -541,6 +550,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_run(args, Path(args.scenario), None)
         if args.command in ("paper", "main"):
             return cmd_run(args, PAPER_SCENARIO, "paper")
+        if args.command in ("check", "report"):
+            not_a_campaign(Path(args.results))
         if args.command == "check":
             from harness.output.results import read_results
             results = read_results(args.results)

@@ -224,6 +224,27 @@ def test_external_cluster_byte_identical_and_a_killed_worker_loses_nothing(refer
     assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
 
 
+def test_a_campaign_and_a_runs_results_never_overwrite_each_other(reference, tmp_path, capsys):
+    """-o of a campaign on a run's results folder, a run or check/report on a campaign's folder:
+    one line, exit 2, nothing written."""
+    run_dir = tmp_path / "paper"
+    assert cli.main(["paper", "--T", "0.003", "--betas", "2", "--cases", "zero", "--no-check", "--no-progress",
+                     "-o", str(run_dir)]) == 0
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    capsys.readouterr()
+    assert cli.main(["campaign", str(write_spec(tmp_path)), "-o", str(run_dir), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a campaign would overwrite" in err
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+    meta = (reference / "campaign.json").read_bytes()
+    for argv in (["check", str(reference)], ["report", str(reference)],
+                 ["paper", "--T", "0.003", "--no-check", "--no-progress", "-o", str(reference)]):
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "a campaign folder" in err, argv
+    assert (reference / "campaign.json").read_bytes() == meta and not list(reference.glob("*_beta*.csv"))
+
+
 # ------------------------------------------------------------------------------- the analysis
 
 def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):

@@ -37,8 +37,15 @@ def run_file(out: Path, sample: int, k: int) -> Path:
     return out / RUNS / f"s{sample:07d}_b{k}.json"
 
 
+OVERWRITTEN = ("summary.json", "report.md")   # files a campaign writes that a run's results folder has too
+
+
 def prepare(out: Path, meta: dict[str, Any]) -> None:
     """Create OUT, or check that it belongs to the same campaign (CampaignError otherwise)."""
+    theirs = [f for f in OVERWRITTEN if (out / f).is_file()]
+    if theirs and not (out / META).is_file():   # e.g. -o results/paper: a run's results
+        raise CampaignError(f"{out}: holds {' and '.join(theirs)} of something else than a campaign (a run's "
+                            "results?), which a campaign would overwrite; choose another -o")
     try:
         if out.exists() and not out.is_dir():
             raise CampaignError(f"{out}: the output folder is a file")
