@@ -46,6 +46,9 @@ DASHES = ((), (3.7, 1.6), (1.0, 1.65), (6.4, 1.6, 1.0, 1.6), (2.5, 2.5))
 DASH_NAMES = ("solid", "dashed", "dotted", "dash-dot", "open dashed")
 RESTYLE = (4, 2, 3, 1)      # the patterns for a line that would hide another: the widest gaps first
 MARKERS = ("circle", "square", "diamond", "large circle")   # a scatter's k-th data set: hollow MARKERS[k]
+# each marker's half-size in radii: each one around the ones before it (the square around the
+# circle, the diamond around the square's corners at 1.45 sqrt(2) r, the large circle around its corners at 3 r)
+MARKER_REACH = {"circle": 1.0, "square": 1.45, "diamond": 3.0, "large circle": 3.2}
 COVERED = 0.9               # a line that lies within a line width of a later one over this share
                             # of its length would be hidden by it: the later one gets a dash
 EDGE_LABEL = "x <= 0: on the left edge"   # the legend entry of the points a log x axis cannot show
@@ -493,13 +496,11 @@ def _marker(kind: int, x: float, y: float, r: float) -> str:
     """The path of a hollow marker MARKERS[kind] of radius r px at (x, y); each shape around the
     ones before it, so that the points of several data sets at one place nest, all visible."""
     name = MARKERS[kind % len(MARKERS)]
+    q = MARKER_REACH[name] * r
     if name in ("circle", "large circle"):
-        r = r if name == "circle" else 3.2 * r      # (around the diamond: its corners at 3 r)
-        return f"M{x - r:.2f} {y:.2f}a{r:g} {r:g} 0 1 0 {2 * r:g} 0a{r:g} {r:g} 0 1 0 {-2 * r:g} 0Z"
+        return f"M{x - q:.2f} {y:.2f}a{q:g} {q:g} 0 1 0 {2 * q:g} 0a{q:g} {q:g} 0 1 0 {-2 * q:g} 0Z"
     if name == "square":
-        q = 1.45 * r                                 # (around the circle)
         return f"M{x - q:.2f} {y - q:.2f}h{2 * q:.2f}v{2 * q:.2f}h{-2 * q:.2f}Z"
-    q = 3.0 * r                                      # diamond: around the square's corners
     return f"M{x:.2f} {y - q:.2f}L{x + q:.2f} {y:.2f}L{x:.2f} {y + q:.2f}L{x - q:.2f} {y:.2f}Z"
 
 
@@ -663,7 +664,8 @@ def _legend(ax: Axes, drawn: list[tuple[np.ndarray, np.ndarray]], dashes: dict[i
                        f'height="{0.7 * fs:.2f}" fill="none" stroke="{ln.colour}" '
                        f'stroke-width="{ln.width * PX_PER_PT:.2f}"{_dash(ln, ln.dash)}/>')
         elif ln.kind == "points":
-            out.append(f'<path d="{_marker(ln.marker, lx + 1.3 * fs, yk, max(ln.width, 2.5))}" fill="none" '
+            r = 0.4 * fs / MARKER_REACH[MARKERS[ln.marker % len(MARKERS)]]   # (within its row)
+            out.append(f'<path d="{_marker(ln.marker, lx + 1.3 * fs, yk, r)}" fill="none" '
                        f'stroke="{ln.colour}" stroke-width="1"/>')
         else:
             out.append(f'<path d="M{lx + 0.5 * fs:.2f} {yk:.2f}h{1.6 * fs:.2f}" stroke="{ln.colour}" '
