@@ -397,6 +397,7 @@ class FakePlan:   # what the sweep reads of a plan (module level: the workers un
     index: int
     name: str
     n_steps: int
+    coupling: str = "gauss-seidel"   # (its steps are steps: the bar shows a rate)
 
 
 def test_the_parallel_sweeps_progress_reaches_every_step(monkeypatch):
