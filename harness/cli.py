@@ -396,6 +396,7 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
 
 def prepare_out(out: Path) -> None:
     """Create the results folder and make sure it can be written; InputError otherwise."""
+    not_a_campaign(out)   # (its summary.json and report.md would be overwritten)
     try:
         if out.exists() and not out.is_dir():
             raise InputError(f"{out}: the output folder is a file")
@@ -407,7 +408,6 @@ def prepare_out(out: Path) -> None:
         raise
     except OSError as exc:
         raise InputError(f"{out}: cannot write the output folder ({exc.strerror or exc})") from None
-    not_a_campaign(out)   # (its summary.json and report.md would be overwritten)
     remove_stale(out)
     try:
         (out / "report.md").unlink()
