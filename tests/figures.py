@@ -29,7 +29,7 @@ def legend_samples(doc: str) -> list[tuple[str, str | None]]:
             and not any(c in p.get("d", "") for c in "VHLaZ")]
 
 
-def hidden(doc: str, share: float = 0.9, tol: float = 1.5) -> list[str]:
+def hidden(doc: str, share: float = 0.9, tol: float = 1.0) -> list[str]:
     """The polylines that a later one of the same colour pattern covers (within tol px) over at
     least share of their points: a reader cannot see them."""
     found = []
