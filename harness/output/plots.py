@@ -142,7 +142,8 @@ def _trajectory(results: Results, out: Path, checks: list | None) -> list[Plot]:
         sub = f"from {desc.get('file', 'a CSV file')}"
     fig.suptitle("Desired trajectory (analogue of Fig. 3)\n" + sub, fontsize=9)
     _save(fig, out / "fig3_trajectory.svg")
-    return [Plot("fig3_trajectory.svg", "Desired trajectory (Fig. 3)", sub, "trajectory")]
+    return [Plot("fig3_trajectory.svg", "Desired trajectory (analogue of Fig. 3, whose trajectory the paper does not give)", sub,
+                 "trajectory")]
 
 
 def _q_tilde(results: Results, out: Path, checks: list | None) -> list[Plot]:
