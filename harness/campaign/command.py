@@ -28,7 +28,8 @@ SPEC (TOML or JSON; every key in harness/campaign/spec.py), e.g.:
 
 OUT: campaign.json, runs/ (one file per finished run), samples.csv, worst_case.json,
 summary.json, report.md and its figures. Rerunning the same command (or --resume) on the same
-OUT skips the finished runs; another spec on that OUT is refused.
+OUT skips the finished runs; another spec on that OUT is refused, and so is a folder holding a
+run's results (summary.json, report.md).
 
 Cluster: by default a local Dask cluster, one worker process per core. On an existing cluster:
   dask scheduler --host 127.0.0.1 --port 8786        # then, per machine:
