@@ -337,7 +337,8 @@ def test_a_task_the_scheduler_gives_up_is_submitted_again_and_reported_once():
     from distributed import Client, Future, LocalCluster
     from harness.campaign import engine
     got: list[tuple[int, int]] = []
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl, \
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address="127.0.0.1:0",
+                      scheduler_kwargs={"dashboard": False}) as cl, \
             Client(cl) as c:
         def on_result(t: int, r: int) -> None:
             if not got:  # the first result in: the scheduler gives up a task still to come
