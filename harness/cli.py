@@ -431,7 +431,7 @@ def print_plans(scen: Any, plans: list, fmus: dict[str, Any], jobs: int, cores: 
     if all(fixed):
         steps = f"{sum(p.n_steps for p in plans):,} steps"
     else:
-        steps = ("variable steps (the steps taken are printed per case when it ends)" if not any(fixed)
+        steps = ("variable steps up to a cap h (the steps taken are printed per case when it ends)" if not any(fixed)
                  else f"{sum(p.n_steps for p, f in zip(plans, fixed) if f):,} fixed steps and variable ones")
     print(f"scenario {scen.name} ({scen.source}): {len(plans)} case(s), T = {scen.T:g} s, {steps}, "
           f"{jobs} worker(s) on {cores} core(s) -> {out}")
@@ -441,7 +441,7 @@ def print_plans(scen: Any, plans: list, fmus: dict[str, Any], jobs: int, cores: 
         print(f"step: {notes[0]}")
     for p, f in zip(plans, fixed):
         step = (f"h = {p.h * 1e6:8.4f} us  steps = {p.n_steps:,}" if f
-                else f"h <= {p.h * 1e6:g} us (a cap: the steps taken are printed when the case ends)")
+                else f"h <= {p.h * 1e6:g} us (cap)")
         print(f"  {p.name:<20} beta = {p.beta:<5g} h_lim = {p.h_lim * 1e6:8.4f} us  {step}"
               + (f"  ({p.step_note})" if len(notes) > 1 else ""))
     sys.stdout.flush()
@@ -505,7 +505,8 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
         ex = s["extrema"]
         print(f"  {s['name']:<20} max ||q_tilde|| = {ex['max_q_tilde_norm_deg']:8.4f} deg at t = "
               f"{ex['t_max_q_tilde_norm']:.4g} s, ||q_tilde(T)|| = {ex['q_tilde_norm_T_deg']:.4g} deg, "
-              f"{steps_taken(s)}, {s['wall_s']:.1f} s ({s['us_per_step']:.2f} us/step)")
+              f"{steps_taken(s)}, {s['wall_s']:.1f} s ({s['us_per_step']:.2f} us/"
+              f"{'step' if coupling.scheme(s['coupling']).fixed_steps else 'macro step'})")
     taken = sum(int(s["n_steps"]) for s in summaries)
     print(f"co-simulation wall time: {wall:.1f} s ({len(plans)} cases, {taken:,} steps taken, {jobs} worker(s))")
     sys.stdout.flush()

@@ -198,8 +198,8 @@ def test_the_console_gives_the_steps_taken_not_the_newton_step_cap(tmp_path, cap
     assert "steps = " not in stdout and "variable steps" in head
     for c in cases:
         plan_line, end_line = [ln for ln in stdout.splitlines() if ln.startswith(f"  {c['name']} ")]
-        assert f"h <= {c['h_max'] * 1e6:g} us (a cap" in plan_line
-        assert f", {c['n_steps']:,} macro steps" in end_line and c["n_steps"] > 10
+        assert plan_line.endswith(f"h <= {c['h_max'] * 1e6:g} us (cap)")
+        assert f", {c['n_steps']:,} macro steps" in end_line and c["n_steps"] > 10 and "us/macro step)" in end_line
     assert f"{sum(c['n_steps'] for c in cases):,} steps taken" in stdout
     from harness.output.report import cases_rows   # the report's cases table says the same
     rows = cases_rows(read_results(out))
