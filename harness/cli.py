@@ -34,13 +34,13 @@ dist/oya_controller.fmu). It couples the two FMUs with fmpy, FMI 2.0 by default 
 reproduces the paper's Section IV, and checks the paper's guarantees (error bound (40), Remark 2, Corollary 1, (39),
 agreement with an independent monolithic solution)."""
 
-EPILOG = """\
-commands:
+COMMANDS = """\
+commands (python -m harness COMMAND --help for each one's options):
   paper     the whole of Section IV (harness/scenarios/paper.json: 3 initial errors x
             beta in {2, 4, 10}, T = 5 s) into results/paper/, then the checks, the plots and
             results/paper/report.md (and checks.json). With the explicit coupling beta = 10
-            needs ~1.3e7 steps of 0.39 us per case; --coupling newton takes about 1/5 of
-            its time (README, Performance).
+            needs ~1.3e7 steps of 0.39 us per case; --coupling newton is much faster
+            (python -m harness bench measures both).
   main      the same as paper (what ./build.sh run calls).
   run       any scenario file (JSON or TOML; see harness/execution/scenario.py for every key) into
             results/<scenario name>/ or -o OUT, then the checks, plots and report.
@@ -51,23 +51,26 @@ commands:
   ssp       one case as an SSP 1.0 archive with both FMUs and every parameter value.
   campaign  a robustness campaign: the spec's uncertainty set (payload, parameters, initial
             errors) sampled, every run on Dask (a local cluster or --scheduler), resumable;
-            samples.csv, the worst case, report.md (python -m harness campaign -h).
+            samples.csv, the worst case, report.md.
   design    the smallest gains that satisfy Theorem 2's hypotheses (35)-(38) for a scenario
             under every reading of the text, as a "controller" table (-o gains.json); with
-            --run OUT, the scenario run with them and with its own gains, compared.
+            --run OUT, the scenario run with them and with its own gains, compared."""
 
+SCHEMES = """\
 coupling schemes (--coupling): gauss-seidel (default, explicit, h <= h_lim), jacobi (libcosim's,
 h <= about h_lim/2), newton (strong coupling with rollback, error-controlled macro steps:
---rtol, --atol).
+--rtol, --atol)."""
 
+EXAMPLES = """\
 examples:
   python -m harness paper                        # everything (the explicit master)
-  python -m harness paper --coupling newton      # the same with the Newton master, about 5x faster
+  python -m harness paper --coupling newton      # the same with the Newton master, much faster
   python -m harness paper --T 0.2 -o /tmp/quick  # a quick look: first 0.2 s only
   python -m harness paper --fmi 3                # the same with the FMI 3.0 FMUs (bitwise the same CSVs)
   python -m harness run my.json --betas 2,4 --cases zero
-  python -m harness check results/paper
+  python -m harness check results/paper"""
 
+EXIT_RUN = """\
 exit status:
   0  every check passed (the observed ones; with --require-guarantee Theorem 2's hypotheses
      (35)-(38) too)
@@ -77,6 +80,16 @@ exit status:
      folder; one line on stderr says what and where
   130 interrupted (Ctrl-C): the cases that finished are named, no summary.json is written"""
 
+EXIT_CHECK = """\
+exit status:
+  0  every check passed (the observed ones; with --require-guarantee Theorem 2's hypotheses
+     (35)-(38) too)
+  1  a check failed or the checks are unavailable
+  2  bad input: not a results folder (no summary.json), or a corrupt one"""
+
+EPILOG = "\n\n".join((COMMANDS, SCHEMES, EXAMPLES, EXIT_RUN))   # python -m harness --help
+RUN_EPILOG = "\n\n".join((SCHEMES, EXAMPLES, EXIT_RUN))         # run, paper, main
+
 
 REQUIRE_HELP = ("exit 1 also when Theorem 2's hypotheses (35)-(38) fail (by default the observed checks "
                 "alone decide the exit status)")
@@ -84,7 +97,7 @@ REQUIRE_HELP = ("exit 1 also when Theorem 2's hypotheses (35)-(38) fail (by defa
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2
-        sys.stderr.write(f"harness: error: {message} (see python -m harness --help)\n")
+        sys.stderr.write(f"harness: error: {message} (see {self.prog} --help)\n")
         raise SystemExit(EXIT_BAD_INPUT)
 
 
@@ -166,18 +179,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("run", help="run a scenario file, then check, plot, report",
                         description="Run every case of a scenario file, then the checks, plots and report.",
-                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=RUN_EPILOG)
     sp.add_argument("scenario", help="scenario file (.json or .toml)")
     run_options(sp, "results/<scenario name>")
     for name, text in (("paper", "the paper's Section IV into results/paper, then check, plot, report"),
                        ("main", "the same as paper (./build.sh run)")):
         sp = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
-                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=RUN_EPILOG)
         run_options(sp, "results/paper")
     for name, text in (("check", "run the checks on a results folder (read-only)"),
                        ("report", "checks, plots and report.md of a results folder again")):
         sp = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
-                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EXIT_CHECK)
         sp.add_argument("results", help="results folder (with summary.json)")
         sp.add_argument("--checks-workers", type=_jobs, metavar="N", help="processes for the checks")
         sp.add_argument("--require-guarantee", action="store_true", help=REQUIRE_HELP)
@@ -383,6 +396,7 @@ def finish(out: Path, workers: int, write: bool = True, require_guarantee: bool 
 
 def prepare_out(out: Path) -> None:
     """Create the results folder and make sure it can be written; InputError otherwise."""
+    not_a_campaign(out)   # (its summary.json and report.md would be overwritten)
     try:
         if out.exists() and not out.is_dir():
             raise InputError(f"{out}: the output folder is a file")
@@ -407,6 +421,38 @@ def remove_temp(out: Path) -> None:
             p.unlink()
         except OSError:
             pass
+
+
+def print_plans(scen: Any, plans: list, fmus: dict[str, Any], jobs: int, cores: int, out: Path) -> None:
+    """The run's header: what each case will do. A fixed-step scheme's steps are known now; a
+    variable-step one's are not (its h is a cap; the steps taken are printed per case when it
+    ends)."""
+    fixed = [coupling.scheme(p.coupling).fixed_steps for p in plans]
+    if all(fixed):
+        steps = f"{sum(p.n_steps for p in plans):,} steps"
+    else:
+        steps = ("variable steps up to a cap h (the steps taken are printed per case when it ends)" if not any(fixed)
+                 else f"{sum(p.n_steps for p, f in zip(plans, fixed) if f):,} fixed steps and variable ones")
+    print(f"scenario {scen.name} ({scen.source}): {len(plans)} case(s), T = {scen.T:g} s, {steps}, "
+          f"{jobs} worker(s) on {cores} core(s) -> {out}")
+    print("FMUs: " + ", ".join(f"{k} FMI {f['fmiVersion']} ({f['path']})" for k, f in fmus.items() if k != "order"))
+    notes = list(dict.fromkeys(p.step_note for p in plans))
+    if len(notes) == 1:   # the same for every case (e.g. the Newton master's): once
+        print(f"step: {notes[0]}")
+    for p, f in zip(plans, fixed):
+        step = (f"h = {p.h * 1e6:8.4f} us  steps = {p.n_steps:,}" if f
+                else f"h <= {p.h * 1e6:g} us (cap)")
+        print(f"  {p.name:<20} beta = {p.beta:<5g} h_lim = {p.h_lim * 1e6:8.4f} us  {step}"
+              + (f"  ({p.step_note})" if len(notes) > 1 else ""))
+    sys.stdout.flush()
+
+
+def steps_taken(s: dict[str, Any]) -> str:
+    """'N steps' of a finished case ('N macro steps (k rejected)' for a variable-step scheme)."""
+    if coupling.scheme(s["coupling"]).fixed_steps:
+        return f"{int(s['n_steps']):,} steps"
+    rej = int((s.get("counts") or {}).get("rejections", 0))
+    return f"{int(s['n_steps']):,} macro steps" + (f" ({rej:,} rejected)" if rej else "")
 
 
 def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: str | None) -> int:
@@ -438,14 +484,7 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
     cores = available_cores()
     jobs = args.jobs or cores
     jobs = max(1, min(jobs, len(plans)))
-    total = sum(p.n_steps for p in plans)
-    print(f"scenario {scen.name} ({scen.source}): {len(plans)} case(s), T = {scen.T:g} s, {total:,} steps, "
-          f"{jobs} worker(s) on {cores} core(s) -> {out}")
-    print("FMUs: " + ", ".join(f"{k} FMI {f['fmiVersion']} ({f['path']})" for k, f in fmus.items() if k != "order"))
-    for p in plans:
-        print(f"  {p.name:<20} beta = {p.beta:<5g} h_lim = {p.h_lim * 1e6:8.4f} us  h = {p.h * 1e6:8.4f} us "
-              f"({p.step_note})  steps = {p.n_steps:,}")
-    sys.stdout.flush()
+    print_plans(scen, plans, fmus, jobs, cores, out)
     for msg in dict.fromkeys(w for p in plans for w in p.warnings):
         sys.stderr.write(f"harness: warning: {msg}\n")
     t0 = time.perf_counter()
@@ -466,12 +505,22 @@ def cmd_run(args: argparse.Namespace, scenario_path: Path | None, default_name: 
         ex = s["extrema"]
         print(f"  {s['name']:<20} max ||q_tilde|| = {ex['max_q_tilde_norm_deg']:8.4f} deg at t = "
               f"{ex['t_max_q_tilde_norm']:.4g} s, ||q_tilde(T)|| = {ex['q_tilde_norm_T_deg']:.4g} deg, "
-              f"{s['wall_s']:.1f} s ({s['us_per_step']:.2f} us/step)")
-    print(f"co-simulation wall time: {wall:.1f} s ({len(plans)} cases, {total:,} steps, {jobs} worker(s))")
+              f"{steps_taken(s)}, {s['wall_s']:.1f} s ({s['us_per_step']:.2f} us/"
+              f"{'step' if coupling.scheme(s['coupling']).fixed_steps else 'macro step'})")
+    taken = sum(int(s["n_steps"]) for s in summaries)
+    print(f"co-simulation wall time: {wall:.1f} s ({len(plans)} cases, {taken:,} steps taken, {jobs} worker(s))")
     sys.stdout.flush()
     if args.no_check:
         return EXIT_OK
     return finish(out, args.checks_workers or jobs, require_guarantee=args.require_guarantee, recorded=recorded)
+
+
+def not_a_campaign(folder: Path) -> None:
+    """InputError for a campaign's folder given to check or report (which read a run's results)."""
+    from harness.campaign.store import META
+    if (folder / META).is_file():
+        raise InputError(f"{folder}: a campaign folder (its report is {folder / 'report.md'}), not the results "
+                         "folder of a run")
 
 
 _DEBUG = False
@@ -484,6 +533,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from harness.tools import bench
         try:
             return bench.main(argv[1:])
+        except SystemExit as exc:   # its --help, or a bad option (argparse's exit 2)
+            return int(exc.code or 0)
         except (MasterError, ValueError, OSError) as exc:
             sys.stderr.write(f"harness: error: {exc}\n")
             return EXIT_BAD_INPUT
@@ -500,6 +551,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_run(args, Path(args.scenario), None)
         if args.command in ("paper", "main"):
             return cmd_run(args, PAPER_SCENARIO, "paper")
+        if args.command in ("check", "report"):
+            not_a_campaign(Path(args.results))
         if args.command == "check":
             from harness.output.results import read_results
             results = read_results(args.results)
