@@ -10,6 +10,7 @@ import csv
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -17,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+import figures
+import markdown
 from harness import cli
 from harness.campaign import spec as spec_mod
 from harness.campaign import store
@@ -221,24 +224,105 @@ def test_external_cluster_byte_identical_and_a_killed_worker_loses_nothing(refer
     assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
 
 
+def test_a_campaign_and_a_runs_results_never_overwrite_each_other(reference, tmp_path, capsys):
+    """-o of a campaign on a run's results folder, a run or check/report on a campaign's folder:
+    one line, exit 2, nothing written."""
+    run_dir = tmp_path / "paper"
+    assert cli.main(["paper", "--T", "0.003", "--betas", "2", "--cases", "zero", "--no-check", "--no-progress",
+                     "-o", str(run_dir)]) == 0
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    capsys.readouterr()
+    assert cli.main(["campaign", str(write_spec(tmp_path)), "-o", str(run_dir), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a campaign would overwrite" in err
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+    meta = (reference / "campaign.json").read_bytes()
+    for argv in (["check", str(reference)], ["report", str(reference)],
+                 ["paper", "--T", "0.003", "--no-check", "--no-progress", "-o", str(reference)]):
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "a campaign folder" in err, argv
+    assert (reference / "campaign.json").read_bytes() == meta and not list(reference.glob("*_beta*.csv"))
+
+
 # ------------------------------------------------------------------------------- the analysis
 
 def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     spec = write_spec(tmp_path, samples=3, extra="[analysis]\nworst = 1\nbound = true\n"
                                                  "[worst_case]\nstarts = 1\nmax_evals = 4\n")
     out = tmp_path / "out"
-    r = campaign(spec, out, "--workers", "2")
+    with socket.socket() as taken:   # Dask's default HTTP port in use (a notebook's cluster): no warning
+        try:
+            taken.bind(("127.0.0.1", 8787))
+            taken.listen()
+        except OSError:
+            pass   # (in use already)
+        r = campaign(spec, out, "--workers", "2")
     assert r.returncode == 0, r.stderr
+    assert "already in use" not in r.stderr and "warn" not in r.stderr.lower(), r.stderr
     for f in ("report.md", "summary.json", "worst_case.json", "histograms.svg", "metrics_vs_parameters.svg",
               "worst_runs.svg"):
         assert (out / f).is_file(), f
     got = rows(out)
     assert all(r["bound_ok"] in ("true", "false") and float(r["delta"]) >= 0 for r in got)
     wc = json.loads((out / "worst_case.json").read_text())["best"]
-    start = max(float(r["max_q_tilde_deg"]) for r in got if float(r["beta"]) == wc["beta"])
+    start = max(float(r[wc["metric"]]) for r in got if float(r["beta"]) == wc["beta"])
     assert wc["value"] >= start  # the search starts from the worst sample and keeps the best
+    markdown.assert_tables_well_formed((out / "report.md").read_text(), at_least=2)
+    # figures: overlaps mix no colours (step outlines, hollow markers), the legend says which is which
+    for f in ("histograms.svg", "metrics_vs_parameters.svg", "worst_runs.svg"):
+        doc = (out / f).read_text()
+        figures.assert_every_line_visible(doc)
+        assert "fill-opacity" not in doc.replace('fill-opacity="0.8" stroke="#cccccc"', ""), f   # (legend frames)
+    hist = (out / "histograms.svg").read_text()
+    assert "beta = 2 (solid outline)" in hist and "beta = 10 (dashed outline)" in hist
+    assert "beta = 10 (squares)" in (out / "metrics_vs_parameters.svg").read_text()
+    assert 'class="left-edge"' in (out / "worst_runs.svg").read_text()   # t = 0 on the log time axis
+    assert "the worst runs by ||q_tilde(T)|| (and the worst case found)" in (out / "worst_runs.svg").read_text()
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"] == 6 and s["worst_runs"][0]["status"] == "ok" and "thm2_default" in s["worst_runs"][0]
+
+
+WORST_SPEC = """base = "paper"
+samples = 8
+seed = 7
+method = "sobol"
+betas = [10]
+T = 2.0
+[plant]
+m_e = { uniform = [1.0, 3.0] }
+[case]
+q_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }
+[analysis]
+worst = 1
+[worst_case]
+starts = 1
+max_evals = 8
+"""
+
+
+def test_the_default_worst_case_search_looks_past_the_initial_error(tmp_path):
+    """On a box where the largest initial error is not the largest error at T (beta = 10 has
+    forgotten q_tilde(0) by T = 2 s), the default search maximises ||q_tilde(T)||: it starts from
+    the sample worst at T and ends at least as bad as every sample. Maximising max ||q_tilde||
+    (= ||q_tilde(0)|| here) it started from the largest initial error and climbed to a larger one."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text(WORST_SPEC)
+    out = tmp_path / "out"
+    r = campaign(spec, out, "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    got = rows(out)
+    by_q0 = max(got, key=lambda r: float(r["max_q_tilde_deg"]))     # the largest initial error
+    by_T = max(got, key=lambda r: float(r["q_tilde_T_deg"]))
+    assert by_q0["sample"] != by_T["sample"], "the spec no longer separates the two objectives"
+    doc = json.loads((out / "worst_case.json").read_text())
+    assert doc["metric"] == "q_tilde_T_deg"
+    best = doc["best"]
+    assert best["start_sample"] == int(by_T["sample"])
+    assert best["record"]["q_tilde_T_deg"] >= float(by_T["q_tilde_T_deg"]) > float(by_q0["q_tilde_T_deg"])
+    rep = (out / "report.md").read_text()
+    assert "maximising ||q_tilde(T)|| (`q_tilde_T_deg`" in rep and "by ||q_tilde(T)||" in rep
+    markdown.assert_tables_well_formed(rep, at_least=2)
 
 
 def _twice(x: int, shared: int) -> int:
@@ -253,7 +337,8 @@ def test_a_task_the_scheduler_gives_up_is_submitted_again_and_reported_once():
     from distributed import Client, Future, LocalCluster
     from harness.campaign import engine
     got: list[tuple[int, int]] = []
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl, \
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address="127.0.0.1:0",
+                      scheduler_kwargs={"dashboard": False}) as cl, \
             Client(cl) as c:
         def on_result(t: int, r: int) -> None:
             if not got:  # the first result in: the scheduler gives up a task still to come

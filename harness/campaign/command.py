@@ -22,10 +22,14 @@ SPEC (TOML or JSON; every key in harness/campaign/spec.py), e.g.:
   "R[1]" = { relative = 0.2 }
   [case]
   q_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }
+  [worst_case]              # the local search of the box after the samples
+  metric = "q_tilde_T_deg"  # its objective: ||q_tilde(T)|| (default; max ||q_tilde|| would be
+                            # the initial error), or max_q_tilde_deg, peak_u_P_V, peak_I_P_A
 
 OUT: campaign.json, runs/ (one file per finished run), samples.csv, worst_case.json,
 summary.json, report.md and its figures. Rerunning the same command (or --resume) on the same
-OUT skips the finished runs; another spec on that OUT is refused.
+OUT skips the finished runs; another spec on that OUT is refused, and so is a folder holding a
+run's results (summary.json, report.md).
 
 Cluster: by default a local Dask cluster, one worker process per core. On an existing cluster:
   dask scheduler --host 127.0.0.1 --port 8786        # then, per machine:
