@@ -13,5 +13,11 @@ except ModuleNotFoundError as exc:  # a Python without the pinned requirements (
     sys.exit(f"harness: {exc} in {sys.executable}: run it with the environment ./build.sh sets up, "
              f".venv/bin/python -m harness ...")
 
+
+def console_main() -> int:
+    """The console script ``rled-harness`` (pyproject.toml): the same as ``python -m harness``."""
+    return main()
+
+
 if __name__ == "__main__":
     sys.exit(main())

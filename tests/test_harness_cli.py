@@ -3,6 +3,7 @@ command with stand-in checks (passing and failing), and the report."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import sys
 import types
@@ -79,7 +80,7 @@ def test_help_explains_commands_and_exit_status(capsys):
     assert rc == 0 and "--allow-unstable-step" in out and "--plant" in out
 
 
-COMMANDS = ("paper", "main", "run", "check", "report", "bench", "ssp", "campaign", "design")
+COMMANDS = ("paper", "main", "run", "check", "report", "bench", "ssp", "crosscheck", "campaign", "design")
 
 
 def test_the_command_list_is_in_the_top_level_help_only(capsys):
@@ -127,7 +128,7 @@ def test_check_fails_with_exit_1(results_dir, capsys, monkeypatch):
     fake_checks(monkeypatch, False)
     rc, out, err = run(capsys, "check", str(results_dir))
     assert rc == 1
-    assert "FAIL  bound (40)" in out and "bound (40)" in one_line(err)
+    assert re.search(r"^  FAIL +bound \(40\)  ", out, re.M) and "bound (40)" in one_line(err)
 
 
 def test_checks_unavailable_exit_1(results_dir, capsys, monkeypatch):

@@ -34,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from fmu_src.tools import casadi_codegen, mdgen
+from fmu_src.tools import casadi_codegen, mdgen, reference_results
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -192,7 +192,7 @@ def compiler_versions(targets: list[Target]) -> str:
 def fingerprint(files: dict[str, bytes], target: Target, cflags: list[str], compilers: str) -> str:
     """A hash of everything one platform's binary is made from: its sources, flags, compiler and
     this build script (the way they are put together)."""
-    h = hashlib.sha256(Path(__file__).read_bytes())
+    h = hashlib.sha256(Path(__file__).read_bytes() + Path(reference_results.__file__).read_bytes())
     h.update(repr((COMMON, WARN, GENERATED_WARN, cflags, target, compilers)).encode())
     for name in sorted(files):
         h.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
@@ -236,6 +236,7 @@ def build_one(fd: FmuDef, build: Path, dist: Path, gen: Path, cflags: list[str],
         for fut in [pool.submit(compile_target, t, fd, ident, src, work, cflags, build / "objcache")
                     for t in targets]:
             fut.result()
+    reference_results.package(fd.spec, work / "fmu", cflags)
     dist.mkdir(parents=True, exist_ok=True)
     tmp = fmu.with_suffix(".fmu.tmp")
     with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
