@@ -31,6 +31,12 @@ if [ ! -x "$VENV/bin/python" ] || ! cmp -s requirements.txt "$VENV/.requirements
   "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r requirements.txt
   cp requirements.txt "$VENV/.requirements.installed"
 fi
+# the harness as an editable package (pyproject.toml): .venv/bin/rled-harness, and `harness`
+# importable from any folder (a dask worker started from the venv too)
+if ! cmp -s pyproject.toml "$VENV/.pyproject.installed"; then
+  "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+  cp pyproject.toml "$VENV/.pyproject.installed"
+fi
 
 # the venv's tools (cmake from PyPI for `fmpy compile`, fmutool, fmucontainer) come first
 export PATH="$PWD/$VENV/bin:$PATH"

@@ -210,6 +210,7 @@ def test_citation_validates_against_the_cff_schema() -> None:
     for spec in ("plant", "controller"):
         toml = tomllib.loads((ROOT / "modelDescription" / f"{spec}.toml").read_text())
         assert toml["fmu"]["version"] == str(cff["version"])
+    assert tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"] == str(cff["version"])
 
 
 def test_harness_without_its_environment_says_how_to_run_it() -> None:
