@@ -12,6 +12,7 @@ keys, types, NaN, an unwritable folder).
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -70,6 +71,9 @@ def test_killed_run_leaves_no_result_that_passes(tmp_path):
     assert len(lines) == 1 and "summary.json" in lines[0], chk.stderr
 
 
+FINISHED_BETA2 = re.compile(r"(?<!not )\bfinished caption_beta2\b")
+
+
 def test_interrupted_sweep_stops_its_workers_and_names_what_finished(tmp_path):
     out = tmp_path / "o"
     # beta = 2 (T / 4.9 us = 0.6e6 steps) finishes long before beta = 10 (7.7e6 steps)
@@ -78,10 +82,11 @@ def test_interrupted_sweep_stops_its_workers_and_names_what_finished(tmp_path):
     seen = []
     try:
         # --progress without a terminal: one line "finished <case> ..." when the parent has the
-        # case's result (its CSV alone is not enough: the parent collects results every 0.1 s)
+        # case's result (its CSV alone is not enough: the parent collects results every 0.1 s);
+        # looked for anywhere in a line: other output on stderr (a worker's) may precede it there
         for line in p.stderr:
             seen.append(line)
-            if line.startswith("finished caption_beta2"):
+            if FINISHED_BETA2.search(line):
                 break
         assert p.poll() is None, "the sweep finished before it could be interrupted: " + "".join(seen)
         os.killpg(p.pid, signal.SIGINT)

@@ -30,6 +30,7 @@ STEP_V = np.array([5.0, -3.0])         # voltage step on top of u_hold: ~14 deg 
 HORIZON = 1.0
 CHECKPOINTS = np.linspace(0.0, HORIZON, 21)
 RTOL_TRAJ = 1e-6
+H_MAX_DEFAULT = 1e-3                  # docs/plant.md, "Integration"
 
 
 @pytest.fixture(scope="module")
@@ -223,17 +224,19 @@ def test_legal_parameters_never_give_unstable_integration(make_fmu: Callable[...
 
 
 @pytest.mark.parametrize("params", [{}, {"h_max": 1e-2}, {"h_max": 1e-2, "J[1]": 0.0, "J[2]": 0.0, "K_e[1]": 500.0,
-                                                          "K_PN[1]": 500.0, "K_e[2]": 500.0, "K_PN[2]": 500.0}],
-                         ids=["paper", "paper_largest_h_max", "fast_motors"])
+                                                          "K_PN[1]": 500.0, "K_e[2]": 500.0, "K_PN[2]": 500.0},
+                                    {"L[1]": 0.5, "L[2]": 0.5}],
+                         ids=["paper", "paper_largest_h_max", "fast_motors", "slow_motors_default_h_max"])
 def test_the_substep_bound_by_hand(make_fmu: Callable[..., FmuLike], params: dict[str, float]) -> None:
     """h_substep = min(h_max, 0.1 / max_i(R/L, sqrt(K_e K_PN / (L rho_Pm)))), rho_Pm of the
-    textbook arm's inertia matrix on a dense q2 grid."""
+    textbook arm's inertia matrix on a dense q2 grid. h_max's default is docs/plant.md's 1e-3 s:
+    only slow motors (L = 0.5 H: 0.1 / r = 8.5e-3 s) let it bind."""
     p = dict(PAPER_TRUE, **{k: v for k, v in params.items() if k in PAPER_TRUE})
     arm = TextbookArm(p)
     rho = min(np.linalg.eigvalsh(arm.mass(np.array([0.0, q2])))[0] for q2 in np.linspace(0, 2 * np.pi, 3601))
     rate = max(max(p[f"R[{i}]"] / p[f"L[{i}]"], np.sqrt(p[f"K_e[{i}]"] * p[f"K_PN[{i}]"] / (p[f"L[{i}]"] * rho)))
                for i in (1, 2))
-    want = min(params.get("h_max", 1e-3), 0.1 / rate)
+    want = min(params.get("h_max", H_MAX_DEFAULT), 0.1 / rate)
     f = make_fmu("plant")
     initialize(f, params)
     assert f.get(["h_substep"])[0] == pytest.approx(want, rel=1e-4)
