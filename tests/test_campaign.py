@@ -6,9 +6,12 @@ started here is stopped in a finally; everything is on 127.0.0.1.
 """
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import os
+import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -32,9 +35,10 @@ def write_spec(folder: Path, samples: int = 4, T: float = 0.05, extra: str = "")
     return p
 
 
-def campaign(spec: Path, out: Path, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+def campaign(spec: Path, out: Path, *args: str, timeout: float = 240,
+             env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "harness", "campaign", str(spec), "-o", str(out), "--no-progress",
-                           *args], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+                           *args], cwd=ROOT, env=env or ENV, capture_output=True, text=True, timeout=timeout)
 
 
 def rows(out: Path) -> list[dict[str, str]]:
@@ -157,6 +161,131 @@ def test_killed_campaign_resumes_to_the_same_samples_csv(reference, tmp_path):
     assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
 
 
+def audited(tmp_path: Path, name: str) -> tuple[dict[str, str], Path]:
+    """An environment whose workers keep their runs in tmp_path and journal every run they simulate."""
+    journal = tmp_path / f"{name}.journal"
+    return {**ENV, "HARNESS_RUN_CACHE": str(tmp_path / f"{name}.kept"), "HARNESS_CAMPAIGN_JOURNAL": str(journal)}, journal
+
+
+def simulated(journal: Path) -> collections.Counter:
+    """(sample, beta) -> how many times a worker simulated it (the workers' own count)."""
+    lines = journal.read_text().splitlines() if journal.is_file() else []
+    return collections.Counter((int(ln.split()[1]), float(ln.split()[2])) for ln in lines)
+
+
+def stats(folder: Path) -> dict[str, tuple[int, int]]:
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in sorted(folder.glob("*.json"))}
+
+
+def test_a_resume_sends_only_the_missing_runs_and_a_finished_campaign_nothing(reference, tmp_path):
+    """A rerun of a finished campaign (the same command, or --resume) sends 0 tasks, starts no
+    cluster and touches no file of OUT; with 3 runs removed it simulates exactly those 3 (the
+    workers' journal), in 2 tasks, and leaves the 5 others' files as they were."""
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    spec = write_spec(tmp_path)
+    env, journal = audited(tmp_path, "w")
+    before, csv_before = stats(out / "runs"), (out / "samples.csv").stat()
+    for extra in ((), ("--resume",)):
+        r = campaign(spec, out, "--no-analysis", "--workers", "2", *extra, env=env)
+        assert r.returncode == 0, r.stderr
+        assert "0 run now, 8 already on disk, 0 task(s) sent" in r.stdout and "no cluster started" in r.stdout, r.stdout
+    assert stats(out / "runs") == before
+    assert (out / "samples.csv").stat().st_ino == csv_before.st_ino
+    assert (out / "samples.csv").stat().st_mtime_ns == csv_before.st_mtime_ns
+    assert not simulated(journal)
+    gone = [store.run_file(out, 0, 1), store.run_file(out, 2, 0), store.run_file(out, 2, 1)]
+    for p in gone:
+        p.unlink()
+    r = campaign(spec, out, "--no-analysis", "--workers", "2", env=env)
+    assert r.returncode == 0, r.stderr
+    assert "3 run now, 5 already on disk, 2 task(s) sent" in r.stdout, r.stdout
+    assert simulated(journal) == {(0, 10.0): 1, (2, 2.0): 1, (2, 10.0): 1}
+    after = stats(out / "runs")
+    names = {p.name for p in gone}
+    assert {k: v for k, v in after.items() if k not in names} == {k: v for k, v in before.items() if k not in names}
+    assert set(after) == set(before)
+    assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
+
+
+def test_twenty_client_kills_lose_nothing_and_compute_no_run_twice(tmp_path):
+    """SIGKILL of the campaign's client at 20 random moments (during its start, after a few runs
+    are on disk, or just as a worker has finished a run the client has not yet written), a
+    resume after each: samples.csv byte-identical to an uninterrupted campaign, and each run
+    simulated exactly once over the whole sequence (the workers' journal)."""
+    seed = random.randrange(1 << 30)
+    rng = random.Random(seed)
+    samples = 40
+    spec = write_spec(tmp_path, samples=samples)
+    ref_env, _ = audited(tmp_path, "ref")
+    r = campaign(spec, tmp_path / "ref", "--no-analysis", "--workers", "2", env=ref_env)
+    assert r.returncode == 0, r.stderr
+    env, journal = audited(tmp_path, "w")
+    out = tmp_path / "out"
+    kept = Path(env["HARNESS_RUN_CACHE"])
+    kills, moments, sessions = 0, [], []
+    try:
+        while kills < 20:
+            have = len(store.finished(out)) if (out / "runs").is_dir() else 0
+            proc = subprocess.Popen([sys.executable, "-m", "harness", "campaign", str(spec), "-o", str(out),
+                                     "--no-analysis", "--workers", "2", "--no-progress"], cwd=ROOT, env=env,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            sessions.append(proc.pid)
+            mode = rng.choice(("start", "runs", "kept"))
+            t0 = time.monotonic()
+            if mode == "start":        # anywhere in its start (imports, spec, cluster) up to its first run
+                deadline = t0 + rng.uniform(0.0, 2.0)
+                while time.monotonic() < deadline and (not (out / "runs").is_dir()
+                                                       or len(store.finished(out)) == have):
+                    time.sleep(0.002)
+            elif mode == "runs":       # a few runs after this attempt's first, then a moment more
+                n = have + rng.randint(1, 3)
+                while proc.poll() is None and len(store.finished(out)) < n and time.monotonic() - t0 < 60:
+                    time.sleep(0.002)
+                time.sleep(rng.uniform(0.0, 0.02))
+            else:                      # a run finished on a worker and not yet in OUT
+                while proc.poll() is None and time.monotonic() - t0 < 60:
+                    done = len(store.finished(out)) if (out / "runs").is_dir() else 0
+                    if len(list(kept.glob("*/*.json"))) > done:
+                        break
+                    time.sleep(0.001)
+            if proc.poll() is not None:
+                assert proc.returncode == 0, f"seed {seed}: the campaign failed ({mode})"
+                break          # finished before the kill: not counted
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+            kills += 1
+            moments.append(f"{mode} {time.monotonic() - t0:.2f} s, {have} runs on disk before")
+        assert kills == 20, f"seed {seed}: the campaign finished after {kills} kills: make it longer"
+        r = campaign(spec, out, "--no-analysis", "--workers", "2", env=env)
+        assert r.returncode == 0, r.stderr
+        for pgid in sessions:   # a killed client's workers end with it (their parent's pipe closes)
+            t0 = time.monotonic()
+            while not group_gone(pgid):
+                assert time.monotonic() - t0 < 20, f"a worker of killed client {pgid} survived it"
+                time.sleep(0.05)
+    finally:
+        for pgid in sessions:
+            if not group_gone(pgid):
+                os.killpg(pgid, signal.SIGKILL)
+    history = f"seed {seed}; kills: " + "; ".join(moments)
+    assert (out / "samples.csv").read_bytes() == (tmp_path / "ref" / "samples.csv").read_bytes(), history
+    counts = simulated(journal)
+    assert sorted(counts) == [(i, b) for i in range(samples) for b in (2.0, 10.0)], history
+    assert max(counts.values()) == 1, f"computed twice: {[k for k, v in counts.items() if v > 1]}; {history}"
+    assert not list(kept.glob("*/*.json")), "the kept runs outlived the finished campaign"
+
+
+def group_gone(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
 # ----------------------------------------------------------------------- an external Dask cluster
 
 @pytest.fixture
@@ -239,6 +368,13 @@ def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     assert wc["value"] >= start  # the search starts from the worst sample and keeps the best
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"] == 6 and s["worst_runs"][0]["status"] == "ok" and "thm2_default" in s["worst_runs"][0]
+    # a rerun of the finished campaign reads OUT: no cluster, the analysis's files as they were
+    before = {f: (out / f).stat().st_mtime_ns for f in ("report.md", "worst_case.json", "histograms.svg")}
+    r = campaign(spec, out, "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    assert "no cluster started" in r.stdout and "analysis: already in OUT" in r.stdout, r.stdout
+    assert {f: (out / f).stat().st_mtime_ns for f in before} == before
+    assert json.loads((out / "summary.json").read_text())["worst_runs"] == s["worst_runs"]
 
 
 def _twice(x: int, shared: int) -> int:

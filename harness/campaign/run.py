@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 from harness.campaign import engine, store
 from harness.campaign.spec import METRICS, CampaignError, Spec, parse, read
-from harness.campaign.worker import FmuBlob, Task, run_sample, run_with_rows
+from harness.campaign.worker import FmuBlob, Task, campaign_key, forget_runs, run_sample, run_with_rows
 from harness.campaign.worst import search
 from harness.output.results import atomic_write_text
 from harness.system.errors import InputError
@@ -75,8 +76,9 @@ def load(opts: Options) -> Spec:
     return parse(raw, str(opts.spec), base_dir, params, opts.coupling)
 
 
-def run_samples(opts: Options, spec: Spec, blobs: tuple[FmuBlob, FmuBlob], c: Any) -> tuple[int, int]:
-    """Every missing run of the spec onto disk; (runs skipped, runs done now)."""
+def pending(opts: Options, spec: Spec) -> tuple[list[Task], int]:
+    """The tasks of the runs not on disk (one per sample: its missing betas) and the count of
+    the runs on disk."""
     values = spec.sample_values()
     have = store.finished(opts.out)
     tasks = []
@@ -84,14 +86,22 @@ def run_samples(opts: Options, spec: Spec, blobs: tuple[FmuBlob, FmuBlob], c: An
         missing = tuple(b for k, b in enumerate(spec.betas) if (i, k) not in have)
         if missing:
             tasks.append(Task(i, tuple(vals), missing, spec, bool(spec.analysis["bound"]), bool(spec.analysis["theorem2"])))
-    total = len(values) * len(spec.betas)
     skipped = sum(1 for i in range(len(values)) for k in range(len(spec.betas)) if (i, k) in have)
+    return tasks, skipped
+
+
+def run_samples(opts: Options, spec: Spec, blobs: tuple[FmuBlob, FmuBlob], c: Any, tasks: list[Task],
+                skipped: int) -> int:
+    """The runs of `tasks` onto disk; the number of runs written."""
+    total = spec.samples * len(spec.betas)
     bar = engine.Bar(total, skipped, opts.progress)
     k_of = {b: k for k, b in enumerate(spec.betas)}
+    written = [0]
 
     def on_result(task: Task, records: list[dict[str, Any]]) -> None:
         for r in records:
             store.write_run(opts.out, k_of[r["beta"]], r)
+            written[0] += 1
             bar.add(1)
 
     digest = spec.digest()[:12]
@@ -99,7 +109,9 @@ def run_samples(opts: Options, spec: Spec, blobs: tuple[FmuBlob, FmuBlob], c: An
         engine.map_tasks(c, run_sample, tasks, blobs, lambda t: f"campaign-{digest}-sample-{t.sample}", on_result)
     finally:
         bar.close()
-    return skipped, total - skipped
+    # every run is on disk: the workers' kept copies are no longer needed
+    c.run(forget_runs, campaign_key(spec, *blobs))
+    return written[0]
 
 
 def metric_of(r: dict[str, Any], metric: str) -> float:
@@ -168,8 +180,20 @@ def rerun_worst(spec: Spec, records: list[dict[str, Any]], wc: dict[str, Any] | 
     return [got[t[1]] for t in todo]
 
 
+def analysed(out: Path, spec: Spec) -> dict[str, Any] | None:
+    """The summary of this campaign's finished analysis in OUT (summary.json, report.md), or None."""
+    try:
+        doc = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if doc.get("digest") != spec.digest() or "analysis_wall_s" not in doc or not (out / "report.md").is_file():
+        return None
+    return doc
+
+
 def run(opts: Options) -> dict[str, Any]:
-    """The whole campaign; its summary (also in OUT/summary.json)."""
+    """The whole campaign; its summary (also in OUT/summary.json). A campaign whose runs (and,
+    when asked for, analysis) are all in OUT starts no cluster: its rerun only reads OUT."""
     t0 = time.perf_counter()
     spec = load(opts)
     blobs = (FmuBlob.of(opts.plant), FmuBlob.of(opts.controller))
@@ -178,20 +202,27 @@ def run(opts: Options) -> dict[str, Any]:
     store.prepare(opts.out, meta)
     n_runs = spec.samples * len(spec.betas)
     where = opts.scheduler or f"a local Dask cluster of {opts.workers} worker(s)"
+    tasks, skipped = pending(opts, spec)
+    done_before = analysed(opts.out, spec)
+    need_cluster = bool(tasks) or (opts.analyse and done_before is None)
     opts.log(f"campaign {spec.digest()[:12]}: {spec.samples} sample(s) x {len(spec.betas)} beta(s) = {n_runs} runs, "
-             f"{spec.coupling} coupling, on {where} -> {opts.out}")
-    with engine.client(opts.scheduler, opts.workers) as c:
-        skipped, ran = run_samples(opts, spec, blobs, c)
+             f"{spec.coupling} coupling, {'on ' + where if need_cluster else 'all in OUT, no cluster started'} "
+             f"-> {opts.out}")
+    with engine.client(opts.scheduler, opts.workers) if need_cluster else nullcontext(None) as c:
+        ran = run_samples(opts, spec, blobs, c, tasks, skipped) if tasks else 0
         t_runs = time.perf_counter() - t0
-        opts.log(f"runs: {ran} run now, {skipped} already on disk ({t_runs:.1f} s)")
+        opts.log(f"runs: {ran} run now, {skipped} already on disk, {len(tasks)} task(s) sent ({t_runs:.1f} s)")
         values = spec.sample_values()
         records = store.write_samples(opts.out, spec.columns, values, spec.betas)
-        summary: dict[str, Any] = {"digest": spec.digest(), "spec": spec.raw, "coupling": spec.coupling,
-                                   "runs": n_runs, "ran_now": ran, "skipped": skipped, "samples_wall_s": t_runs,
-                                   "engine": opts.scheduler or f"LocalCluster({opts.workers})",
+        summary: dict[str, Any] = {**(done_before or {}), "digest": spec.digest(), "spec": spec.raw,
+                                   "coupling": spec.coupling, "runs": n_runs, "ran_now": ran, "skipped": skipped,
+                                   "tasks_sent": len(tasks), "samples_wall_s": t_runs,
+                                   "engine": opts.scheduler or f"LocalCluster({opts.workers})" if need_cluster else None,
                                    "fmi": {"plant": fmi_version(opts.plant),
                                            "controller": fmi_version(opts.controller)}}
-        if opts.analyse:
+        if opts.analyse and done_before is not None:
+            opts.log("analysis: already in OUT (summary.json, report.md)")
+        elif opts.analyse:
             t1 = time.perf_counter()
             wc = worst_case(opts, spec, records, blobs, c)
             t2 = time.perf_counter()

@@ -8,6 +8,7 @@
                           os.replace) before the run is counted: a killed campaign leaves whole
                           files only, and a run written twice is the same file
     OUT/samples.csv       rebuilt from runs/ in (sample, beta) order once every run is there
+                          (left untouched when it already says that)
     OUT/worst_case.json, OUT/summary.json, OUT/report.md, OUT/*.svg   the analysis
 
 Floats in runs/ and samples.csv are written with repr (they read back to the same double), so
@@ -125,5 +126,11 @@ def write_samples(out: Path, sampled: list[str], values: list[list[float]], beta
             records.append(r)
     cols = columns(sampled, records)
     lines = [",".join(cols)] + [",".join(cell(r.get(c)) for c in cols) for r in records]
-    atomic_write_text(out / SAMPLES, "\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n"
+    try:
+        same = (out / SAMPLES).read_text(encoding="utf-8") == text
+    except (OSError, UnicodeDecodeError):
+        same = False
+    if not same:  # a rerun of a finished campaign leaves the file as it is
+        atomic_write_text(out / SAMPLES, text)
     return records

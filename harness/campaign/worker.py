@@ -9,23 +9,43 @@ scenario is read from its path on the worker (give it on a shared path or use an
 Each run goes through ``harness.execution.planning.make_plans`` and ``case.simulate``: the very
 code of ``harness run``, so a row's numbers equal a single run of that sample. Any exception of a
 run becomes its status ("diverged" or "failed") with a one-line reason; the task itself never fails.
+
+A run computed is kept on its worker's machine (``kept_runs``: ``$TMPDIR/harness-campaign-runs/
+<campaign>/``, or ``$HARNESS_RUN_CACHE``) until the client has every run of the campaign on disk
+and calls ``forget_runs``: a client killed between a run's end and its write to OUT loses
+nothing, the resumed campaign's task gets the kept record instead of simulating again. A run is
+computed under a lock (flock of its file), so two workers of one machine never compute the same
+run at once (a worker of a killed client still finishing it, and the resumed client's).
+``$HARNESS_CAMPAIGN_JOURNAL``: a file to which each worker appends one line per run it simulates
+(campaign, sample, beta, pid, seconds): the workers' own count of the work done.
 """
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import shutil
 import tempfile
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
+
+try:
+    import fcntl
+except ImportError:  # Windows: no lock (two workers of one machine may then compute a run twice)
+    fcntl = None  # type: ignore[assignment]
 
 from harness.execution import planning
 from harness.execution.case import Simulated, simulate
 from harness.execution.scenario import ScenarioError, from_dict
-from harness.output.results import atomic_write_bytes
-from harness.system.errors import DivergenceError, MasterError
+from harness.campaign.store import clean
+from harness.output.results import atomic_write_bytes, atomic_write_text
+from harness.system.errors import DivergenceError, InputError, MasterError
+from harness.system.fmu import FmuFileError, check_fmu_bytes
 
 @dataclass(frozen=True)
 class FmuBlob:
@@ -40,13 +60,34 @@ class FmuBlob:
         return cls(hashlib.sha256(data).hexdigest(), data)
 
     def path(self) -> Path:
-        """The FMU on this machine's disk (written once, atomically)."""
-        folder = Path(os.environ.get("HARNESS_FMU_CACHE") or Path(tempfile.gettempdir()) / "harness-campaign-fmus")
-        folder.mkdir(parents=True, exist_ok=True)
-        p = folder / f"{self.sha256}.fmu"
-        if not p.is_file() or p.stat().st_size != len(self.data):
+        """The FMU on this machine's disk (written once, atomically), after the checks of an FMU
+        file the harness opens (harness.system.fmu.check_archive: size, paths, links, DOCTYPE) on
+        the bytes received, and with the sha256 they claim (InputError otherwise)."""
+        p = fmu_cache() / f"{self.sha256}.fmu"
+        if p in _VERIFIED:
+            return p
+        if hashlib.sha256(self.data).hexdigest() != self.sha256:
+            raise InputError(f"the FMU received ({len(self.data)} bytes) is not the one sent (sha256 differs)")
+        try:
+            check_fmu_bytes(self.data, f"the FMU received (sha256 {self.sha256[:12]})")
+        except FmuFileError as exc:
+            raise InputError(str(exc)) from None
+        try:
+            same = p.read_bytes() == self.data   # a file of that name but other bytes is replaced
+        except OSError:
+            same = False
+        if not same:
+            p.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_bytes(p, self.data)
+        _VERIFIED.add(p)
         return p
+
+
+_VERIFIED: set[Path] = set()   # this process's checked FMU files
+
+
+def fmu_cache() -> Path:
+    return Path(os.environ.get("HARNESS_FMU_CACHE") or Path(tempfile.gettempdir()) / "harness-campaign-fmus")
 
 
 @dataclass(frozen=True)
@@ -142,23 +183,81 @@ def one_line(exc: Any) -> str:
     return " ".join(str(exc).split())[:300]
 
 
+def campaign_key(spec: Any, plant: FmuBlob, controller: FmuBlob) -> str:
+    """What decides a campaign's runs: its spec's digest and both FMUs' sha256."""
+    return hashlib.sha256(f"{spec.digest()} {plant.sha256} {controller.sha256}".encode()).hexdigest()[:24]
+
+
+def kept_runs(key: str) -> Path:
+    """The folder of the runs this machine's workers computed for the campaign `key`."""
+    root = Path(os.environ.get("HARNESS_RUN_CACHE") or Path(tempfile.gettempdir()) / "harness-campaign-runs")
+    return root / key
+
+
+def forget_runs(key: str) -> None:
+    """Remove the kept runs of campaign `key` (the client has them all on disk)."""
+    shutil.rmtree(kept_runs(key), ignore_errors=True)
+
+
+@contextmanager
+def run_lock(path: Path) -> Iterator[None]:
+    """Held while one run is read from its kept file or computed into it (released by the
+    kernel when the process dies)."""
+    if fcntl is None:
+        yield
+        return
+    fd = os.open(path.with_name(path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def journal(key: str, sample: int, beta: float, seconds: float) -> None:
+    """One line in $HARNESS_CAMPAIGN_JOURNAL (when set) per run simulated; one write of an
+    O_APPEND file, so the lines of concurrent workers do not mix."""
+    path = os.environ.get("HARNESS_CAMPAIGN_JOURNAL")
+    if not path:
+        return
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, f"{key} {sample} {beta!r} {os.getpid()} {seconds:.3f}\n".encode())
+    finally:
+        os.close(fd)
+
+
 def run_sample(task: Task, plant: FmuBlob, controller: FmuBlob) -> list[dict[str, Any]]:
-    """Every beta of one sample: one record per run (the key: sample, beta)."""
+    """Every beta of one sample: one record per run (the key: sample, beta), each the JSON of
+    the run's kept file (computed now, or kept from an earlier task of the same run). FMU bytes
+    that fail FmuBlob.path's checks fail the task (InputError: the campaign stops with it)."""
     p, c = plant.path(), controller.path()
+    key = campaign_key(task.spec, plant, controller)
+    folder = kept_runs(key)
+    folder.mkdir(parents=True, exist_ok=True)
     out: list[dict[str, Any]] = []
     consts = None
     for beta in task.betas:
-        rec, sim, plan = one_run(task.spec, task.values, beta, p, c)
-        rec = {"sample": task.sample, "beta": float(beta), **rec}
-        if sim is not None and task.bound:
-            if consts is None:  # once per sample: the plant is the same for every beta
-                from harness.paper import bound
-                consts = bound.bound_constants({k: float(v) for k, v in sim.summary["plant_parameters"].items()},
-                                               round(rho_d1(sim), 12))
-            rec.update(bound_terms(sim, consts))
-        if sim is not None and task.theorem2:
-            rec.update(hypotheses(sim, plan))
-        out.append(rec)
+        kept = folder / f"s{task.sample:07d}_beta{float(beta)!r}.json"
+        with run_lock(kept):
+            try:
+                text = kept.read_text(encoding="utf-8")
+            except OSError:
+                t0 = time.perf_counter()
+                rec, sim, plan = one_run(task.spec, task.values, beta, p, c)
+                rec = {"sample": task.sample, "beta": float(beta), **rec}
+                if sim is not None and task.bound:
+                    if consts is None:  # once per sample: the plant is the same for every beta
+                        from harness.paper import bound
+                        consts = bound.bound_constants(
+                            {k: float(v) for k, v in sim.summary["plant_parameters"].items()}, round(rho_d1(sim), 12))
+                    rec.update(bound_terms(sim, consts))
+                if sim is not None and task.theorem2:
+                    rec.update(hypotheses(sim, plan))
+                text = json.dumps(clean(rec), sort_keys=True) + "\n"
+                atomic_write_text(kept, text)
+                journal(key, task.sample, float(beta), time.perf_counter() - t0)
+        out.append(json.loads(text))
     if task.bound:
         bound_check(out)
     return out
@@ -170,9 +269,10 @@ def bound_check(records: list[dict[str, Any]]) -> None:
     ok = sorted((r for r in records if "delta" in r), key=lambda r: r["beta"])
     if not ok:
         return
-    first = ok[0]["delta"]
+    first = float(ok[0]["delta"])   # float(): a non-finite value is its repr in JSON ("inf")
     for r in ok:
-        r["bound_ok"] = bool(r["delta"] <= (1 + DELTA_GROWTH_TOL) * first + r["eps_q"] * r["beta"] * Q_RES**2)
+        r["bound_ok"] = bool(float(r["delta"]) <= (1 + DELTA_GROWTH_TOL) * first
+                             + float(r["eps_q"]) * r["beta"] * Q_RES**2)
 
 
 def run_with_rows(spec: Any, values: tuple[float, ...], beta: float, plant: FmuBlob, controller: FmuBlob,

@@ -32,6 +32,7 @@ import ctypes
 import os
 import re
 import shutil
+import stat
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -366,6 +367,95 @@ class Fmu:
             self.slave.freeLibrary()
 
 
+MAX_UNPACKED_BYTES = 200 * 1024 * 1024   # an FMU's default limit: ours unpack to 0.25 MB (all platforms: 1 MB)
+MAX_BYTES_ENV = "HARNESS_FMU_MAX_BYTES"
+DRIVE = re.compile(r"^[A-Za-z]:")
+
+
+def max_unpacked_bytes() -> int:
+    """The largest total uncompressed size of an FMU archive the harness opens: $HARNESS_FMU_MAX_BYTES
+    (bytes), else MAX_UNPACKED_BYTES."""
+    text = os.environ.get(MAX_BYTES_ENV, "").strip()
+    if not text:
+        return MAX_UNPACKED_BYTES
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise FmuFileError(f"${MAX_BYTES_ENV} = {text!r}: expected a positive number of bytes")
+    return v
+
+
+def check_archive(z: zipfile.ZipFile, name: str) -> None:
+    """Refuse (FmuFileError, one line) an archive that would be harmful to extract or to read,
+    from its directory alone: a total uncompressed size above max_unpacked_bytes() (zipfile
+    never writes more than an entry's declared size), an entry with an absolute path, a drive or
+    a '..' component, a symbolic link; then a modelDescription.xml with a DOCTYPE (entities)."""
+    limit = max_unpacked_bytes()
+    total = 0
+    for info in z.infolist():
+        n = info.filename
+        parts = n.replace("\\", "/").split("/")
+        if n.startswith(("/", "\\")) or DRIVE.match(n) or ".." in parts:
+            raise FmuFileError(f"{name}: refused: the archive's entry {n!r} points outside its folder "
+                               f"(an absolute path or '..')")
+        if stat.S_ISLNK(info.external_attr >> 16):
+            raise FmuFileError(f"{name}: refused: the archive's entry {n!r} is a symbolic link")
+        total += info.file_size
+        if total > limit:
+            raise FmuFileError(f"{name}: refused: the archive unpacks to more than {limit} bytes (the limit; "
+                               f"${MAX_BYTES_ENV} sets another)")
+    if "modelDescription.xml" not in z.namelist():
+        raise FmuFileError(f"{name}: not an FMU (no modelDescription.xml)")
+    check_xml(z.read("modelDescription.xml"), f"{name}: modelDescription.xml")
+
+
+class _Refused(Exception):
+    pass
+
+
+def check_xml(data: bytes, name: str) -> None:
+    """Refuse an XML document with a document type declaration (what internal or external
+    entities need: an entity expansion bomb, a file read through an external entity); the
+    check parses with expat, so no encoding hides it."""
+    from xml.parsers import expat
+
+    def refuse(*_: Any) -> None:
+        raise _Refused
+
+    p = expat.ParserCreate()
+    p.StartDoctypeDeclHandler = refuse
+    p.EntityDeclHandler = refuse
+    try:
+        p.Parse(data, True)
+    except _Refused:
+        raise FmuFileError(f"{name}: refused: it has a DOCTYPE (entity declarations are not read)") from None
+    except expat.ExpatError as exc:
+        raise FmuFileError(f"{name}: unreadable ({exc})") from None
+
+
+def check_binary(z: zipfile.ZipFile, md: Any, name: str) -> None:
+    """Refuse an FMU without a binary for this platform (before extracting it)."""
+    import fmpy
+    folder = fmpy.platform if md.fmiVersion == "2.0" else fmpy.platform_tuple
+    want = f"binaries/{folder}/{md.coSimulation.modelIdentifier}{fmpy.sharedLibraryExtension}"
+    if want not in z.namelist():
+        have = sorted({n.split("/")[1] for n in z.namelist() if n.startswith("binaries/") and n.count("/") >= 2})
+        raise FmuFileError(f"{name}: no binary for this platform ({want} missing; it has "
+                           f"{', '.join(have) or 'no binaries'})")
+
+
+def check_fmu_bytes(data: bytes, name: str) -> None:
+    """check_archive of an FMU held in memory (a campaign worker's, before it writes the file)."""
+    import io
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            check_archive(z, name)
+    except zipfile.BadZipFile as exc:
+        raise FmuFileError(f"{name}: not an FMU ({exc})") from None
+
+
 def check_fmu_file(path: Path) -> None:
     if not path.is_file():
         raise FmuFileError(f"{path}: no such FMU file (run ./build.sh first?)")
@@ -373,9 +463,8 @@ def check_fmu_file(path: Path) -> None:
         raise FmuFileError(f"{path}: not an FMU (not a zip archive)")
     try:
         with zipfile.ZipFile(path) as z:
+            check_archive(z, str(path))   # before testzip(), which decompresses every entry
             bad = z.testzip()
-            if "modelDescription.xml" not in z.namelist():
-                raise FmuFileError(f"{path}: not an FMU (no modelDescription.xml)")
     except zipfile.BadZipFile as exc:
         raise FmuFileError(f"{path}: corrupt FMU archive ({exc})") from exc
     if bad is not None:
@@ -441,7 +530,7 @@ def sweep_stale_extractions() -> int:
 
 
 @lru_cache(maxsize=8)
-def _extracted(path: str, size: int, mtime_ns: int) -> Path:
+def _extracted(path: str, size: int, mtime_ns: int, md: Any) -> Path:
     """One version of an FMU file, extracted once per process (a campaign's worker loads the
     same two FMUs for every run: unzipping all five platforms' binaries was 26 ms a run). The
     folder is removed when the process that made it exits (not by a forked child), or by a later
@@ -454,7 +543,12 @@ def _extracted(path: str, size: int, mtime_ns: int) -> Path:
             fcntl.flock(fd, fcntl.LOCK_EX)
             _HELD_LOCKS.append(fd)
         with zipfile.ZipFile(path) as z:
+            check_archive(z, path)          # the file checked when it was read may have changed since
+            check_binary(z, md, path)
             z.extractall(where)
+    except FmuFileError:
+        shutil.rmtree(where, ignore_errors=True)
+        raise
     except (OSError, zipfile.BadZipFile) as exc:
         shutil.rmtree(where, ignore_errors=True)
         raise FmuFileError(f"{path}: cannot extract ({exc})") from exc
@@ -468,9 +562,9 @@ def extracted(path: str | Path) -> Path:
     which then share one loaded library; our FMUs keep no global state). A changed file (size or
     modification time) is extracted again."""
     p = Path(path)
-    model_description(p)   # a missing or broken file: the clear error
+    md = model_description(p)   # a missing, broken or hostile file: the clear error
     st = p.stat()
-    return _extracted(str(p.resolve()), st.st_size, st.st_mtime_ns)
+    return _extracted(str(p.resolve()), st.st_size, st.st_mtime_ns, md)
 
 
 def fmi_version(path: str | Path) -> str:
