@@ -350,6 +350,94 @@ def test_external_cluster_byte_identical_and_a_killed_worker_loses_nothing(refer
     assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
 
 
+def openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
+
+
+def certificates(folder: Path) -> dict[str, Path]:
+    """A CA made here, and a certificate it signs for each of: the scheduler and worker (one),
+    the client; PEM files."""
+    folder.mkdir()
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+            "-subj", "/CN=test campaign CA", cwd=folder)
+    for who in ("cluster", "client"):
+        openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{who}.key", "-out", f"{who}.csr",
+                "-subj", f"/CN={who}", cwd=folder)
+        (folder / f"{who}.ext").write_text("subjectAltName = IP:127.0.0.1, DNS:localhost\n")
+        openssl("x509", "-req", "-in", f"{who}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+                "-out", f"{who}.pem", "-days", "2", "-extfile", f"{who}.ext", cwd=folder)
+    return {n: folder / n for n in ("ca.pem", "cluster.pem", "cluster.key", "client.pem", "client.key")}
+
+
+@pytest.fixture
+def tls_cluster(tmp_path):
+    """`dask scheduler --protocol tls` and two `dask worker` on 127.0.0.1, certificates made here."""
+    pem = certificates(tmp_path / "pki")
+    tls = ["--tls-ca-file", str(pem["ca.pem"]), "--tls-cert", str(pem["cluster.pem"]),
+           "--tls-key", str(pem["cluster.key"])]
+    sfile = tmp_path / "scheduler.json"
+    procs: list[subprocess.Popen] = []
+
+    def start(*cmd: str) -> None:
+        procs.append(subprocess.Popen([str(BIN / "dask"), *cmd], cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL, start_new_session=True))
+
+    try:
+        start("scheduler", "--protocol", "tls", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+              "--scheduler-file", str(sfile), *tls)
+        t0 = time.monotonic()
+        while not sfile.is_file():
+            assert time.monotonic() - t0 < 60, "the TLS scheduler did not start"
+            time.sleep(0.1)
+        address = json.loads(sfile.read_text())["address"]
+        assert address.startswith("tls://127.0.0.1:"), address
+        for _ in range(2):
+            start("worker", address, "--nworkers", "1", "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1",
+                  "--no-dashboard", *tls)
+        from distributed import Client
+        from distributed.security import Security
+        sec = Security(tls_ca_file=str(pem["ca.pem"]), tls_client_cert=str(pem["client.pem"]),
+                       tls_client_key=str(pem["client.key"]), require_encryption=True)
+        with Client(address, security=sec, timeout=30) as c:
+            c.wait_for_workers(2, timeout=60)
+        yield address, pem
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+
+
+def test_a_tls_cluster_gives_the_local_samples_csv_and_refuses_a_client_without_certificates(
+        reference, tls_cluster, tmp_path):
+    address, pem = tls_cluster
+    spec = write_spec(tmp_path)
+    env = {**ENV, "HARNESS_RUN_CACHE": str(tmp_path / "kept")}
+    r = campaign(spec, tmp_path / "tls", "--no-analysis", "--scheduler", address, "--tls-ca-file", str(pem["ca.pem"]),
+                 "--tls-cert", str(pem["client.pem"]), "--tls-key", str(pem["client.key"]), env=env)
+    assert r.returncode == 0, r.stderr
+    assert f"on {address}" in r.stdout and "8 run now" in r.stdout, r.stdout
+    assert (tmp_path / "tls" / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
+    # no certificate: refused before anything is sent; a certificate of another CA: no connection
+    r = campaign(spec, tmp_path / "none", "--no-analysis", "--scheduler", address, env=env)
+    assert r.returncode == 2 and "needs --tls-ca-file and --tls-cert" in r.stderr, r.stderr
+    other = certificates(tmp_path / "other-pki")
+    r = campaign(spec, tmp_path / "other", "--no-analysis", "--scheduler", address, "--tls-ca-file",
+                 str(other["ca.pem"]), "--tls-cert", str(other["client.pem"]), "--tls-key", str(other["client.key"]),
+                 env={**env, "DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "3s"}, timeout=120)
+    assert r.returncode == 2 and "cannot connect" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not list((tmp_path / "other" / "runs").glob("*.json"))
+    # the address as plain tcp: refused with certificates, and the TLS port speaks no plain tcp
+    r = campaign(spec, tmp_path / "tcp", "--no-analysis", "--scheduler", address.replace("tls://", "tcp://"),
+                 "--tls-ca-file", str(pem["ca.pem"]), "--tls-cert", str(pem["client.pem"]), env=env)
+    assert r.returncode == 2 and "the address is tls://" in r.stderr, r.stderr
+
+
 # ------------------------------------------------------------------------------- the analysis
 
 def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):

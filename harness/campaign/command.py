@@ -31,6 +31,11 @@ Cluster: by default a local Dask cluster, one worker process per core. On an exi
   dask scheduler --host 127.0.0.1 --port 8786        # then, per machine:
   dask worker tcp://127.0.0.1:8786 --nworkers 1 --nthreads 1   # in this repository's .venv
   python -m harness campaign spec.toml -o OUT --scheduler tcp://127.0.0.1:8786
+A cluster behind TLS (mutual: every certificate signed by one CA; docs/security.md):
+  dask scheduler --protocol tls --tls-ca-file ca.pem --tls-cert sched.pem --tls-key sched.key
+  dask worker tls://HOST:8786 --tls-ca-file ca.pem --tls-cert worker.pem --tls-key worker.key
+  python -m harness campaign spec.toml -o OUT --scheduler tls://HOST:8786 \\
+      --tls-ca-file ca.pem --tls-cert client.pem --tls-key client.key
 The FMUs travel to the workers as bytes; the workers need this repository's harness
 (the same environment, ./build.sh run once there), no shared filesystem.
 
@@ -55,7 +60,10 @@ def add_parser(sub: Any, parser_class: type) -> None:
     sp.add_argument("-o", "--out", metavar="OUT", required=True, help="campaign folder (resumed when it exists)")
     sp.add_argument("--workers", type=_count, metavar="N", help="local Dask worker processes (default: the cores)")
     sp.add_argument("--scheduler", metavar="ADDRESS",
-                    help="an existing Dask scheduler (tcp://host:port, or its scheduler file .json)")
+                    help="an existing Dask scheduler (tcp://host:port, tls://host:port, or its scheduler file .json)")
+    sp.add_argument("--tls-ca-file", metavar="PEM", help="TLS: the CA certificate of the cluster (with tls://)")
+    sp.add_argument("--tls-cert", metavar="PEM", help="TLS: this client's certificate (signed by that CA)")
+    sp.add_argument("--tls-key", metavar="PEM", help="TLS: this client's private key (if not in --tls-cert's file)")
     sp.add_argument("--coupling", choices=coupling.NAMES, help="coupling scheme (default: the spec's, newton)")
     sp.add_argument("--resume", action="store_true", help="resume OUT (the default when OUT holds this campaign)")
     sp.add_argument("--bound", action=argparse.BooleanOptionalAction, default=None,
@@ -72,7 +80,9 @@ def add_parser(sub: Any, parser_class: type) -> None:
 
 
 def cli_main(args: argparse.Namespace) -> int:
+    from harness.campaign.engine import Tls
     from harness.campaign.run import Options, run
+    from harness.campaign.spec import CampaignError
     from harness.execution.sweep import available_cores
 
     def log(s: str) -> None:
@@ -80,8 +90,15 @@ def cli_main(args: argparse.Namespace) -> int:
         sys.stdout.flush()
 
     out = Path(args.out)
+    if args.tls_key and not args.tls_cert:
+        raise CampaignError("--tls-key needs --tls-cert")
+    tls = None
+    if args.tls_ca_file or args.tls_cert:
+        if not (args.tls_ca_file and args.tls_cert):
+            raise CampaignError("TLS needs both --tls-ca-file and --tls-cert")
+        tls = Tls(args.tls_ca_file, args.tls_cert, args.tls_key)
     opts = Options(spec=args.spec, out=out, plant=args.plant, controller=args.controller,
-                   workers=args.workers or available_cores(), scheduler=args.scheduler, coupling=args.coupling,
+                   workers=args.workers or available_cores(), scheduler=args.scheduler, tls=tls, coupling=args.coupling,
                    bound=args.bound, theorem2=args.theorem2, progress=args.progress,
                    analyse=not args.no_analysis, log=log)
     if args.resume and not (out / "campaign.json").is_file():

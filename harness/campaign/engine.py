@@ -4,6 +4,9 @@ Default: an embedded ``LocalCluster`` on 127.0.0.1 with one single-threaded work
 core (or ``--workers N``), no dashboard. ``--scheduler tcp://host:port`` (or a scheduler file)
 uses an existing cluster whose workers were started with ``dask worker``; they need this
 repository's Python environment (see harness/campaign/worker.py), not a shared filesystem.
+``--scheduler tls://host:port`` with ``--tls-ca-file``, ``--tls-cert`` and ``--tls-key`` (or
+Dask's distributed.comm.tls configuration) connects with mutual TLS: the client's certificate
+signed by the cluster's CA, the scheduler's checked against that CA, encryption required.
 
 Tasks are submitted with ``pure=False`` and a key naming the campaign's digest and the sample;
 a worker that dies mid-task has its task rescheduled by the scheduler on another worker (or, if
@@ -12,17 +15,62 @@ task's result once. The client alone writes OUT.
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, Callable, Iterator, TextIO
 
 from harness.campaign.spec import CampaignError
 
 
+@dataclass(frozen=True)
+class Tls:
+    """The client's TLS files for a ``tls://`` scheduler (Dask's --tls-ca-file, --tls-cert,
+    --tls-key): the CA that signed the scheduler's and workers' certificates, and the client's
+    own certificate and key (one PEM file may hold both)."""
+
+    ca_file: str
+    cert: str
+    key: str | None = None
+
+    def security(self) -> Any:
+        from distributed.security import Security
+        return Security(tls_ca_file=self.ca_file, tls_client_cert=self.cert, tls_client_key=self.key or None,
+                        require_encryption=True)
+
+
+def security(scheduler: str | None, tls: Tls | None) -> Any:
+    """The Security of the connection to `scheduler` (CampaignError, one line, when the files or
+    the address's protocol do not fit): ``tls`` given: its files, encryption required; else
+    Dask's configuration (distributed.comm.tls.*: a ``tls://`` scheduler then needs its
+    ca-file and client certificate there)."""
+    from distributed.security import Security
+    if tls is None:
+        sec = Security()
+        if scheduler and scheduler.startswith("tls://") and not (sec.tls_ca_file and sec.tls_client_cert):
+            raise CampaignError(f"--scheduler {scheduler}: a TLS scheduler needs --tls-ca-file and --tls-cert "
+                                "(and --tls-key), or Dask's distributed.comm.tls configuration")
+        return sec
+    if not scheduler:
+        raise CampaignError("--tls-ca-file/--tls-cert/--tls-key are for --scheduler tls://... (the local cluster "
+                            "is on 127.0.0.1 and unencrypted)")
+    if not scheduler.endswith(".json") and not scheduler.startswith("tls://"):
+        raise CampaignError(f"--scheduler {scheduler}: with TLS certificates the address is tls://host:port")
+    for opt, path in (("--tls-ca-file", tls.ca_file), ("--tls-cert", tls.cert), ("--tls-key", tls.key)):
+        if path is not None and not os.path.isfile(path):
+            raise CampaignError(f"{opt} {path}: no such file")
+    try:
+        return tls.security()
+    except (OSError, ValueError) as exc:   # ssl.SSLError is an OSError
+        raise CampaignError(f"TLS files unusable ({exc})") from None
+
+
 @contextmanager
-def client(scheduler: str | None, workers: int) -> Iterator[Any]:
-    """A dask.distributed Client: of a new LocalCluster, or connected to ``scheduler``."""
+def client(scheduler: str | None, workers: int, tls: Tls | None = None) -> Iterator[Any]:
+    """A dask.distributed Client: of a new LocalCluster, or connected to ``scheduler`` (over TLS
+    with ``tls``, or as Dask's configuration says)."""
     import logging
     from distributed import Client, LocalCluster
     for name in ("distributed", "distributed.worker", "distributed.nanny", "distributed.scheduler"):
@@ -30,14 +78,16 @@ def client(scheduler: str | None, workers: int) -> Iterator[Any]:
     cluster = None
     try:
         if scheduler:
+            sec = security(scheduler, tls)
             try:
                 if scheduler.endswith(".json"):
-                    c = Client(scheduler_file=scheduler, timeout=30)
+                    c = Client(scheduler_file=scheduler, security=sec)   # timeout: distributed.comm.timeouts.connect
                 else:
-                    c = Client(scheduler, timeout=30)
+                    c = Client(scheduler, security=sec)
             except (OSError, TimeoutError, ValueError) as exc:
-                raise CampaignError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+                raise CampaignError(f"--scheduler {scheduler}: cannot connect ({one_line(exc)})") from None
         else:
+            security(None, tls)
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                    dashboard_address=None, silence_logs=40, worker_dashboard_address=None)
             c = Client(cluster)
@@ -48,6 +98,10 @@ def client(scheduler: str | None, workers: int) -> Iterator[Any]:
     finally:
         if cluster is not None:
             cluster.close(timeout=10)
+
+
+def one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:300]
 
 
 class Bar:

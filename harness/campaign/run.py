@@ -36,6 +36,7 @@ class Options:
     controller: str
     workers: int
     scheduler: str | None = None
+    tls: engine.Tls | None = None  # the client's certificates for a tls:// scheduler
     coupling: str | None = None
     bound: bool | None = None
     theorem2: bool | None = None
@@ -208,7 +209,7 @@ def run(opts: Options) -> dict[str, Any]:
     opts.log(f"campaign {spec.digest()[:12]}: {spec.samples} sample(s) x {len(spec.betas)} beta(s) = {n_runs} runs, "
              f"{spec.coupling} coupling, {'on ' + where if need_cluster else 'all in OUT, no cluster started'} "
              f"-> {opts.out}")
-    with engine.client(opts.scheduler, opts.workers) if need_cluster else nullcontext(None) as c:
+    with engine.client(opts.scheduler, opts.workers, opts.tls) if need_cluster else nullcontext(None) as c:
         ran = run_samples(opts, spec, blobs, c, tasks, skipped) if tasks else 0
         t_runs = time.perf_counter() - t0
         opts.log(f"runs: {ran} run now, {skipped} already on disk, {len(tasks)} task(s) sent ({t_runs:.1f} s)")
