@@ -17,7 +17,7 @@ made from the same inputs (every file of the archive but the binaries, the flags
 version and this script: build/stamps/<fmu>.json records their hash per platform) is left as it
 is. A five-platform archive therefore also serves a native build; a changed input rebuilds.
 
-    python -m fmu_src.tools.build_fmus [--dist dist] [--build build] [--sanitize] [--native-only]
+    python -m fmu_src.tools.build_fmus [--dist dist] [--build build] [--sanitize [address|thread]] [--native-only]
 """
 from __future__ import annotations
 
@@ -43,6 +43,11 @@ COMMON = ["-std=c11", "-O2", "-fvisibility=hidden", "-ffp-contract=off"]
 # CasADi's generated code leaves parameters unused (iw, w, mem); relax only that, only there.
 GENERATED_WARN = WARN + ["-Wno-unused-parameter"]
 GENERATED = {"rled_gen.c"}
+SANITIZERS = {   # --sanitize KIND: the compile and link flags (the runtime must be in the importer too)
+    "address": ["-g", "-fsanitize=address,undefined,float-cast-overflow", "-fno-omit-frame-pointer",
+                "-fno-sanitize-recover=undefined"],
+    "thread": ["-g", "-fsanitize=thread", "-fno-omit-frame-pointer"],
+}
 
 
 @dataclass(frozen=True)
@@ -255,8 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--build", type=Path, default=ROOT / "build", help="scratch folder")
     ap.add_argument("--dist", type=Path, default=ROOT / "dist", help="where the .fmu files go")
-    ap.add_argument("--sanitize", action="store_true",
-                    help="build with AddressSanitizer and UndefinedBehaviorSanitizer")
+    ap.add_argument("--sanitize", nargs="?", const="address", choices=sorted(SANITIZERS), metavar="KIND",
+                    help="build the x86_64-linux binary with sanitizers: address (the default: AddressSanitizer "
+                         "and UndefinedBehaviorSanitizer) or thread (ThreadSanitizer)")
     ap.add_argument("--only", choices=sorted({f.key for f in FMUS} | {f.spec for f in FMUS}), action="append",
                     help="build only this FMU (plant: both versions, plant_fmi3: FMI 3.0 only; repeatable)")
     ap.add_argument("--native-only", action="store_true",
@@ -264,8 +270,7 @@ def main(argv: list[str] | None = None) -> int:
                          "already holds all five platforms from the same inputs is kept")
     args = ap.parse_args(argv)
     targets = TARGETS[:1] if args.native_only or args.sanitize else TARGETS
-    cflags = ["-g", "-fsanitize=address,undefined,float-cast-overflow", "-fno-omit-frame-pointer",
-              "-fno-sanitize-recover=undefined"] if args.sanitize else []
+    cflags = SANITIZERS[args.sanitize] if args.sanitize else []
     gen = args.build / "gen"
     casadi_codegen.generate(gen)
     for fd in FMUS:

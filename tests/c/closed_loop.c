@@ -9,7 +9,8 @@
  * FMI is 2 or 3; the 16 value references: plant u_P[1..2] q[1..2] I_P[1..2], controller q[1..2]
  * I_P[1..2] q_d[1..2] q_d_dot[1..2] u_P[1..2]. The reference is q_d(t) = q_d0 + c t^2 (no libm in
  * the importer: only the FMUs' own arithmetic and libm can differ between platforms).
- * Exit status 0 on success, 1 when an FMI call failed (with a message on stderr), 2 on bad usage. */
+ * Exit status 0 on success, 1 when an FMI call failed (with a message on stderr), 2 on bad usage.
+ * tests/c/threaded_loop.c includes this file (CLOSED_LOOP_NO_MAIN) to run the same loop in threads. */
 #include <stdarg.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -85,16 +86,13 @@ static void *need(fmu *f, const char *name, int *ok) {
 
 static const fmi2CallbackFunctions CALLBACKS2 = {logger2, calloc, free, NULL, NULL};
 
-static int load(fmu *f, int fmi, const char *path, const char *token, const char *what) {
+/* An instance of the FMU whose library is lib (loaded once for all its instances, as importers do). */
+static int load(fmu *f, int fmi, lib_t lib, const char *token, const char *what) {
     int ok = 1;
     memset(f, 0, sizeof *f);
     f->fmi = fmi;
     f->what = what;
-    f->lib = lib_open(path);
-    if (f->lib == NULL) {
-        fprintf(stderr, "%s: cannot load %s\n", what, path);
-        return 0;
-    }
+    f->lib = lib;
     if (fmi == 2) {
         NEED(f, i2, fmi2InstantiateTYPE, "fmi2Instantiate");
         NEED(f, setup2, fmi2SetupExperimentTYPE, "fmi2SetupExperiment");
@@ -175,18 +173,12 @@ static void unload(fmu *f) {
             f->free3(f->inst);
         }
     }
-    if (f->lib != NULL) lib_close(f->lib);
 }
 
-static void print_bits(double t, const double *v, size_t n) {
-    uint64_t b;
-    memcpy(&b, &t, sizeof b);
-    printf("%016llx", (unsigned long long)b);
-    for (size_t i = 0; i < n; i++) {
-        memcpy(&b, &v[i], sizeof b);
-        printf(" %016llx", (unsigned long long)b);
-    }
-    printf("\n");
+static lib_t open_lib(const char *path, const char *what) {
+    lib_t lib = lib_open(path);
+    if (lib == NULL) fprintf(stderr, "%s: cannot load %s\n", what, path);
+    return lib;
 }
 
 /* the controller's inputs at time t from the plant's outputs y = [q1 q2 I1 I2] */
@@ -203,25 +195,19 @@ static void controller_inputs(double t, const double y[4], double in[8]) {
     }
 }
 
-int main(int argc, char **argv) {
+/* One closed loop of `steps` steps of h; emit(ctx, t, row) every `every` steps and at the end,
+ * row = [q1 q2 I1 I2 u1 u2]. 1 on success, 0 when an FMI call failed (message on stderr). */
+typedef void emit_fn(void *ctx, double t, const double *row);
+
+static int run_pair(int fmi, lib_t plant_lib, const char *plant_token, lib_t ctrl_lib, const char *ctrl_token,
+                    long steps, double h, long every, const unsigned *vr, emit_fn *emit, void *ctx) {
     fmu plant, ctrl;
-    unsigned vr[N_VR];
-    long steps, every;
-    double h, t = 0.0, y[4], in[8], u[2], row[6];
-    int fmi, ok = 0;
-    if (argc != 9 + N_VR) {
-        fprintf(stderr, "usage: %s FMI PLANT_LIB PLANT_TOKEN CTRL_LIB CTRL_TOKEN STEPS H EVERY VR x%d\n", argv[0], N_VR);
-        return 2;
-    }
-    fmi = atoi(argv[1]);
-    steps = atol(argv[6]);
-    h = strtod(argv[7], NULL);
-    every = atol(argv[8]);
-    for (int i = 0; i < N_VR; i++) vr[i] = (unsigned)strtoul(argv[9 + i], NULL, 10);
-    if ((fmi != 2 && fmi != 3) || steps <= 0 || !(h > 0.0) || every <= 0) return 2;
+    double t = 0.0, y[4], in[8], u[2], row[6];
+    int ok = 0;
     memset(&plant, 0, sizeof plant);
     memset(&ctrl, 0, sizeof ctrl);
-    if (!load(&plant, fmi, argv[2], argv[3], "plant") || !load(&ctrl, fmi, argv[4], argv[5], "controller")) goto done;
+    if (!load(&plant, fmi, plant_lib, plant_token, "plant") || !load(&ctrl, fmi, ctrl_lib, ctrl_token, "controller"))
+        goto done;
     /* initialisation: the plant's outputs depend on no input, the controller's u_P on its inputs */
     if (!enter_init(&plant) || !enter_init(&ctrl)) goto done;
     if (!get(&plant, &vr[P_Q1], 4, y)) goto done;
@@ -235,7 +221,7 @@ int main(int argc, char **argv) {
         if (k % every == 0 || k == steps) {
             memcpy(row, y, sizeof y);
             memcpy(row + 4, u, sizeof u);
-            print_bits(t, row, 6);
+            emit(ctx, t, row);
         }
         if (k == steps) break;
         if (!set(&plant, &vr[P_U1], 2, u) || !step(&plant, t, h) || !step(&ctrl, t, h)) goto done;
@@ -245,6 +231,49 @@ int main(int argc, char **argv) {
 done:
     unload(&ctrl);
     unload(&plant);
+    return ok;
+}
+
+#ifndef CLOSED_LOOP_NO_MAIN
+static void print_bits(double t, const double *v, size_t n) {
+    uint64_t b;
+    memcpy(&b, &t, sizeof b);
+    printf("%016llx", (unsigned long long)b);
+    for (size_t i = 0; i < n; i++) {
+        memcpy(&b, &v[i], sizeof b);
+        printf(" %016llx", (unsigned long long)b);
+    }
+    printf("\n");
+}
+
+static void print_row(void *ctx, double t, const double *row) {
+    (void)ctx;
+    print_bits(t, row, 6);
+}
+
+int main(int argc, char **argv) {
+    unsigned vr[N_VR];
+    long steps, every;
+    double h;
+    int fmi, ok;
+    lib_t plant_lib, ctrl_lib;
+    if (argc != 9 + N_VR) {
+        fprintf(stderr, "usage: %s FMI PLANT_LIB PLANT_TOKEN CTRL_LIB CTRL_TOKEN STEPS H EVERY VR x%d\n", argv[0], N_VR);
+        return 2;
+    }
+    fmi = atoi(argv[1]);
+    steps = atol(argv[6]);
+    h = strtod(argv[7], NULL);
+    every = atol(argv[8]);
+    for (int i = 0; i < N_VR; i++) vr[i] = (unsigned)strtoul(argv[9 + i], NULL, 10);
+    if ((fmi != 2 && fmi != 3) || steps <= 0 || !(h > 0.0) || every <= 0) return 2;
+    plant_lib = open_lib(argv[2], "plant");
+    ctrl_lib = open_lib(argv[4], "controller");
+    ok = plant_lib != NULL && ctrl_lib != NULL &&
+         run_pair(fmi, plant_lib, argv[3], ctrl_lib, argv[5], steps, h, every, vr, print_row, NULL);
+    if (ctrl_lib != NULL) lib_close(ctrl_lib);
+    if (plant_lib != NULL) lib_close(plant_lib);
     fflush(stdout);
     return ok ? 0 : 1;
 }
+#endif
