@@ -1,5 +1,7 @@
-"""Robustness campaigns: bad specs, the sample set, the rows against single runs,
-resume after a kill, an external Dask cluster (byte-identical, a worker killed mid-campaign).
+"""Robustness campaigns: bad specs, the sample set, the rows against single runs, resume after a
+kill (only the missing runs sent, nothing rewritten; 20 random kills of the client, no run
+simulated twice by the workers), an external Dask cluster (byte-identical, a worker killed
+mid-campaign), a TLS cluster with certificates made here.
 
 Small campaigns (a handful of samples, T = 0.05 s, no analysis unless tested); every process
 started here is stopped in a finally; everything is on 127.0.0.1.
@@ -213,7 +215,7 @@ def test_twenty_client_kills_lose_nothing_and_compute_no_run_twice(tmp_path):
     are on disk, or just as a worker has finished a run the client has not yet written), a
     resume after each: samples.csv byte-identical to an uninterrupted campaign, and each run
     simulated exactly once over the whole sequence (the workers' journal)."""
-    seed = random.randrange(1 << 30)
+    seed = int(os.environ.get("CAMPAIGN_KILL_SEED") or random.randrange(1 << 30))   # a failure names it
     rng = random.Random(seed)
     samples = 40
     spec = write_spec(tmp_path, samples=samples)

@@ -104,6 +104,18 @@ def test_libcosim_direct_matches_the_jacobi_run(jacobi_plan):
     assert interop.max_rel_diff(rows[1:], gs[1:]) > 1e-3
 
 
+def test_libcosim_executions_in_threads_at_once_equal_one_alone(jacobi_plan):
+    """Three libcosim executions of the pair stepped from three threads at the same time (each
+    step a ctypes call, which releases the GIL; libcosim's fixed-step algorithm steps the slaves
+    on its own worker pool, whose size libcosimpy does not expose): each bitwise the run alone."""
+    from concurrent.futures import ThreadPoolExecutor
+    alone = interop.run_libcosim(jacobi_plan)
+    with ThreadPoolExecutor(3) as pool:
+        runs = list(pool.map(lambda _: interop.run_libcosim(jacobi_plan), range(3)))
+    assert all(np.array_equal(r, alone, equal_nan=True) for r in runs)   # row 0: NaN (not observed)
+    assert np.isfinite(alone[1:]).all()
+
+
 def test_libcosim_matches_the_harness_jacobi_mode(jacobi_plan):
     rows = interop.run_libcosim(jacobi_plan)
     harness_jacobi, src = interop.harness_rows(jacobi_plan, "jacobi")

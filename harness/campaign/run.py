@@ -110,8 +110,9 @@ def run_samples(opts: Options, spec: Spec, blobs: tuple[FmuBlob, FmuBlob], c: An
         engine.map_tasks(c, run_sample, tasks, blobs, lambda t: f"campaign-{digest}-sample-{t.sample}", on_result)
     finally:
         bar.close()
-    # every run is on disk: the workers' kept copies are no longer needed
-    c.run(forget_runs, campaign_key(spec, *blobs))
+    # every run is on disk: the workers' kept copies are no longer needed (a worker that cannot
+    # be reached keeps its own in its temporary folder)
+    c.run(forget_runs, campaign_key(spec, *blobs), on_error="ignore")
     return written[0]
 
 
