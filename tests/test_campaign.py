@@ -225,14 +225,14 @@ def test_twenty_client_kills_lose_nothing_and_compute_no_run_twice(tmp_path):
     env, journal = audited(tmp_path, "w")
     out = tmp_path / "out"
     kept = Path(env["HARNESS_RUN_CACHE"])
-    kills, moments, sessions = 0, [], []
+    kills, moments, groups = 0, [], []
     try:
         while kills < 20:
             have = len(store.finished(out)) if (out / "runs").is_dir() else 0
             proc = subprocess.Popen([sys.executable, "-m", "harness", "campaign", str(spec), "-o", str(out),
                                      "--no-analysis", "--workers", "2", "--no-progress"], cwd=ROOT, env=env,
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-            sessions.append(proc.pid)
+            groups.append(proc.pid)
             mode = rng.choice(("start", "runs", "kept"))
             t0 = time.monotonic()
             if mode == "start":        # anywhere in its start (imports, spec, cluster) up to its first run
@@ -261,13 +261,13 @@ def test_twenty_client_kills_lose_nothing_and_compute_no_run_twice(tmp_path):
         assert kills == 20, f"seed {seed}: the campaign finished after {kills} kills: make it longer"
         r = campaign(spec, out, "--no-analysis", "--workers", "2", env=env)
         assert r.returncode == 0, r.stderr
-        for pgid in sessions:   # a killed client's workers end with it (their parent's pipe closes)
+        for pgid in groups:   # a killed client's workers end with it (their parent's pipe closes)
             t0 = time.monotonic()
             while not group_gone(pgid):
                 assert time.monotonic() - t0 < 20, f"a worker of killed client {pgid} survived it"
                 time.sleep(0.05)
     finally:
-        for pgid in sessions:
+        for pgid in groups:
             if not group_gone(pgid):
                 os.killpg(pgid, signal.SIGKILL)
     history = f"seed {seed}; kills: " + "; ".join(moments)

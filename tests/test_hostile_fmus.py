@@ -132,7 +132,7 @@ def test_a_hostile_archive_is_one_line_exit_2_and_writes_nothing(hostile, tmp_pa
     assert listing(tmp_path / "box" / "tmp") == []
     assert sorted(p.name for p in tmp_path.parent.iterdir()) == outside
     assert not (tmp_path / "absolute.txt").exists()
-    assert not any(p.name == "escaped.txt" for p in tmp_path.parent.parent.rglob("escaped.txt"))
+    assert not list(tmp_path.parent.rglob("escaped.txt"))   # '../../../' from the extraction folder: box/
 
 
 def test_the_extraction_folder_is_removed_when_the_run_ends(tmp_path):
