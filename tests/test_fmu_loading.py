@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from harness.system import fmu as fmu_mod
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,3 +113,37 @@ def test_later_instances_get_fmpys_own_function_prototypes(plant_path: Path, con
         finally:
             first.free()
             later.free()
+
+
+def test_loading_from_threads_at_once_leaves_the_working_directory(plant_path: Path, controller_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """fmpy loads a binary with os.chdir to its folder, dlopen, and os.chdir back: the working
+    directory is the process's, so two threads loading at once (a Dask worker with several
+    threads) could leave it in an FMU's folder. The wrapper loads one binary at a time. Each
+    dlopen here is made to take 20 ms (a large library on a slow disk), so that threads that
+    were not serialised would interleave inside that window."""
+    import fmpy.fmi1
+    import threading
+    import time
+    real = fmpy.fmi1.cdll
+
+    class SlowLoader:
+        def LoadLibrary(self, path: str):  # noqa: ANN201, N802 (ctypes' name)
+            time.sleep(0.02)
+            return real.LoadLibrary(path)
+
+    monkeypatch.setattr(fmpy.fmi1, "cdll", SlowLoader())
+    cwd = os.getcwd()
+    paths = [plant_path, controller_path] * 4
+    start = threading.Barrier(len(paths))
+
+    def one(p: Path) -> None:
+        start.wait()
+        fmu_mod.load(p, "threaded").free()
+
+    threads = [threading.Thread(target=one, args=(p,)) for p in paths]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert os.getcwd() == cwd

@@ -9,6 +9,7 @@ Every run here holds the reference constant (exponential trajectory with q_f = q
 from __future__ import annotations
 
 import math
+import os
 import xml.etree.ElementTree as ET
 import zipfile
 
@@ -107,11 +108,17 @@ def test_libcosim_direct_matches_the_jacobi_run(jacobi_plan):
 def test_libcosim_executions_in_threads_at_once_equal_one_alone(jacobi_plan):
     """Three libcosim executions of the pair stepped from three threads at the same time (each
     step a ctypes call, which releases the GIL; libcosim's fixed-step algorithm steps the slaves
-    on its own worker pool, whose size libcosimpy does not expose): each bitwise the run alone."""
+    on its own worker pool, whose size libcosimpy does not expose): each bitwise the run alone.
+    The start values come from one harness initialisation before the threads: fmpy's loading
+    changes the process's working directory for a moment (os.chdir to the binary's folder and
+    back), which is not safe from several threads at once."""
     from concurrent.futures import ThreadPoolExecutor
-    alone = interop.run_libcosim(jacobi_plan)
+    sv = interop.start_values(jacobi_plan)
+    alone = interop.run_libcosim(jacobi_plan, sv)
+    cwd = os.getcwd()
     with ThreadPoolExecutor(3) as pool:
-        runs = list(pool.map(lambda _: interop.run_libcosim(jacobi_plan), range(3)))
+        runs = list(pool.map(lambda _: interop.run_libcosim(jacobi_plan, sv), range(3)))
+    assert os.getcwd() == cwd
     assert all(np.array_equal(r, alone, equal_nan=True) for r in runs)   # row 0: NaN (not observed)
     assert np.isfinite(alone[1:]).all()
 

@@ -8,7 +8,8 @@ scenario is read from its path on the worker (give it on a shared path or use an
 
 Each run goes through ``harness.execution.planning.make_plans`` and ``case.simulate``: the very
 code of ``harness run``, so a row's numbers equal a single run of that sample. Any exception of a
-run becomes its status ("diverged" or "failed") with a one-line reason; the task itself never fails.
+run becomes its status ("diverged" or "failed") with a one-line reason; the task itself fails only
+when the FMU bytes it received fail their checks (``FmuBlob.path``).
 
 A run computed is kept on its worker's machine (``kept_runs``: ``$TMPDIR/harness-campaign-runs/
 <campaign>/``, or ``$HARNESS_RUN_CACHE``) until the client has every run of the campaign on disk

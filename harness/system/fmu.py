@@ -34,6 +34,7 @@ import re
 import shutil
 import stat
 import tempfile
+import threading
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -641,6 +642,11 @@ class FMU3SlavePrototyped(_Prototyped, FMU3Slave):
     """fmpy's FMU3Slave, introspecting its FMI functions' prototypes once per process."""
 
 
+# fmpy loads a binary with os.chdir to its folder and back: the working directory is the
+# process's, so two threads loading at once could leave it in an FMU's folder
+_LOADING = threading.Lock()
+
+
 def load(path: str | Path, instance_name: str, logging_on: bool = False,
          echo: Callable[[LogRecord], None] | None = None, *, unzip_dir: str | Path | None = None,
          guid: str | None = None, instantiate: bool = True) -> Fmu:
@@ -659,9 +665,10 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
     where = extracted(path) if unzip_dir is None else Path(unzip_dir)
 
     try:
-        slave = (FMU3SlavePrototyped if fmi == 3 else FMU2SlavePrototyped)(
-            guid=guid or md.guid, unzipDirectory=str(where), modelIdentifier=md.coSimulation.modelIdentifier,
-            instanceName=instance_name)
+        with _LOADING:
+            slave = (FMU3SlavePrototyped if fmi == 3 else FMU2SlavePrototyped)(
+                guid=guid or md.guid, unzipDirectory=str(where), modelIdentifier=md.coSimulation.modelIdentifier,
+                instanceName=instance_name)
     except Exception as exc:
         raise FmuFileError(f"{path}: cannot load the binary ({exc})") from exc
     fmu = Fmu(path=path, instance_name=instance_name, model_description=md, slave=slave,
