@@ -109,16 +109,22 @@ def test_libcosim_executions_in_threads_at_once_equal_one_alone(jacobi_plan):
     """Three libcosim executions of the pair stepped from three threads at the same time (each
     step a ctypes call, which releases the GIL; libcosim's fixed-step algorithm steps the slaves
     on its own worker pool, whose size libcosimpy does not expose): each bitwise the run alone.
-    The start values come from one harness initialisation before the threads: fmpy's loading
-    changes the process's working directory for a moment (os.chdir to the binary's folder and
-    back), which is not safe from several threads at once."""
+    The executions are set up before the threads: loading an FMU changes the process's working
+    directory for a moment, in fmpy and in libcosim (set up from threads at once, the directory
+    was once left in a folder libcosim had deleted), so interop.libcosim_execution is not for
+    several threads at once."""
     from concurrent.futures import ThreadPoolExecutor
-    sv = interop.start_values(jacobi_plan)
-    alone = interop.run_libcosim(jacobi_plan, sv)
     cwd = os.getcwd()
-    with ThreadPoolExecutor(3) as pool:
-        runs = list(pool.map(lambda _: interop.run_libcosim(jacobi_plan, sv), range(3)))
-    assert os.getcwd() == cwd
+    try:
+        sv = interop.start_values(jacobi_plan)
+        alone = interop.run_libcosim(jacobi_plan, sv)
+        executions = [interop.libcosim_execution(jacobi_plan, sv) for _ in range(3)]
+        with ThreadPoolExecutor(3) as pool:
+            runs = list(pool.map(lambda ex: interop.libcosim_rows(ex, jacobi_plan.n_steps, jacobi_plan.h),
+                                 executions))
+        assert os.getcwd() == cwd
+    finally:
+        os.chdir(cwd)   # a failure here must not leave the next tests in another directory
     assert all(np.array_equal(r, alone, equal_nan=True) for r in runs)   # row 0: NaN (not observed)
     assert np.isfinite(alone[1:]).all()
 

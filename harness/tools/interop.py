@@ -235,7 +235,7 @@ def h_ns(h: float) -> int:
     return n
 
 
-def _libcosim_run(ex: Any, n: int, h: float) -> np.ndarray:
+def libcosim_rows(ex: Any, n: int, h: float) -> np.ndarray:
     """Step an execution with slaves 'plant' and 'controller' n times; ROW_COLUMNS rows."""
     from libcosimpy.CosimObserver import CosimObserver
     obs = CosimObserver.create_last_value()
@@ -261,6 +261,13 @@ def _libcosim_run(ex: Any, n: int, h: float) -> np.ndarray:
 def run_libcosim(plan: CasePlan, sv: StartValues | None = None) -> np.ndarray:
     """The pair in libcosim's fixed-step (Jacobi) algorithm, connected and parameterised through
     the libcosimpy API (no SSP): ROW_COLUMNS rows at every step."""
+    return libcosim_rows(libcosim_execution(plan, sv), plan.n_steps, plan.h)
+
+
+def libcosim_execution(plan: CasePlan, sv: StartValues | None = None) -> Any:
+    """run_libcosim's execution, set up (its FMUs loaded) and not yet stepped. Loading changes
+    the process's working directory for a moment (libcosim's, like fmpy's), so executions are
+    set up from one thread at a time; stepping them from several threads at once is safe."""
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimSlave import CosimLocalSlave
     quiet_libcosim()
@@ -278,7 +285,7 @@ def run_libcosim(plan: CasePlan, sv: StartValues | None = None) -> np.ndarray:
     for a, va, b, vb in CONNECTIONS:
         if ex.connect_real_variables(idx[a], vr[a][va], idx[b], vr[b][vb]) != 0:  # C status: 0 = success
             raise RuntimeError(f"libcosim: cannot connect {a}.{va} -> {b}.{vb}")
-    return _libcosim_run(ex, plan.n_steps, plan.h)
+    return ex
 
 
 def run_libcosim_ssp(ssp_path: str | Path, plan: CasePlan) -> np.ndarray:
@@ -286,7 +293,7 @@ def run_libcosim_ssp(ssp_path: str | Path, plan: CasePlan) -> np.ndarray:
     from libcosimpy.CosimExecution import CosimExecution
     quiet_libcosim()
     ex = CosimExecution.from_ssp_file(str(ssp_path), step_size=h_ns(plan.h))
-    return _libcosim_run(ex, plan.n_steps, plan.h)
+    return libcosim_rows(ex, plan.n_steps, plan.h)
 
 
 # ------------------------------------------------------------------------ fmu-manipulation-toolbox
