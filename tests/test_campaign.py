@@ -31,6 +31,12 @@ BIN = Path(sys.executable).parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
+@pytest.fixture(autouse=True, scope="module")
+def kept_runs_here(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """The workers of this module's campaigns keep their runs in a folder of their own."""
+    ENV["HARNESS_RUN_CACHE"] = str(tmp_path_factory.mktemp("kept"))
+
+
 def write_spec(folder: Path, samples: int = 4, T: float = 0.05, extra: str = "") -> Path:
     p = folder / "spec.toml"
     p.write_text(spec_mod.example(samples, T) + extra)

@@ -204,6 +204,7 @@ def forget_runs(key: str) -> None:
 def run_lock(path: Path) -> Iterator[None]:
     """Held while one run is read from its kept file or computed into it (released by the
     kernel when the process dies)."""
+    path.parent.mkdir(parents=True, exist_ok=True)   # (each time: another client's forget_runs may run)
     if fcntl is None:
         yield
         return
@@ -235,7 +236,6 @@ def run_sample(task: Task, plant: FmuBlob, controller: FmuBlob) -> list[dict[str
     p, c = plant.path(), controller.path()
     key = campaign_key(task.spec, plant, controller)
     folder = kept_runs(key)
-    folder.mkdir(parents=True, exist_ok=True)
     out: list[dict[str, Any]] = []
     consts = None
     for beta in task.betas:
@@ -256,7 +256,10 @@ def run_sample(task: Task, plant: FmuBlob, controller: FmuBlob) -> list[dict[str
                 if sim is not None and task.theorem2:
                     rec.update(hypotheses(sim, plan))
                 text = json.dumps(clean(rec), sort_keys=True) + "\n"
-                atomic_write_text(kept, text)
+                try:
+                    atomic_write_text(kept, text)
+                except OSError:
+                    pass   # a kept copy only spares a resume the work; the record goes to the client
                 journal(key, task.sample, float(beta), time.perf_counter() - t0)
         out.append(json.loads(text))
     if task.bound:
