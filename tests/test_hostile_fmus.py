@@ -149,7 +149,8 @@ def test_the_limit_is_the_documented_default_and_a_bad_override_is_one_line(tmp_
     assert r.returncode == 2 and "HARNESS_FMU_MAX_BYTES" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("name", ["over_200MB", "dotdot", "symlink", "entity_expansion"])
+@pytest.mark.parametrize("name", ["over_200MB", "dotdot", "symlink", "entity_expansion", "no_binary_for_this_platform",
+                                  "fmi3_no_binary_for_this_platform"])
 def test_a_campaign_worker_refuses_the_same_bytes_before_writing_them(hostile, tmp_path, monkeypatch, name):
     archive, words, _ = hostile[name]
     monkeypatch.setenv("HARNESS_FMU_CACHE", str(tmp_path / "cache"))

@@ -438,9 +438,13 @@ def check_xml(data: bytes, name: str) -> None:
 
 def check_binary(z: zipfile.ZipFile, md: Any, name: str) -> None:
     """Refuse an FMU without a binary for this platform (before extracting it)."""
+    check_platform_binary(z, md.fmiVersion, md.coSimulation.modelIdentifier, name)
+
+
+def check_platform_binary(z: zipfile.ZipFile, fmi_version: str, model_identifier: str, name: str) -> None:
     import fmpy
-    folder = fmpy.platform if md.fmiVersion == "2.0" else fmpy.platform_tuple
-    want = f"binaries/{folder}/{md.coSimulation.modelIdentifier}{fmpy.sharedLibraryExtension}"
+    folder = fmpy.platform if fmi_version == "2.0" else fmpy.platform_tuple
+    want = f"binaries/{folder}/{model_identifier}{fmpy.sharedLibraryExtension}"
     if want not in z.namelist():
         have = sorted({n.split("/")[1] for n in z.namelist() if n.startswith("binaries/") and n.count("/") >= 2})
         raise FmuFileError(f"{name}: no binary for this platform ({want} missing; it has "
@@ -448,13 +452,22 @@ def check_binary(z: zipfile.ZipFile, md: Any, name: str) -> None:
 
 
 def check_fmu_bytes(data: bytes, name: str) -> None:
-    """check_archive of an FMU held in memory (a campaign worker's, before it writes the file)."""
+    """check_archive of an FMU held in memory (a campaign worker's, before it writes the file),
+    and its binary for this platform (a worker's platform may be another than the client's)."""
     import io
+    import xml.etree.ElementTree as ET
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             check_archive(z, name)
+            root = ET.fromstring(z.read("modelDescription.xml"))   # no DOCTYPE: check_archive
+            cs = root.find("CoSimulation")
+            if cs is None or "modelIdentifier" not in cs.attrib:
+                raise FmuFileError(f"{name}: not a co-simulation FMU")
+            check_platform_binary(z, root.get("fmiVersion", ""), cs.attrib["modelIdentifier"], name)
     except zipfile.BadZipFile as exc:
         raise FmuFileError(f"{name}: not an FMU ({exc})") from None
+    except ET.ParseError as exc:
+        raise FmuFileError(f"{name}: modelDescription.xml unreadable ({exc})") from None
 
 
 def check_fmu_file(path: Path) -> None:
