@@ -32,7 +32,9 @@ import ctypes
 import os
 import re
 import shutil
+import stat
 import tempfile
+import threading
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -366,6 +368,108 @@ class Fmu:
             self.slave.freeLibrary()
 
 
+MAX_UNPACKED_BYTES = 200 * 1024 * 1024   # an FMU's default limit: ours unpack to 0.25 MB (all platforms: 1 MB)
+MAX_BYTES_ENV = "HARNESS_FMU_MAX_BYTES"
+DRIVE = re.compile(r"^[A-Za-z]:")
+
+
+def max_unpacked_bytes() -> int:
+    """The largest total uncompressed size of an FMU archive the harness opens: $HARNESS_FMU_MAX_BYTES
+    (bytes), else MAX_UNPACKED_BYTES."""
+    text = os.environ.get(MAX_BYTES_ENV, "").strip()
+    if not text:
+        return MAX_UNPACKED_BYTES
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise FmuFileError(f"${MAX_BYTES_ENV} = {text!r}: expected a positive number of bytes")
+    return v
+
+
+def check_archive(z: zipfile.ZipFile, name: str) -> None:
+    """Refuse (FmuFileError, one line) an archive that would be harmful to extract or to read,
+    from its directory alone: a total uncompressed size above max_unpacked_bytes() (zipfile
+    never writes more than an entry's declared size), an entry with an absolute path, a drive or
+    a '..' component, a symbolic link; then a modelDescription.xml with a DOCTYPE (entities)."""
+    limit = max_unpacked_bytes()
+    total = 0
+    for info in z.infolist():
+        n = info.filename
+        parts = n.replace("\\", "/").split("/")
+        if n.startswith(("/", "\\")) or DRIVE.match(n) or ".." in parts:
+            raise FmuFileError(f"{name}: refused: the archive's entry {n!r} points outside its folder "
+                               f"(an absolute path or '..')")
+        if stat.S_ISLNK(info.external_attr >> 16):
+            raise FmuFileError(f"{name}: refused: the archive's entry {n!r} is a symbolic link")
+        total += info.file_size
+        if total > limit:
+            raise FmuFileError(f"{name}: refused: the archive unpacks to more than {limit} bytes (the limit; "
+                               f"${MAX_BYTES_ENV} sets another)")
+    if "modelDescription.xml" not in z.namelist():
+        raise FmuFileError(f"{name}: not an FMU (no modelDescription.xml)")
+    check_xml(z.read("modelDescription.xml"), f"{name}: modelDescription.xml")
+
+
+class _Refused(Exception):
+    pass
+
+
+def check_xml(data: bytes, name: str) -> None:
+    """Refuse an XML document with a document type declaration (what internal or external
+    entities need: an entity expansion bomb, a file read through an external entity); the
+    check parses with expat, so no encoding hides it."""
+    from xml.parsers import expat
+
+    def refuse(*_: Any) -> None:
+        raise _Refused
+
+    p = expat.ParserCreate()
+    p.StartDoctypeDeclHandler = refuse
+    p.EntityDeclHandler = refuse
+    try:
+        p.Parse(data, True)
+    except _Refused:
+        raise FmuFileError(f"{name}: refused: it has a DOCTYPE (entity declarations are not read)") from None
+    except expat.ExpatError as exc:
+        raise FmuFileError(f"{name}: unreadable ({exc})") from None
+
+
+def check_binary(z: zipfile.ZipFile, md: Any, name: str) -> None:
+    """Refuse an FMU without a binary for this platform (before extracting it)."""
+    check_platform_binary(z, md.fmiVersion, md.coSimulation.modelIdentifier, name)
+
+
+def check_platform_binary(z: zipfile.ZipFile, fmi_version: str, model_identifier: str, name: str) -> None:
+    import fmpy
+    folder = fmpy.platform if fmi_version == "2.0" else fmpy.platform_tuple
+    want = f"binaries/{folder}/{model_identifier}{fmpy.sharedLibraryExtension}"
+    if want not in z.namelist():
+        have = sorted({n.split("/")[1] for n in z.namelist() if n.startswith("binaries/") and n.count("/") >= 2})
+        raise FmuFileError(f"{name}: no binary for this platform ({want} missing; it has "
+                           f"{', '.join(have) or 'no binaries'})")
+
+
+def check_fmu_bytes(data: bytes, name: str) -> None:
+    """check_archive of an FMU held in memory (a campaign worker's, before it writes the file),
+    and its binary for this platform (a worker's platform may be another than the client's)."""
+    import io
+    import xml.etree.ElementTree as ET
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            check_archive(z, name)
+            root = ET.fromstring(z.read("modelDescription.xml"))   # no DOCTYPE: check_archive
+            cs = root.find("CoSimulation")
+            if cs is None or "modelIdentifier" not in cs.attrib:
+                raise FmuFileError(f"{name}: not a co-simulation FMU")
+            check_platform_binary(z, root.get("fmiVersion", ""), cs.attrib["modelIdentifier"], name)
+    except zipfile.BadZipFile as exc:
+        raise FmuFileError(f"{name}: not an FMU ({exc})") from None
+    except ET.ParseError as exc:
+        raise FmuFileError(f"{name}: modelDescription.xml unreadable ({exc})") from None
+
+
 def check_fmu_file(path: Path) -> None:
     if not path.is_file():
         raise FmuFileError(f"{path}: no such FMU file (run ./build.sh first?)")
@@ -373,9 +477,8 @@ def check_fmu_file(path: Path) -> None:
         raise FmuFileError(f"{path}: not an FMU (not a zip archive)")
     try:
         with zipfile.ZipFile(path) as z:
+            check_archive(z, str(path))   # before testzip(), which decompresses every entry
             bad = z.testzip()
-            if "modelDescription.xml" not in z.namelist():
-                raise FmuFileError(f"{path}: not an FMU (no modelDescription.xml)")
     except zipfile.BadZipFile as exc:
         raise FmuFileError(f"{path}: corrupt FMU archive ({exc})") from exc
     if bad is not None:
@@ -441,7 +544,7 @@ def sweep_stale_extractions() -> int:
 
 
 @lru_cache(maxsize=8)
-def _extracted(path: str, size: int, mtime_ns: int) -> Path:
+def _extracted(path: str, size: int, mtime_ns: int, md: Any) -> Path:
     """One version of an FMU file, extracted once per process (a campaign's worker loads the
     same two FMUs for every run: unzipping all five platforms' binaries was 26 ms a run). The
     folder is removed when the process that made it exits (not by a forked child), or by a later
@@ -454,7 +557,12 @@ def _extracted(path: str, size: int, mtime_ns: int) -> Path:
             fcntl.flock(fd, fcntl.LOCK_EX)
             _HELD_LOCKS.append(fd)
         with zipfile.ZipFile(path) as z:
+            check_archive(z, path)          # the file checked when it was read may have changed since
+            check_binary(z, md, path)
             z.extractall(where)
+    except FmuFileError:
+        shutil.rmtree(where, ignore_errors=True)
+        raise
     except (OSError, zipfile.BadZipFile) as exc:
         shutil.rmtree(where, ignore_errors=True)
         raise FmuFileError(f"{path}: cannot extract ({exc})") from exc
@@ -468,9 +576,9 @@ def extracted(path: str | Path) -> Path:
     which then share one loaded library; our FMUs keep no global state). A changed file (size or
     modification time) is extracted again."""
     p = Path(path)
-    model_description(p)   # a missing or broken file: the clear error
+    md = model_description(p)   # a missing, broken or hostile file: the clear error
     st = p.stat()
-    return _extracted(str(p.resolve()), st.st_size, st.st_mtime_ns)
+    return _extracted(str(p.resolve()), st.st_size, st.st_mtime_ns, md)
 
 
 def fmi_version(path: str | Path) -> str:
@@ -547,6 +655,11 @@ class FMU3SlavePrototyped(_Prototyped, FMU3Slave):
     """fmpy's FMU3Slave, introspecting its FMI functions' prototypes once per process."""
 
 
+# fmpy loads a binary with os.chdir to its folder and back: the working directory is the
+# process's, so two threads loading at once could leave it in an FMU's folder
+_LOADING = threading.Lock()
+
+
 def load(path: str | Path, instance_name: str, logging_on: bool = False,
          echo: Callable[[LogRecord], None] | None = None, *, unzip_dir: str | Path | None = None,
          guid: str | None = None, instantiate: bool = True) -> Fmu:
@@ -565,9 +678,10 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
     where = extracted(path) if unzip_dir is None else Path(unzip_dir)
 
     try:
-        slave = (FMU3SlavePrototyped if fmi == 3 else FMU2SlavePrototyped)(
-            guid=guid or md.guid, unzipDirectory=str(where), modelIdentifier=md.coSimulation.modelIdentifier,
-            instanceName=instance_name)
+        with _LOADING:
+            slave = (FMU3SlavePrototyped if fmi == 3 else FMU2SlavePrototyped)(
+                guid=guid or md.guid, unzipDirectory=str(where), modelIdentifier=md.coSimulation.modelIdentifier,
+                instanceName=instance_name)
     except Exception as exc:
         raise FmuFileError(f"{path}: cannot load the binary ({exc})") from exc
     fmu = Fmu(path=path, instance_name=instance_name, model_description=md, slave=slave,
