@@ -23,6 +23,8 @@ from pathlib import Path
 
 import pytest
 
+from processes import stop_all
+
 import figures
 import markdown
 from harness import cli
@@ -324,15 +326,7 @@ def dask_cluster(tmp_path):
             c.wait_for_workers(2, timeout=60)
         yield sfile, workers
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
+        stop_all(procs)
 
 
 def test_external_cluster_byte_identical_and_a_killed_worker_loses_nothing(reference, dask_cluster, tmp_path):
@@ -434,15 +428,7 @@ def tls_cluster(tmp_path):
             c.wait_for_workers(2, timeout=60)
         yield address, pem
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
+        stop_all(procs)
 
 
 def test_a_tls_cluster_gives_the_local_samples_csv_and_refuses_a_client_without_certificates(

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pytest
 
+from processes import stop_all
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -110,15 +112,7 @@ def test_a_dask_worker_of_the_venv_runs_campaign_tasks_without_pythonpath(instal
                             str(sfile), "--no-analysis", "--no-progress"], cwd=work, env=env, capture_output=True,
                            text=True, timeout=300)
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
+        stop_all(procs)
     assert r.returncode == 0, r.stdout + r.stderr
     with open(work / "camp" / "samples.csv", newline="") as f:
         rows = list(csv.DictReader(f))
