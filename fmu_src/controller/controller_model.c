@@ -299,7 +299,7 @@ static int check_step(fmu_instance *inst, double h) {
         fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR,
                 "%s: the step h = %g s exceeds h_lim_hat = %g s, the longest step with which the sampled current loop"
                 " of these gains is stable%s; refused (strict_step = 1): take steps below h_lim_hat, or design gains"
-                " for this sample period (python -m harness design --for-drive)", fmu_function(inst), h, r[VR_h_lim_hat],
+                " for this sample period (python -m harness design --for drive)", fmu_function(inst), h, r[VR_h_lim_hat],
                 r[VR_delay_samples] == 1.0 ? " with a one-sample delay" : "");
         return FMU_STEP_REFUSED;
     }
@@ -307,7 +307,7 @@ static int check_step(fmu_instance *inst, double h) {
         fmu_log(inst, FMU_LOGSTATUSWARNING, FMU_WARNING,
                 "%s: the step h = %g s exceeds h_lim_hat = %g s, the longest step with which the sampled current loop"
                 " of these gains is stable%s: the loop will diverge, or chatter at the voltage limit. Take steps below"
-                " h_lim_hat, or design gains for this sample period (python -m harness design --for-drive); strict_step = 1 makes"
+                " h_lim_hat, or design gains for this sample period (python -m harness design --for drive); strict_step = 1 makes"
                 " such a step an error", fmu_function(inst), h, r[VR_h_lim_hat],
                 r[VR_delay_samples] == 1.0 ? " with a one-sample delay" : "");
         inst->x[X_WARNED] = 1.0;

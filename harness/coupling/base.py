@@ -63,7 +63,7 @@ def sampled_step(T: float, period: float, h_lim: float, what: str, scheme: str) 
         warnings.append(f"{what}: the drive's sample period h = {period:.4g} s is {period / h_lim:.3g} x the "
                         f"stability limit of the {scheme} coupling with these gains, h_lim = {h_lim:.4g} s: the "
                         f"sampled current loop is not stable; running anyway (a runaway ends the run), and "
-                        f"'python -m harness design --for-drive' gives gains for this period")
+                        f"'python -m harness design --for drive' gives gains for this period")
     return period, n, note, warnings
 
 

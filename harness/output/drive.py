@@ -50,7 +50,7 @@ def verdict(c: Case) -> str:
             words += (f", and the voltage is at the limit in {100 * sat:.3g} % of the samples after "
                       f"0.1 s (the loop chatters at the limit instead of diverging)" if sat > MOSTLY_SATURATED
                       else f" ({100 * sat:.3g} % of the samples after 0.1 s saturated)")
-        return words + "; `python -m harness design --for-drive` gives gains for this period"
+        return words + "; `python -m harness design --for drive` gives gains for this period"
     if sat is not None and sat > MOSTLY_SATURATED:
         return (f"the voltage is at the limit in {100 * sat:.3g} % of the samples after 0.1 s: the "
                 f"amplifier, not the law, sets the motion")

@@ -1,6 +1,6 @@
 """Gains that satisfy Theorem 2's hypotheses (35)-(38) for a scenario: ``python -m harness design``.
 
-    python -m harness design [scenario] -o gains.json [--margin 0.1] [--run OUT [--baseline DIR]]
+    python -m harness design [scenario] -o gains.json [--for theorem2|drive] [--margin 0.1] [--run OUT [--baseline DIR]]
 
 For the scenario's true plant, its controller's nominal model and its reference (harness.paper.theorem2),
 every requirement is taken under every reading of the text and every initial error, and the
@@ -10,15 +10,17 @@ gamma_0 also keeps (39) for the scenario's betas (beta > sqrt(5 / gamma_0)); bet
 gain. The output is a JSON object {controller parameter: value}, a scenario's "controller" table
 as it is.
 
-With --for-drive: instead, for the scenario's drive (its "drive" table: sample period and
-delay), the gains gamma_s1..4, gamma_e1..5 and gamma_I1..5 all scaled by the largest factor
-s <= 1 with which the sampled current loop is stable with a margin: the drive's period at most
---drive-fraction (0.5) of the controller's h_lim_hat at every beta (harness/coupling/limits.py's
-law on the nominal motor, the FMU's own). Such gains trade Theorem 2's hypotheses for a loop the
-drive can run; the run says how well it tracks.
+With --for drive: instead, gains for the scenario's drive (its "drive" table), found by runs of
+its sampled loop over beta and the scales of the gamma_I, gamma_s and gamma_e groups
+(harness/tools/drive_design.py): the period at most half of the loop's stability limit with the
+delay, at most 1 % saturated samples after 0.1 s, one encoder count moving u_P by at most
+u_max / 10; the smallest max ||q_tilde|| over the last half of T over the cases. The gains file
+is the controller table; the report (design.md, design_front.svg: the search's front, and
+Theorem 2's rows for the gains, which such gains may fail) and designed.json (the scenario at
+the designed beta) go to --report, else the --run folder, else the gains file's folder.
 
 With --run OUT: the scenario with those gains into OUT/designed (checks with
---require-guarantee, not with --for-drive), the scenario as given into OUT/given (or --baseline: an existing results
+--require-guarantee, not with --for drive), the scenario as given into OUT/given (or --baseline: an existing results
 folder of it), and OUT/comparison.md comparing the two designs (also appended to the designed
 run's report.md). The exit status is the designed run's.
 """
@@ -27,12 +29,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 from harness import coupling
+
+from harness.tools.drive_design import MAX_RUNS as MAX_DRIVE_RUNS
+
+TARGETS = ("theorem2", "drive")
 
 MARGIN = 0.1
 DEG = math.pi / 180.0
@@ -80,7 +87,6 @@ def design_gains(inputs: dict[str, Any], margin: float = MARGIN) -> tuple[dict[s
     return gains, rows
 
 
-DRIVE_FRACTION = 0.5
 SCALED_GAINS = tuple(f"gamma_s{i}" for i in range(1, 5)) + tuple(f"gamma_e{i}" for i in range(1, 6)) + \
     tuple(f"gamma_I{i}" for i in range(1, 6))
 
@@ -96,31 +102,6 @@ def h_lim_hat(controller: dict[str, float], beta: float, delay: int, scale: floa
                          [scale * c[n] for n in GI_NAMES], rho_l)
     h = h_limit(L, [c["R_hat[1]"], c["R_hat[2]"]], g_I)
     return h / 2 if delay else h
-
-
-def drive_gains(inputs: dict[str, Any], period: float, delay: int,
-                fraction: float = DRIVE_FRACTION) -> tuple[float, dict[str, float]]:
-    """(s, gains): the largest s <= 1 (to 1e-9 relative) with period <= fraction h_lim_hat at every
-    beta when SCALED_GAINS are scaled by s, and the scaled gains. gamma_I is not monotone in s (its
-    term gamma_I5 / gamma_s^2 grows as s falls): a grid from 1 down to 1e-6 finds the first scale
-    that fits, a bisection the edge above it."""
-    c = inputs["controller"]
-
-    def fits(s: float) -> bool:
-        return all(period <= fraction * h_lim_hat(c, b, delay, s) for b in inputs["betas"])
-    grid = np.geomspace(1.0, 1e-6, 601)
-    ok = [k for k, g in enumerate(grid) if fits(float(g))]
-    if not ok:
-        raise ValueError(f"no scale of the gains in [1e-6, 1] makes the sampled loop stable at {period:g} s")
-    k = ok[0]
-    s = float(grid[k])
-    if k > 0:
-        lo, hi = s, float(grid[k - 1])
-        while hi / lo > 1.0 + 1e-9:
-            mid = math.sqrt(lo * hi)
-            lo, hi = (mid, hi) if fits(mid) else (lo, mid)
-        s = lo
-    return s, {g: s * float(c[g]) for g in SCALED_GAINS}
 
 
 def check_design(inputs: dict[str, Any], gains: dict[str, float]) -> list[dict[str, Any]]:
@@ -158,9 +139,12 @@ def comparison_md(given: Any, designed: Any, gains: dict[str, float], margin: fl
         row["h_lim given [us]"], row["h_lim designed [us]"] = bg[beta].h_lim * 1e6, bd[beta].h_lim * 1e6
         b_rows.append(row)
     names = {c.name: c for c in given.cases}
+    groups: dict[str, Any] = {}
+    for c in given.cases:
+        groups.setdefault(c.group, c)
     c_rows = []
-    for c in designed.cases:
-        o = names.get(c.name)
+    for c in designed.cases:   # the same case, else the same initial error (a design may change beta)
+        o = names.get(c.name) or groups.get(c.group)
         if o is None:
             continue
         c_rows.append({"case": c.name, "max ||q_tilde|| given [deg]": o.extrema["max_q_tilde_norm"] / DEG,
@@ -180,17 +164,22 @@ def comparison_md(given: Any, designed: Any, gains: dict[str, float], margin: fl
 def add_parser(sub: Any, debug_default: Any) -> None:
     """The ``design`` subcommand (called by harness/cli.py)."""
     from harness.system import paths
-    sp = sub.add_parser("design", help="gains that satisfy Theorem 2's hypotheses (35)-(38) (harness/tools/design.py)",
+    sp = sub.add_parser("design", help="gains that satisfy Theorem 2's hypotheses (35)-(38), or with --for drive gains "
+                                          "for the scenario's drive (harness/tools/design.py)",
                         description=__doc__.split("\n\n")[0] + " See harness/tools/design.py.")
     sp.add_argument("scenario", nargs="?", help="scenario file (default: the paper's)")
     sp.add_argument("-o", "--out", metavar="GAINS.json", required=True, help="the gains to write")
     sp.add_argument("--margin", type=float, default=MARGIN,
                     help=f"a gain that must change becomes its requirement x (1 + margin) (default {MARGIN})")
-    sp.add_argument("--for-drive", action="store_true",
-                    help="gains the scenario's drive can run: gamma_s, gamma_e, gamma_I scaled down until its sample "
-                         "period is at most --drive-fraction of h_lim_hat (Theorem 2's hypotheses then fail)")
-    sp.add_argument("--drive-fraction", type=float, default=DRIVE_FRACTION,
-                    help=f"with --for-drive: the period as a fraction of h_lim_hat (default {DRIVE_FRACTION})")
+    sp.add_argument("--for", dest="target", choices=TARGETS, default="theorem2",
+                    help="theorem2 (the default): the smallest gains that satisfy (35)-(38); drive: gains for the "
+                         "scenario's drive, found by runs of its sampled loop (harness/tools/drive_design.py; "
+                         "they may give up Theorem 2's guarantee, OUT/design.md says which rows fail)")
+    sp.add_argument("--max-runs", type=int, default=MAX_DRIVE_RUNS, metavar="N",
+                    help=f"with --for drive: at most N runs of the search (default {MAX_DRIVE_RUNS})")
+    sp.add_argument("--report", metavar="DIR",
+                    help="with --for drive: the folder of design.md, design_front.svg and designed.json "
+                         "(default: the --run folder, else the gains file's folder)")
     sp.add_argument("--run", metavar="OUT", help="then run the scenario with these gains and as given, and compare")
     sp.add_argument("--baseline", metavar="DIR", help="with --run: an existing results folder of the given design")
     sp.add_argument("--coupling", choices=coupling.NAMES, help="with --run: coupling scheme")
@@ -221,7 +210,7 @@ def cli_main(args: Any, harness_main: Callable[[list[str]], int]) -> int:
     check_fmus(args.plant, args.controller)
     scen = load_scenario(Path(args.scenario) if args.scenario else PAPER_SCENARIO)
     inputs = scenario_inputs(scen, args.plant, args.controller)
-    if getattr(args, "for_drive", False):
+    if args.target == "drive":
         return drive_main(args, scen, inputs, harness_main)
     gains, given_rows = design_gains(inputs, args.margin)
     rows = check_design(inputs, gains)
@@ -271,32 +260,53 @@ def write_gains(out: Path, gains: dict[str, float]) -> None:
 
 
 def drive_main(args: Any, scen: Any, inputs: dict[str, Any], harness_main: Callable[[list[str]], int]) -> int:
-    """--for-drive: the gains scaled for the scenario's drive, written (and with --run, run and compared)."""
-    from harness.output.results import read_results
+    """--for drive: the search of harness/tools/drive_design.py, its gains and report (and with
+    --run, the designed and the given scenario run and compared)."""
+    from harness.output.results import atomic_write_text, read_results
+    from harness.paper import theorem2  # CasADi: not at the parser's import
     from harness.system.errors import InputError
+    from harness.tools import drive_design as dd
     drive = scen.data.get("drive", {})
     if "sample_period_s" not in drive:
-        raise InputError(f"{scen.source}: --for-drive needs a drive.sample_period_s in the scenario")
-    if not (0 < args.drive_fraction <= 1):
-        raise InputError(f"--drive-fraction: expected a number in (0, 1], got {args.drive_fraction!r}")
-    period, delay = float(drive["sample_period_s"]), int(drive.get("delay_samples", 0))
-    try:
-        s, gains = drive_gains(inputs, period, delay, args.drive_fraction)
-    except ValueError as exc:
-        raise InputError(f"{scen.source}: {exc}") from None
+        raise InputError(f"{scen.source}: --for drive needs a drive.sample_period_s in the scenario")
+    if args.max_runs < 1:
+        raise InputError(f"--max-runs: expected an integer >= 1, got {args.max_runs!r}")
+    data = scen.to_dict()
+    q_f = np.asarray(inputs["trajectory"](inputs["T"])[0], dtype=float)   # the reference's end point
+    prob = dd.Problem(data, scen.base_dir, inputs["plant"], inputs["controller"], q_f, str(args.plant),
+                      str(args.controller))
+    res = dd.search(prob, max_runs=args.max_runs, progress=lambda m: print(f"design: {m}", flush=True))
+    if res.best is None:
+        print(f"harness: no admissible design for the drive of {scen.name} in {res.runs} runs "
+              f"({len(res.seen)} candidates)", file=sys.stderr)
+        return 1
+    b = res.best
+    gains = prob.gains(b)
     out = Path(args.out)
     write_gains(out, gains)
-    worst = min(h_lim_hat(inputs["controller"], b, delay, s) for b in inputs["betas"])
-    print(f"scenario {scen.name}: gamma_s1..4, gamma_e1..5, gamma_I1..5 x {s:.6g}: h_lim_hat = {worst:.4g} s "
-          f"(the drive's period {period:g} s is {period / worst:.3g} of it{', one-sample delay' if delay else ''}); "
-          f"Theorem 2's hypotheses are not checked for them")
-    print(f"{out}: the gains (a scenario's \"controller\" table)")
+    thm_rows = check_design(inputs, gains)
+    rep = Path(args.report) if args.report else Path(args.run) if args.run else out.parent
+    try:
+        rep.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{rep}: cannot write ({exc.strerror or exc})") from None
+    designed = {**data, "name": f"{data['name']}-for-drive", "betas": [b.beta],
+                "controller": {**data["controller"], **gains}}
+    atomic_write_text(rep / "designed.json", json.dumps(designed, indent=1) + "\n")
+    atomic_write_text(rep / "design_front.svg", dd.front_figure(res.seen, b, prob))
+    atomic_write_text(rep / "design.md", dd.design_md(prob, res, gains, thm_rows, scen.name))
+    ok_d, ok_all = theorem2.verdict(thm_rows)
+    print(f"scenario {scen.name}: beta = {b.beta:g}, gamma_I x {b.scales['I']:g}, gamma_s x {b.scales['s']:g}, "
+          f"gamma_e x {b.scales['e']:g}: max ||q_tilde|| over the last half of T {b.objective:.4g} deg, "
+          f"||q_tilde(T)|| {b.q_tilde_T:.4g} deg, {100 * b.saturated:.3g} % saturated, "
+          f"{b.kick:.3g} V per encoder count ({res.runs} runs, {res.wall_s:.1f} s)")
+    print("Theorem 2's hypotheses " + ("hold for these gains" if ok_all else
+          "FAIL for these gains: the guarantee is given up (" + theorem2.describe(thm_rows) + ")"))
+    print(f"{out}: the gains (a scenario's \"controller\" table; run them at beta = {b.beta:g}: "
+          f"{rep / 'designed.json'}); the report: {rep / 'design.md'}")
     if not args.run:
         return 0
     run_dir = Path(args.run)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    data = scen.to_dict()
-    designed = {**data, "name": f"{data['name']}-for-drive", "controller": {**data["controller"], **gains}}
     rc = _run(designed, run_dir / "designed.json", run_dir / "designed", args, False, harness_main)
     base = Path(args.baseline) if args.baseline else run_dir / "given"
     if not args.baseline:
