@@ -54,7 +54,11 @@ commands:
             samples.csv, the worst case, report.md (python -m harness campaign -h).
   design    the smallest gains that satisfy Theorem 2's hypotheses (35)-(38) for a scenario
             under every reading of the text, as a "controller" table (-o gains.json); with
-            --run OUT, the scenario run with them and with its own gains, compared.
+            --run OUT, the scenario run with them and with its own gains, compared; with
+            --for drive, gains for the scenario's drive found by runs of its sampled loop.
+  map       the sampled loop over a grid of sample periods x beta, each cell a short run on
+            the scenario's drive, with the stability boundary predicted from the linearised
+            loop: OUT/map.svg, map.csv, map.md.
 
 coupling schemes (--coupling): gauss-seidel (default, explicit, h <= h_lim), jacobi (libcosim's,
 h <= about h_lim/2), newton (strong coupling with rollback, error-controlled macro steps:
@@ -189,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     ssp.add_parser(sub, _Parser, argparse.SUPPRESS)
     from harness.tools import design
     design.add_parser(sub, argparse.SUPPRESS)
+    from harness.tools import stability_map
+    stability_map.add_parser(sub, argparse.SUPPRESS)
     from harness.campaign import command as campaign_command
     campaign_command.add_parser(sub, _Parser)
     return p
@@ -511,6 +517,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "design":
             from harness.tools import design
             return design.cli_main(args, main)
+        if args.command == "map":
+            from harness.tools import stability_map
+            return stability_map.cli_main(args)
         if args.command == "ssp":
             from harness.tools import ssp
             return ssp.cli_main(args)

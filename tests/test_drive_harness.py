@@ -274,24 +274,21 @@ def test_a_bad_drive_table_in_a_campaign_is_one_line(tmp_path: Path, change: tup
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and words in r.stderr, r.stderr
 
 
-# ---------------------------------------------------------------- gains for a drive: design --for-drive
+# ---------------------------------------------------------------- gains for a drive: design --for drive
+# (the search itself: tests/test_drive_design.py)
 
 
-def test_design_for_drive_scales_the_gains_to_the_edge(tmp_path: Path, make_fmu) -> None:  # noqa: ANN001
+def test_h_lim_hat_of_scaled_gains_is_the_fmus(tmp_path: Path, make_fmu) -> None:  # noqa: ANN001
     from harness.tools import design
     scen = scenario.load_scenario(PROFILE_A)
     inputs = design.scenario_inputs(scen, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER)
-    s, gains = design.drive_gains(inputs, 5e-5, 1)
-    c = inputs["controller"]
-    assert 0.1 < s < 1 and 5e-5 <= 0.5 * design.h_lim_hat(c, 2.0, 1, s)
-    assert 5e-5 > 0.5 * design.h_lim_hat(c, 2.0, 1, s * (1 + 1e-6))   # the largest such scale
-    assert gains == {g: s * c[g] for g in design.SCALED_GAINS}
-    # the FMU computes the same h_lim_hat for them
+    c, s = inputs["controller"], 0.2
+    gains = {g: s * c[g] for g in design.SCALED_GAINS}
     f = make_fmu("controller")
     f.setup_experiment(0.0)
     f.set({**gains, "delay_samples": 1.0})
     f.enter_initialization_mode()
     f.exit_initialization_mode()
     assert f.get(["h_lim_hat"])[0] == pytest.approx(design.h_lim_hat(c, 2.0, 1, s), rel=1e-12)
-    r = run_cli("design", "-o", str(tmp_path / "g.json"), "--for-drive")   # the paper's scenario: no drive
+    r = run_cli("design", "-o", str(tmp_path / "g.json"), "--for", "drive")   # the paper's scenario: no drive
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "drive.sample_period_s" in r.stderr

@@ -11,6 +11,8 @@
     m_e = { uniform = [1.0, 3.0] }
     "R[1]" = { relative = 0.2 }     # uniform within +-20 % of the base value
     [controller]            # the same for controller parameters (design uncertainty), optional
+    design = "gains.json"   # optional: a design's gains (python -m harness design -o), fixed in
+                            # the base scenario (relative to the spec; a sampled key overrides)
     [case]
     q_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }   # or a fixed [e1, e2] (default [0, 0])
     [drive]                 # optional: the drive's keys (scenario "drive", docs/drive.md), each
@@ -53,6 +55,7 @@ DRIVE_COUNTS = ("encoder_bits", "noise_seed", "delay_samples")   # sampled as re
 ANALYSIS = {"bound": False, "theorem2": False, "worst": 3}
 WORST_CASE = {"metric": "max_q_tilde_deg", "starts": 2, "max_evals": 40}
 MAX_SAMPLES = 10_000_000
+DESIGN_KEY = "design"   # [controller] design = "gains.json"
 
 
 def example(samples: int = 1000, T: float | None = None) -> str:
@@ -215,19 +218,23 @@ def parse(raw: dict[str, Any], src: str, base_dir: Path | None, params: dict[str
     if name not in registry.NAMES:
         raise CampaignError(f"{src}: coupling: one of {', '.join(registry.NAMES)}, got {name!r}")
     dims: list[Dim] = []
+    designed = _design_file(raw.get("controller", {}), src, base_dir, params["controller"])
     for part in ("plant", "controller"):
         table = raw.get(part, {})
         if not isinstance(table, dict):
             raise CampaignError(f"{src}: [{part}]: expected a table")
         reserved = scen_mod.RESERVED_PLANT if part == "plant" else scen_mod.RESERVED_CONTROLLER
         for key, dist in table.items():
+            if part == "controller" and key == DESIGN_KEY:
+                continue
             where = f"{src}: {part}.{key}"
             if key in reserved:
                 raise CampaignError(f"{where}: cannot be sampled here, it comes from {reserved[key]}")
             if key not in params[part]:
                 raise CampaignError(f"{where}: the {part} FMU has no such parameter")
             info = params[part][key]
-            base_v = float(base.data[part].get(key, info["start"]))
+            base_v = float(designed.get(key, base.data[part].get(key, info["start"])) if part == "controller"
+                           else base.data[part].get(key, info["start"]))
             lo, hi = _range(dist, where, base_v)
             if lo < info["min"] or hi > info["max"]:
                 raise CampaignError(f"{where}: [{lo:g}, {hi:g}] is outside the FMU's allowed range "
@@ -259,6 +266,7 @@ def parse(raw: dict[str, Any], src: str, base_dir: Path | None, params: dict[str
                 raise CampaignError(f"{where}.uniform: initial errors within +-180 deg, got [{lo:g}, {hi:g}]")
             dims.append(Dim(f"case.q_tilde0_deg[{i + 1}]", "case", key, i, lo, hi))
     base_d = base.to_dict()
+    base_d["controller"] = {**base_d["controller"], **designed}
     dims += _drive(raw.get("drive", {}), src, base_d, name)
     analysis = _table(raw.get("analysis", {}), ANALYSIS, f"{src}: analysis")
     worst_case = _table(raw.get("worst_case", {}), WORST_CASE, f"{src}: worst_case")
@@ -272,6 +280,38 @@ def parse(raw: dict[str, Any], src: str, base_dir: Path | None, params: dict[str
     norm.pop("coupling", None)
     return Spec(norm, base_d, str(base.base_dir) if base.base_dir else None, samples, seed, method,
                 betas, name, dims, fixed, analysis, worst_case)
+
+
+def _design_file(table: Any, src: str, base_dir: Path | None, params: dict[str, dict[str, float]]) -> dict[str, float]:
+    """[controller] design = "gains.json": the gains of a design file (a scenario's controller
+    table, as `python -m harness design -o` writes it), checked against the controller FMU."""
+    if not isinstance(table, dict) or DESIGN_KEY not in table:
+        return {}
+    where = f"{src}: controller.{DESIGN_KEY}"
+    name = table[DESIGN_KEY]
+    if not isinstance(name, str):
+        raise CampaignError(f"{where}: expected the path of a gains file, got {name!r}")
+    p = Path(name)
+    p = p if p.is_absolute() or base_dir is None else base_dir / p
+    try:
+        gains = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise CampaignError(f"{where}: {p}: not a readable gains file ({exc})") from None
+    if not isinstance(gains, dict):
+        raise CampaignError(f"{where}: {p}: expected a JSON object of controller parameter -> number")
+    out: dict[str, float] = {}
+    for key, v in gains.items():
+        if key in scen_mod.RESERVED_CONTROLLER:
+            raise CampaignError(f"{where}: {p}: {key} cannot be set here, it comes from "
+                                f"{scen_mod.RESERVED_CONTROLLER[key]}")
+        if key not in params:
+            raise CampaignError(f"{where}: {p}: {key}: the controller FMU has no such parameter")
+        x = _num(v, f"{where}: {p}: {key}")
+        if not params[key]["min"] <= x <= params[key]["max"]:
+            raise CampaignError(f"{where}: {p}: {key} = {x:g} is outside the FMU's allowed range "
+                                f"[{params[key]['min']:g}, {params[key]['max']:g}]")
+        out[key] = x
+    return out
 
 
 def _drive(table: Any, src: str, base: dict[str, Any], coupling: str) -> list[Dim]:

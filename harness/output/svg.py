@@ -233,6 +233,8 @@ class Line:
     dashed: bool
     kind: str = "line"
     alpha: float = 1.0
+    fills: list[list[str]] | None = None     # kind "cells": a colour per cell, rows along y
+    crossed: np.ndarray | None = None        # kind "cells": the cells drawn crossed out
 
 
 @dataclass
@@ -276,6 +278,15 @@ class Axes:
         self.lines.append(Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, size_px, False,
                                "points", alpha))
 
+    def heatmap(self, x_edges, y_edges, fills: list[list[str]], crossed=None) -> None:  # noqa: ANN001
+        """Filled cells between the edges (len(y_edges) - 1 rows of len(x_edges) - 1 colours);
+        crossed: a boolean array of that shape, the cells to cross out (a diverged run, say)."""
+        x, y = np.asarray(x_edges, dtype=float), np.asarray(y_edges, dtype=float)
+        if len(fills) != len(y) - 1 or any(len(r) != len(x) - 1 for r in fills):
+            raise ValueError(f"heatmap: {len(y) - 1} x {len(x) - 1} cells need as many colours")
+        mark = None if crossed is None else np.asarray(crossed, dtype=bool).reshape(len(y) - 1, len(x) - 1)
+        self.lines.append(Line(x, y, None, "#000000", 1.0, False, "cells", 1.0, [list(r) for r in fills], mark))
+
     def legend(self, fontsize: float = 10.0) -> None:
         self.legend_pt = fontsize
 
@@ -286,6 +297,8 @@ class Axes:
         for ln in self.lines:
             if ln.kind == "bars":   # the edges along x; from 0 to the highest count along y
                 u = sc.forward(ln.x if axis == "x" else np.r_[0.0, ln.y])
+            elif ln.kind == "cells":   # the edges
+                u = sc.forward(ln.x if axis == "x" else ln.y)
             else:
                 u = sc.forward(ln.x if axis == "x" else ln.y)
                 if axis == "y":   # only the points whose x is on the axis
@@ -382,6 +395,8 @@ def _text(x: float, y: float, s: str, fs: float, anchor: str = "start", rotate: 
 def _marks(ln: Line, to_px, ax: Axes, drawn: list) -> str:  # noqa: ANN001 (to_px: scale space to pixels)
     """A histogram's bars or a scatter's markers, as one filled path."""
     fill = f'fill="{ln.colour}" fill-opacity="{ln.alpha:g}" stroke="none"'
+    if ln.kind == "cells":
+        return _cells(ln, to_px, ax)
     if ln.kind == "bars":
         ux = ax.xscale.forward(ln.x)
         x_px, top = to_px(ux, ax.yscale.forward(np.r_[ln.y, 0.0]))
@@ -398,6 +413,45 @@ def _marks(ln: Line, to_px, ax: Axes, drawn: list) -> str:  # noqa: ANN001 (to_p
                 for a, b in zip(px[ok].tolist(), py[ok].tolist()))
     drawn.append((px[ok], py[ok]))
     return f'<path d="{d}" {fill}/>'
+
+
+def _cells(ln: Line, to_px, ax: Axes) -> str:  # noqa: ANN001
+    """A heat map's cells: one rectangle each (a thin white gap between them), crossed ones
+    with both diagonals."""
+    px, _ = to_px(ax.xscale.forward(ln.x), np.zeros(len(ln.x)))
+    _, py = to_px(np.zeros(len(ln.y)), ax.yscale.forward(ln.y))
+    out, cross = [], []
+    for i, row in enumerate(ln.fills or []):
+        y0, y1 = sorted((float(py[i]), float(py[i + 1])))
+        for j, colour in enumerate(row):
+            x0, x1 = sorted((float(px[j]), float(px[j + 1])))
+            if not all(math.isfinite(v) for v in (x0, x1, y0, y1)):
+                continue
+            out.append(f'<rect x="{x0:.2f}" y="{y0:.2f}" width="{x1 - x0:.2f}" height="{y1 - y0:.2f}" '
+                       f'fill="{colour}" stroke="white" stroke-width="0.5"/>')
+            if ln.crossed is not None and ln.crossed[i, j]:
+                cross.append(f"M{x0 + 2:.2f} {y0 + 2:.2f}L{x1 - 2:.2f} {y1 - 2:.2f}M{x0 + 2:.2f} {y1 - 2:.2f}"
+                             f"L{x1 - 2:.2f} {y0 + 2:.2f}")
+    if cross:
+        out.append(f'<path d="{"".join(cross)}" stroke="black" stroke-width="1.2" fill="none"/>')
+    return "".join(out)
+
+
+VIRIDIS = ("#440154", "#482878", "#3e4989", "#31688e", "#26828e", "#1f9e89", "#35b779", "#6ece58",
+           "#b5de2b", "#fde725")   # matplotlib's viridis at tenths: light for large values
+
+
+def colour_of(v: float, lo: float, hi: float, log: bool = True) -> str:
+    """v's colour on VIRIDIS between lo and hi (clipped; log: in log10), grey when not finite."""
+    if not math.isfinite(v) or (log and v <= 0):
+        return "#bdbdbd"
+    a, b, x = (math.log10(lo), math.log10(hi), math.log10(v)) if log else (lo, hi, v)
+    f = 0.0 if b <= a else min(1.0, max(0.0, (x - a) / (b - a)))
+    k = f * (len(VIRIDIS) - 1)
+    i = min(int(k), len(VIRIDIS) - 2)
+    c0, c1 = (tuple(int(c[n:n + 2], 16) for n in (1, 3, 5)) for c in (VIRIDIS[i], VIRIDIS[i + 1]))
+    t = k - i
+    return "#" + "".join(f"{round(p + (q - p) * t):02x}" for p, q in zip(c0, c1))
 
 
 def _dash(ln: Line) -> str:

@@ -34,7 +34,7 @@ GRID_BETAS = (2.0, 3.0, 4.0, 6.0, 10.0)
 MARGIN = 0.5            # the period at most this fraction of the loop's stability limit
 MAX_SATURATED = 0.01    # saturated samples after 0.1 s
 KICK_FRACTION = 0.1     # one encoder count moves u_P by at most this fraction of u_max
-MAX_RUNS = 400          # runs of the whole search (each case counts once)
+MAX_RUNS = 1000         # runs of the whole search (each case of a candidate counts once)
 LATTICE = 32            # the pattern search's finest step: 10^(1/LATTICE)
 DEG = math.pi / 180.0
 
