@@ -5,6 +5,7 @@ its report shows the front and Theorem 2's rows, it is deterministic, each const
 and a campaign takes the gains file in [controller]."""
 from __future__ import annotations
 
+import csv
 import json
 import math
 import time
@@ -173,3 +174,21 @@ def test_campaign_takes_the_gains_file(designed: dict, tmp_path: Path) -> None:
         (tmp_path / "beta.json").write_text(json.dumps({"beta": 3.0}))
         with pytest.raises(spec_mod.CampaignError, match=words):
             spec_mod.parse({**raw, "controller": bad}, "spec", tmp_path, params)
+
+
+def test_map_of_the_designed_gains_predicts_the_observed_boundary(designed: dict, tmp_path: Path) -> None:
+    """Acceptance of the map on profile A's design: at its beta and at beta 10, the predicted
+    boundary is within one cell of the first period whose runs are not stable."""
+    from harness.tools import stability_map as sm
+    beta = designed["scenario"]["betas"][0]
+    periods = [float(f"{h:.4g}") for h in np.geomspace(2e-4, 2e-2, 12)]
+    assert cli.main(["map", str(PROFILE_A), "-o", str(tmp_path), "--gains", str(designed["out"] / "gains.json"),
+                     "--betas", str(beta), "10", "--T", "2", "--periods", *map(str, periods)]) == 0
+    with open(tmp_path / "map.csv") as f:
+        cells = [sm.Cell(float(r["period_s"]), float(r["beta"]), r["verdict"], float(r["max_q_tilde_late_deg"]),
+                         float(r["q_tilde_T_deg"]), None) for r in csv.DictReader(f)]
+    data = {**json.loads(PROFILE_A.read_text()), "controller": designed["gains"]}
+    for b, hp, _ in sm.predicted_boundaries(data, None, [beta, 10.0], str(DEFAULT_PLANT), str(DEFAULT_CONTROLLER)):
+        obs = sm.observed_boundary(cells, b)
+        assert obs is not None and periods[0] < obs             # the boundary is inside the grid
+        assert abs(sm.grid_index(periods, hp) - sm.grid_index(periods, obs * (1 - 1e-12))) <= 1, (b, hp, obs)

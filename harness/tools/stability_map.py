@@ -8,8 +8,9 @@ ideal drive when it has none) with that period and beta, for --T seconds (defaul
 every case of it (the worst counts). A cell's verdict:
 
     diverged    the run stopped (the divergence guard, a non-finite value)
-    saturated   more than half of the samples after 0.1 s at the voltage limit: the linear loop is
-                unstable and the amplifier holds it in a limit cycle
+    saturated   more than half of the samples after 0.1 s at the voltage limit: the loop is out of
+                its linear range, unstable and held by the amplifier in a limit cycle, or asking
+                for more voltage than the amplifier has
     stable      otherwise; its value is max ||q_tilde|| over the last half of the run [deg]
 
 Over it, per beta, the PREDICTED boundary: the longest period with which the linearised
@@ -207,7 +208,8 @@ def map_md(cells: list[Cell], periods: list[float], betas: list[float], bounds: 
         f"Each cell: the scenario with that sample period and beta for {T:g} s on its drive "
         f"(`{json.dumps({k: v for k, v in drive.items() if k != 'sample_period_s'})}`), every case; "
         "max ||q_tilde|| over the last half of the run [deg], `div` a diverged run, `sat` one with more than "
-        f"{SATURATED_UNSTABLE:.0%} of the samples after 0.1 s at the voltage limit. {len(cells)} runs in {wall:.1f} s.",
+        f"{SATURATED_UNSTABLE:.0%} of the samples after 0.1 s at the voltage limit (unstable and held by the "
+        f"amplifier, or asking for more than it gives). {len(cells)} runs in {wall:.1f} s.",
         "", md_table(grid), "",
         "The boundary per beta: predicted from the linearised sampled-data loop (spectral radius 1, no run), "
         "h_lim of the explicit coupling's formula (the current loop alone), and the first period of the grid "
@@ -239,10 +241,10 @@ def load_gains(path: str | Path) -> dict[str, float]:
     try:
         d = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a gains file ({exc})") from None
+        raise InputError(f"--gains {path}: not a gains file ({exc})") from None
     if not isinstance(d, dict) or not all(isinstance(k, str) and isinstance(v, (int, float)) and not isinstance(v, bool)
                                           and math.isfinite(v) for k, v in d.items()):
-        raise InputError(f"{path}: expected a JSON object of controller parameter -> finite number")
+        raise InputError(f"--gains {path}: expected a JSON object of controller parameter -> finite number")
     return {k: float(v) for k, v in d.items()}
 
 
