@@ -177,7 +177,7 @@ def test_campaign_takes_the_gains_file(designed: dict, tmp_path: Path) -> None:
 
 
 def test_map_of_the_designed_gains_predicts_the_observed_boundary(designed: dict, tmp_path: Path) -> None:
-    """Acceptance of the map on profile A's design: at its beta and at beta 10, the predicted
+    """The map of profile A's design: at its beta and at beta 10, the predicted
     boundary is within one cell of the first period whose runs are not stable."""
     from harness.tools import stability_map as sm
     beta = designed["scenario"]["betas"][0]

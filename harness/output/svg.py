@@ -278,14 +278,15 @@ class Axes:
         self.lines.append(Line(np.asarray(x, dtype=float), np.asarray(y, dtype=float), label, c, size_px, False,
                                "points", alpha))
 
-    def heatmap(self, x_edges, y_edges, fills: list[list[str]], crossed=None) -> None:  # noqa: ANN001
+    def heatmap(self, x_edges, y_edges, fills: list[list[str]], crossed=None, gap: float = 0.5) -> None:  # noqa: ANN001
         """Filled cells between the edges (len(y_edges) - 1 rows of len(x_edges) - 1 colours);
-        crossed: a boolean array of that shape, the cells to cross out (a diverged run, say)."""
+        crossed: a boolean array of that shape, the cells to cross out (a diverged run, say);
+        gap: the white line between cells [px] (0: none, a colour bar)."""
         x, y = np.asarray(x_edges, dtype=float), np.asarray(y_edges, dtype=float)
         if len(fills) != len(y) - 1 or any(len(r) != len(x) - 1 for r in fills):
             raise ValueError(f"heatmap: {len(y) - 1} x {len(x) - 1} cells need as many colours")
         mark = None if crossed is None else np.asarray(crossed, dtype=bool).reshape(len(y) - 1, len(x) - 1)
-        self.lines.append(Line(x, y, None, "#000000", 1.0, False, "cells", 1.0, [list(r) for r in fills], mark))
+        self.lines.append(Line(x, y, None, "#000000", float(gap), False, "cells", 1.0, [list(r) for r in fills], mark))
 
     def legend(self, fontsize: float = 10.0) -> None:
         self.legend_pt = fontsize
@@ -421,6 +422,7 @@ def _cells(ln: Line, to_px, ax: Axes) -> str:  # noqa: ANN001
     px, _ = to_px(ax.xscale.forward(ln.x), np.zeros(len(ln.x)))
     _, py = to_px(np.zeros(len(ln.y)), ax.yscale.forward(ln.y))
     out, cross = [], []
+    edge = f' stroke="white" stroke-width="{ln.width:g}"' if ln.width > 0 else ' stroke="none"'
     for i, row in enumerate(ln.fills or []):
         y0, y1 = sorted((float(py[i]), float(py[i + 1])))
         for j, colour in enumerate(row):
@@ -428,7 +430,7 @@ def _cells(ln: Line, to_px, ax: Axes) -> str:  # noqa: ANN001
             if not all(math.isfinite(v) for v in (x0, x1, y0, y1)):
                 continue
             out.append(f'<rect x="{x0:.2f}" y="{y0:.2f}" width="{x1 - x0:.2f}" height="{y1 - y0:.2f}" '
-                       f'fill="{colour}" stroke="white" stroke-width="0.5"/>')
+                       f'fill="{colour}"{edge}/>')
             if ln.crossed is not None and ln.crossed[i, j]:
                 cross.append(f"M{x0 + 2:.2f} {y0 + 2:.2f}L{x1 - 2:.2f} {y1 - 2:.2f}M{x0 + 2:.2f} {y1 - 2:.2f}"
                              f"L{x1 - 2:.2f} {y0 + 2:.2f}")

@@ -168,7 +168,7 @@ def map_svg(cells: list[Cell], periods: list[float], betas: list[float], bounds:
     ax.legend(8.0)
     ys = np.geomspace(lo, hi, 41)
     bar.set_yscale("log")
-    bar.heatmap([0.0, 1.0], edges(list(ys)), [[colour_of(float(v), lo, hi)] for v in ys])
+    bar.heatmap([0.0, 1.0], edges(list(ys)), [[colour_of(float(v), lo, hi)] for v in ys], gap=0.0)
     bar.ylim = (float(edges(list(ys))[0]), float(edges(list(ys))[-1]))
     bar.xlim = (0.0, 1.0)
     bar.show_xticklabels = False
