@@ -299,7 +299,8 @@ def drive_main(args: Any, scen: Any, inputs: dict[str, Any], harness_main: Calla
     print(f"scenario {scen.name}: beta = {b.beta:g}, gamma_I x {b.scales['I']:g}, gamma_s x {b.scales['s']:g}, "
           f"gamma_e x {b.scales['e']:g}: max ||q_tilde|| over the last half of T {b.objective:.4g} deg, "
           f"||q_tilde(T)|| {b.q_tilde_T:.4g} deg, {100 * b.saturated:.3g} % saturated, "
-          f"{b.kick:.3g} V per encoder count ({res.runs} runs, {res.wall_s:.1f} s)")
+          f"{b.kick:.3g} V per encoder count ({res.runs} runs, {res.wall_s:.1f} s"
+          + (", the --max-runs budget ended the search)" if res.exhausted else ")"))
     print("Theorem 2's hypotheses " + ("hold for these gains" if ok_all else
           "FAIL for these gains: the guarantee is given up (" + theorem2.describe(thm_rows) + ")"))
     print(f"{out}: the gains (a scenario's \"controller\" table; run them at beta = {b.beta:g}: "

@@ -95,6 +95,10 @@ class Problem:
         return int(self.drive.get("delay_samples", 0)) + int(jacobi)
 
     @property
+    def tau(self) -> np.ndarray:
+        return np.asarray(self.scenario.get("tau_dist", [0.0, 0.0]), dtype=float)
+
+    @property
     def u_max(self) -> float:
         return float(self.drive.get("u_max_V", 0.0))
 
@@ -105,7 +109,7 @@ class Problem:
 def judge_cheap(prob: Problem, cand: Candidate) -> None:
     """Constraints 1 and 2 (no run): cand.limit, cand.kick and cand.reason."""
     from harness.paper import sampled_loop as sl
-    lin = sl.linearise(prob.plant, {**prob.controller, **prob.gains(cand)}, cand.beta, prob.q_f)
+    lin = sl.linearise(prob.plant, {**prob.controller, **prob.gains(cand)}, cand.beta, prob.q_f, prob.tau)
     cand.kick = sl.encoder_kick(lin, int(prob.drive.get("encoder_bits", 0)))
     if prob.u_max > 0 and cand.kick > prob.kick_fraction * prob.u_max:
         cand.reason = f"encoder kick {cand.kick:.3g} V > {prob.kick_fraction:g} u_max"
@@ -153,6 +157,12 @@ class Search:
     seen: list[Candidate]
     runs: int
     wall_s: float
+    max_runs: int = MAX_RUNS
+
+    @property
+    def exhausted(self) -> bool:
+        """The run budget ended the search (some candidates were judged without a run)."""
+        return self.runs >= self.max_runs
 
 
 def search(prob: Problem, betas: tuple[float, ...] = GRID_BETAS, scales: tuple[float, ...] = GRID_SCALES,
@@ -207,7 +217,7 @@ def search(prob: Problem, betas: tuple[float, ...] = GRID_BETAS, scales: tuple[f
                     best, moved = c, True
         if not moved:
             step //= 2
-    return Search(best, list(seen.values()), prob.runs, time.perf_counter() - t0)
+    return Search(best, list(seen.values()), prob.runs, time.perf_counter() - t0, max_runs)
 
 
 def front(cands: list[Candidate]) -> list[Candidate]:
@@ -265,7 +275,7 @@ def front_figure(cands: list[Candidate], best: Candidate, prob: Problem) -> str:
 def loop_limit(prob: Problem, cand: Candidate) -> float:
     """The sampled loop's stability limit of a candidate, without the scan's cap at period / margin."""
     from harness.paper import sampled_loop as sl
-    lin = sl.linearise(prob.plant, {**prob.controller, **prob.gains(cand)}, cand.beta, prob.q_f)
+    lin = sl.linearise(prob.plant, {**prob.controller, **prob.gains(cand)}, cand.beta, prob.q_f, prob.tau)
     return sl.stability_limit(lin, prob.delay)
 
 
@@ -297,11 +307,12 @@ def design_md(prob: Problem, res: Search, gains: dict[str, float], thm_rows: lis
     if ok_all:
         guarantee = "Theorem 2's hypotheses (35)-(38) hold for these gains under every reading: the guarantee is kept."
     else:
-        guarantee = (f"**These gains give up Theorem 2's guarantee.** Its hypotheses fail under the default reading "
-                     f"for {', '.join(failing) or 'no gain'}" + ("" if not ok_d else " (they hold under the default "
-                     "reading but not under every reading)") + ": the bound (40), Remark 2 and Corollary 1 are no "
-                     "longer proved for this loop; what it tracks is what the runs above show, on this drive, for "
-                     "these cases.")
+        some = sorted({r["gain"] for r in thm_rows if not r["holds"]})
+        where = (f"under the default reading for {', '.join(failing)}" if not ok_d else
+                 f"under some reading of the text (not the default one) for {', '.join(some)}")
+        guarantee = (f"**These gains give up Theorem 2's guarantee.** Its hypotheses fail {where}: the bound (40), "
+                     "Remark 2 and Corollary 1 are no longer proved for this loop; what it tracks is what the runs "
+                     "above show, on this drive, for these cases.")
     lines = [
         f"# Gains for the drive of `{scenario_name}`", "",
         f"The drive: a sample period of {prob.period:g} s, "
@@ -331,7 +342,8 @@ def design_md(prob: Problem, res: Search, gains: dict[str, float], thm_rows: lis
         f"{res.wall_s:.1f} s; rejected: " + (", ".join(f"{n} by {k}" for k, n in sorted(rejected.items())) or "none")
         + ". The grid: beta in " + ", ".join(f"{x:g}" for x in GRID_BETAS) + ", each scale in "
         + ", ".join(f"{x:g}" for x in GRID_SCALES) + "; then a pattern search in log space from the grid's best, "
-        "down to steps of 10^(1/32).", "",
+        "down to steps of 10^(1/32)." + (f" **The budget of {res.max_runs} runs ended the search** (--max-runs): "
+                                        "a larger one may find better gains." if res.exhausted else ""), "",
         "The front (no other run is better in all of tracking, saturation and encoder kick; "
         "at most 20 rows):", "", md_table(front_rows), "",
         "![front](design_front.svg)", "",
