@@ -1,15 +1,21 @@
-"""Robustness campaigns: bad specs, the sample set, the rows against single runs,
-resume after a kill, an external Dask cluster (byte-identical, a worker killed mid-campaign).
+"""Robustness campaigns: bad specs, the sample set, the rows against single runs, resume after a
+kill (only the missing runs sent, nothing rewritten; 20 random kills of the client, no run
+simulated twice by the workers), an external Dask cluster (byte-identical, a worker killed
+mid-campaign), a TLS cluster with certificates made here.
 
 Small campaigns (a handful of samples, T = 0.05 s, no analysis unless tested); every process
 started here is stopped in a finally; everything is on 127.0.0.1.
 """
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import os
+import random
+import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -17,6 +23,8 @@ from pathlib import Path
 
 import pytest
 
+import figures
+import markdown
 from harness import cli
 from harness.campaign import spec as spec_mod
 from harness.campaign import store
@@ -26,15 +34,22 @@ BIN = Path(sys.executable).parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
+@pytest.fixture(autouse=True, scope="module")
+def kept_runs_here(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """The workers of this module's campaigns keep their runs in a folder of their own."""
+    ENV["HARNESS_RUN_CACHE"] = str(tmp_path_factory.mktemp("kept"))
+
+
 def write_spec(folder: Path, samples: int = 4, T: float = 0.05, extra: str = "") -> Path:
     p = folder / "spec.toml"
     p.write_text(spec_mod.example(samples, T) + extra)
     return p
 
 
-def campaign(spec: Path, out: Path, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+def campaign(spec: Path, out: Path, *args: str, timeout: float = 240,
+             env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "harness", "campaign", str(spec), "-o", str(out), "--no-progress",
-                           *args], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+                           *args], cwd=ROOT, env=env or ENV, capture_output=True, text=True, timeout=timeout)
 
 
 def rows(out: Path) -> list[dict[str, str]]:
@@ -157,6 +172,131 @@ def test_killed_campaign_resumes_to_the_same_samples_csv(reference, tmp_path):
     assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
 
 
+def audited(tmp_path: Path, name: str) -> tuple[dict[str, str], Path]:
+    """An environment whose workers keep their runs in tmp_path and journal every run they simulate."""
+    journal = tmp_path / f"{name}.journal"
+    return {**ENV, "HARNESS_RUN_CACHE": str(tmp_path / f"{name}.kept"), "HARNESS_CAMPAIGN_JOURNAL": str(journal)}, journal
+
+
+def simulated(journal: Path) -> collections.Counter:
+    """(sample, beta) -> how many times a worker simulated it (the workers' own count)."""
+    lines = journal.read_text().splitlines() if journal.is_file() else []
+    return collections.Counter((int(ln.split()[1]), float(ln.split()[2])) for ln in lines)
+
+
+def stats(folder: Path) -> dict[str, tuple[int, int]]:
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in sorted(folder.glob("*.json"))}
+
+
+def test_a_resume_sends_only_the_missing_runs_and_a_finished_campaign_nothing(reference, tmp_path):
+    """A rerun of a finished campaign (the same command, or --resume) sends 0 tasks, starts no
+    cluster and touches no file of OUT; with 3 runs removed it simulates exactly those 3 (the
+    workers' journal), in 2 tasks, and leaves the 5 others' files as they were."""
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    spec = write_spec(tmp_path)
+    env, journal = audited(tmp_path, "w")
+    before, csv_before = stats(out / "runs"), (out / "samples.csv").stat()
+    for extra in ((), ("--resume",)):
+        r = campaign(spec, out, "--no-analysis", "--workers", "2", *extra, env=env)
+        assert r.returncode == 0, r.stderr
+        assert "0 run now, 8 already on disk, 0 task(s) sent" in r.stdout and "no cluster started" in r.stdout, r.stdout
+    assert stats(out / "runs") == before
+    assert (out / "samples.csv").stat().st_ino == csv_before.st_ino
+    assert (out / "samples.csv").stat().st_mtime_ns == csv_before.st_mtime_ns
+    assert not simulated(journal)
+    gone = [store.run_file(out, 0, 1), store.run_file(out, 2, 0), store.run_file(out, 2, 1)]
+    for p in gone:
+        p.unlink()
+    r = campaign(spec, out, "--no-analysis", "--workers", "2", env=env)
+    assert r.returncode == 0, r.stderr
+    assert "3 run now, 5 already on disk, 2 task(s) sent" in r.stdout, r.stdout
+    assert simulated(journal) == {(0, 10.0): 1, (2, 2.0): 1, (2, 10.0): 1}
+    after = stats(out / "runs")
+    names = {p.name for p in gone}
+    assert {k: v for k, v in after.items() if k not in names} == {k: v for k, v in before.items() if k not in names}
+    assert set(after) == set(before)
+    assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
+
+
+def test_twenty_client_kills_lose_nothing_and_compute_no_run_twice(tmp_path):
+    """SIGKILL of the campaign's client at 20 random moments (during its start, after a few runs
+    are on disk, or just as a worker has finished a run the client has not yet written), a
+    resume after each: samples.csv byte-identical to an uninterrupted campaign, and each run
+    simulated exactly once over the whole sequence (the workers' journal)."""
+    seed = int(os.environ.get("CAMPAIGN_KILL_SEED") or random.randrange(1 << 30))   # a failure names it
+    rng = random.Random(seed)
+    samples = 40
+    spec = write_spec(tmp_path, samples=samples)
+    ref_env, _ = audited(tmp_path, "ref")
+    r = campaign(spec, tmp_path / "ref", "--no-analysis", "--workers", "2", env=ref_env)
+    assert r.returncode == 0, r.stderr
+    env, journal = audited(tmp_path, "w")
+    out = tmp_path / "out"
+    kept = Path(env["HARNESS_RUN_CACHE"])
+    kills, moments, groups = 0, [], []
+    try:
+        while kills < 20:
+            have = len(store.finished(out)) if (out / "runs").is_dir() else 0
+            proc = subprocess.Popen([sys.executable, "-m", "harness", "campaign", str(spec), "-o", str(out),
+                                     "--no-analysis", "--workers", "2", "--no-progress"], cwd=ROOT, env=env,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            groups.append(proc.pid)
+            mode = rng.choice(("start", "runs", "kept"))
+            t0 = time.monotonic()
+            if mode == "start":        # anywhere in its start (imports, spec, cluster) up to its first run
+                deadline = t0 + rng.uniform(0.0, 2.0)
+                while time.monotonic() < deadline and (not (out / "runs").is_dir()
+                                                       or len(store.finished(out)) == have):
+                    time.sleep(0.002)
+            elif mode == "runs":       # a few runs after this attempt's first, then a moment more
+                n = have + rng.randint(1, 3)
+                while proc.poll() is None and len(store.finished(out)) < n and time.monotonic() - t0 < 60:
+                    time.sleep(0.002)
+                time.sleep(rng.uniform(0.0, 0.02))
+            else:                      # a run finished on a worker and not yet in OUT
+                while proc.poll() is None and time.monotonic() - t0 < 60:
+                    done = len(store.finished(out)) if (out / "runs").is_dir() else 0
+                    if len(list(kept.glob("*/*.json"))) > done:
+                        break
+                    time.sleep(0.001)
+            if proc.poll() is not None:
+                assert proc.returncode == 0, f"seed {seed}: the campaign failed ({mode})"
+                break          # finished before the kill: not counted
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+            kills += 1
+            moments.append(f"{mode} {time.monotonic() - t0:.2f} s, {have} runs on disk before")
+        assert kills == 20, f"seed {seed}: the campaign finished after {kills} kills: make it longer"
+        r = campaign(spec, out, "--no-analysis", "--workers", "2", env=env)
+        assert r.returncode == 0, r.stderr
+        for pgid in groups:   # a killed client's workers end with it (their parent's pipe closes)
+            t0 = time.monotonic()
+            while not group_gone(pgid):
+                assert time.monotonic() - t0 < 20, f"a worker of killed client {pgid} survived it"
+                time.sleep(0.05)
+    finally:
+        for pgid in groups:
+            if not group_gone(pgid):
+                os.killpg(pgid, signal.SIGKILL)
+    history = f"seed {seed}; kills: " + "; ".join(moments)
+    assert (out / "samples.csv").read_bytes() == (tmp_path / "ref" / "samples.csv").read_bytes(), history
+    counts = simulated(journal)
+    assert sorted(counts) == [(i, b) for i in range(samples) for b in (2.0, 10.0)], history
+    assert max(counts.values()) == 1, f"computed twice: {[k for k, v in counts.items() if v > 1]}; {history}"
+    assert not list(kept.glob("*/*.json")), "the kept runs outlived the finished campaign"
+
+
+def group_gone(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
 # ----------------------------------------------------------------------- an external Dask cluster
 
 @pytest.fixture
@@ -221,24 +361,200 @@ def test_external_cluster_byte_identical_and_a_killed_worker_loses_nothing(refer
     assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
 
 
+def test_a_campaign_and_a_runs_results_never_overwrite_each_other(reference, tmp_path, capsys):
+    """-o of a campaign on a run's results folder, a run or check/report on a campaign's folder:
+    one line, exit 2, nothing written."""
+    run_dir = tmp_path / "paper"
+    assert cli.main(["paper", "--T", "0.003", "--betas", "2", "--cases", "zero", "--no-check", "--no-progress",
+                     "-o", str(run_dir)]) == 0
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    capsys.readouterr()
+    assert cli.main(["campaign", str(write_spec(tmp_path)), "-o", str(run_dir), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a campaign would overwrite" in err
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+    meta = (reference / "campaign.json").read_bytes()
+    for argv in (["check", str(reference)], ["report", str(reference)],
+                 ["paper", "--T", "0.003", "--no-check", "--no-progress", "-o", str(reference)]):
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "a campaign folder" in err, argv
+    assert (reference / "campaign.json").read_bytes() == meta and not list(reference.glob("*_beta*.csv"))
+
+
+def openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
+
+
+def certificates(folder: Path) -> dict[str, Path]:
+    """A CA made here, and a certificate it signs for each of: the scheduler and worker (one),
+    the client; PEM files."""
+    folder.mkdir()
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+            "-subj", "/CN=test campaign CA", cwd=folder)
+    for who in ("cluster", "client"):
+        openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{who}.key", "-out", f"{who}.csr",
+                "-subj", f"/CN={who}", cwd=folder)
+        (folder / f"{who}.ext").write_text("subjectAltName = IP:127.0.0.1, DNS:localhost\n")
+        openssl("x509", "-req", "-in", f"{who}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+                "-out", f"{who}.pem", "-days", "2", "-extfile", f"{who}.ext", cwd=folder)
+    return {n: folder / n for n in ("ca.pem", "cluster.pem", "cluster.key", "client.pem", "client.key")}
+
+
+@pytest.fixture
+def tls_cluster(tmp_path):
+    """`dask scheduler --protocol tls` and two `dask worker` on 127.0.0.1, certificates made here."""
+    pem = certificates(tmp_path / "pki")
+    tls = ["--tls-ca-file", str(pem["ca.pem"]), "--tls-cert", str(pem["cluster.pem"]),
+           "--tls-key", str(pem["cluster.key"])]
+    sfile = tmp_path / "scheduler.json"
+    procs: list[subprocess.Popen] = []
+
+    def start(*cmd: str) -> None:
+        procs.append(subprocess.Popen([str(BIN / "dask"), *cmd], cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL, start_new_session=True))
+
+    try:
+        start("scheduler", "--protocol", "tls", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+              "--scheduler-file", str(sfile), *tls)
+        t0 = time.monotonic()
+        while not sfile.is_file():
+            assert time.monotonic() - t0 < 60, "the TLS scheduler did not start"
+            time.sleep(0.1)
+        address = json.loads(sfile.read_text())["address"]
+        assert address.startswith("tls://127.0.0.1:"), address
+        for _ in range(2):
+            start("worker", address, "--nworkers", "1", "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1",
+                  "--no-dashboard", *tls)
+        from distributed import Client
+        from distributed.security import Security
+        sec = Security(tls_ca_file=str(pem["ca.pem"]), tls_client_cert=str(pem["client.pem"]),
+                       tls_client_key=str(pem["client.key"]), require_encryption=True)
+        with Client(address, security=sec, timeout=30) as c:
+            c.wait_for_workers(2, timeout=60)
+        yield address, pem
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+
+
+def test_a_tls_cluster_gives_the_local_samples_csv_and_refuses_a_client_without_certificates(
+        reference, tls_cluster, tmp_path):
+    address, pem = tls_cluster
+    spec = write_spec(tmp_path)
+    env = {**ENV, "HARNESS_RUN_CACHE": str(tmp_path / "kept")}
+    r = campaign(spec, tmp_path / "tls", "--no-analysis", "--scheduler", address, "--tls-ca-file", str(pem["ca.pem"]),
+                 "--tls-cert", str(pem["client.pem"]), "--tls-key", str(pem["client.key"]), env=env)
+    assert r.returncode == 0, r.stderr
+    assert f"on {address}" in r.stdout and "8 run now" in r.stdout, r.stdout
+    assert (tmp_path / "tls" / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
+    # no certificate: refused before anything is sent; a certificate of another CA: no connection
+    r = campaign(spec, tmp_path / "none", "--no-analysis", "--scheduler", address, env=env)
+    assert r.returncode == 2 and "needs --tls-ca-file and --tls-cert" in r.stderr, r.stderr
+    other = certificates(tmp_path / "other-pki")
+    r = campaign(spec, tmp_path / "other", "--no-analysis", "--scheduler", address, "--tls-ca-file",
+                 str(other["ca.pem"]), "--tls-cert", str(other["client.pem"]), "--tls-key", str(other["client.key"]),
+                 env={**env, "DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "3s"}, timeout=120)
+    assert r.returncode == 2 and "cannot connect" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not list((tmp_path / "other" / "runs").glob("*.json"))
+    # the address as plain tcp: refused with certificates, and the TLS port speaks no plain tcp
+    r = campaign(spec, tmp_path / "tcp", "--no-analysis", "--scheduler", address.replace("tls://", "tcp://"),
+                 "--tls-ca-file", str(pem["ca.pem"]), "--tls-cert", str(pem["client.pem"]), env=env)
+    assert r.returncode == 2 and "the address is tls://" in r.stderr, r.stderr
+
+
 # ------------------------------------------------------------------------------- the analysis
 
 def test_analysis_writes_the_report_figures_and_the_worst_case(tmp_path):
     spec = write_spec(tmp_path, samples=3, extra="[analysis]\nworst = 1\nbound = true\n"
                                                  "[worst_case]\nstarts = 1\nmax_evals = 4\n")
     out = tmp_path / "out"
-    r = campaign(spec, out, "--workers", "2")
+    with socket.socket() as taken:   # Dask's default HTTP port in use (a notebook's cluster): no warning
+        try:
+            taken.bind(("127.0.0.1", 8787))
+            taken.listen()
+        except OSError:
+            pass   # (in use already)
+        r = campaign(spec, out, "--workers", "2")
     assert r.returncode == 0, r.stderr
+    assert "already in use" not in r.stderr and "warn" not in r.stderr.lower(), r.stderr
     for f in ("report.md", "summary.json", "worst_case.json", "histograms.svg", "metrics_vs_parameters.svg",
               "worst_runs.svg"):
         assert (out / f).is_file(), f
     got = rows(out)
     assert all(r["bound_ok"] in ("true", "false") and float(r["delta"]) >= 0 for r in got)
     wc = json.loads((out / "worst_case.json").read_text())["best"]
-    start = max(float(r["max_q_tilde_deg"]) for r in got if float(r["beta"]) == wc["beta"])
+    start = max(float(r[wc["metric"]]) for r in got if float(r["beta"]) == wc["beta"])
     assert wc["value"] >= start  # the search starts from the worst sample and keeps the best
+    markdown.assert_tables_well_formed((out / "report.md").read_text(), at_least=2)
+    # figures: overlaps mix no colours (step outlines, hollow markers), the legend says which is which
+    for f in ("histograms.svg", "metrics_vs_parameters.svg", "worst_runs.svg"):
+        doc = (out / f).read_text()
+        figures.assert_every_line_visible(doc)
+        assert "fill-opacity" not in doc.replace('fill-opacity="0.8" stroke="#cccccc"', ""), f   # (legend frames)
+    hist = (out / "histograms.svg").read_text()
+    assert "beta = 2 (solid outline)" in hist and "beta = 10 (dashed outline)" in hist
+    assert "beta = 10 (squares)" in (out / "metrics_vs_parameters.svg").read_text()
+    assert 'class="left-edge"' in (out / "worst_runs.svg").read_text()   # t = 0 on the log time axis
+    assert "the worst runs by ||q_tilde(T)|| (and the worst case found)" in (out / "worst_runs.svg").read_text()
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"] == 6 and s["worst_runs"][0]["status"] == "ok" and "thm2_default" in s["worst_runs"][0]
+    # a rerun of the finished campaign reads OUT: no cluster, the analysis's files as they were
+    before = {f: (out / f).stat().st_mtime_ns for f in ("report.md", "worst_case.json", "histograms.svg")}
+    r = campaign(spec, out, "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    assert "no cluster started" in r.stdout and "analysis: already in OUT" in r.stdout, r.stdout
+    assert {f: (out / f).stat().st_mtime_ns for f in before} == before
+    assert json.loads((out / "summary.json").read_text())["worst_runs"] == s["worst_runs"]
+
+
+WORST_SPEC = """base = "paper"
+samples = 8
+seed = 7
+method = "sobol"
+betas = [10]
+T = 2.0
+[plant]
+m_e = { uniform = [1.0, 3.0] }
+[case]
+q_tilde0_deg = { uniform = [[-5, -5], [5, 5]] }
+[analysis]
+worst = 1
+[worst_case]
+starts = 1
+max_evals = 8
+"""
+
+
+def test_the_default_worst_case_search_looks_past_the_initial_error(tmp_path):
+    """On a box where the largest initial error is not the largest error at T (beta = 10 has
+    forgotten q_tilde(0) by T = 2 s), the default search maximises ||q_tilde(T)||: it starts from
+    the sample worst at T and ends at least as bad as every sample. Maximising max ||q_tilde||
+    (= ||q_tilde(0)|| here) it started from the largest initial error and climbed to a larger one."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text(WORST_SPEC)
+    out = tmp_path / "out"
+    r = campaign(spec, out, "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    got = rows(out)
+    by_q0 = max(got, key=lambda r: float(r["max_q_tilde_deg"]))     # the largest initial error
+    by_T = max(got, key=lambda r: float(r["q_tilde_T_deg"]))
+    assert by_q0["sample"] != by_T["sample"], "the spec no longer separates the two objectives"
+    doc = json.loads((out / "worst_case.json").read_text())
+    assert doc["metric"] == "q_tilde_T_deg"
+    best = doc["best"]
+    assert best["start_sample"] == int(by_T["sample"])
+    assert best["record"]["q_tilde_T_deg"] >= float(by_T["q_tilde_T_deg"]) > float(by_q0["q_tilde_T_deg"])
+    rep = (out / "report.md").read_text()
+    assert "maximising ||q_tilde(T)|| (`q_tilde_T_deg`" in rep and "by ||q_tilde(T)||" in rep
+    markdown.assert_tables_well_formed(rep, at_least=2)
 
 
 def _twice(x: int, shared: int) -> int:
@@ -253,7 +569,8 @@ def test_a_task_the_scheduler_gives_up_is_submitted_again_and_reported_once():
     from distributed import Client, Future, LocalCluster
     from harness.campaign import engine
     got: list[tuple[int, int]] = []
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl, \
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address="127.0.0.1:0",
+                      scheduler_kwargs={"dashboard": False}) as cl, \
             Client(cl) as c:
         def on_result(t: int, r: int) -> None:
             if not got:  # the first result in: the scheduler gives up a task still to come

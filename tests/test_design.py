@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import markdown
 from harness import cli
 from harness.paper import theorem2
 from harness.tools import design
@@ -82,10 +83,21 @@ def test_require_guarantee_exits_0_with_the_design_and_1_with_the_papers(tmp_pat
     assert {r["gain"] for r in hyp["rows"]} == set(theorem2.GAINS)
     assert all({"eq", "gain", "value", "required", "holds", "reading"} <= set(r) for r in hyp["rows"])
     assert "guaranteed by Theorem 2" in (ours / "report.md").read_text()
+    rep = (paper / "report.md").read_text()   # with --require-guarantee the hypotheses decide: FAIL
+    assert "**FAIL**: " in rep and "| Theorem 2 hypotheses (35)-(38) | **FAIL** |" in rep
+    assert cli.main(["report", str(paper)]) == 0   # without, they do not: NOT GUARANTEED
     rep = (paper / "report.md").read_text()
-    assert "PASS (observed, not guaranteed)" in rep and "**not guaranteed**" in rep
+    assert "PASS (observed, not guaranteed)" in rep and "**not guaranteed**" in rep and "FAIL" not in rep
+    assert "| Theorem 2 hypotheses (35)-(38) | **NOT GUARANTEED** |" in rep
     doc = json.loads((paper / "checks.json").read_text())
     assert doc["observed_pass"] is True and doc["guaranteed"] is False   # so `check` alone exits 0
     bound_row = next(c for c in doc["checks"] if c["name"] == "bound (40)")
     assert bound_row["detail"].startswith("observed on these runs, not guaranteed")
     assert np.isfinite([r["required"] for r in hyp["rows"]]).all()
+    # every report's tables are tables: the run reports' and the comparison of the two designs
+    from harness.output.results import read_results
+    for rep in (paper / "report.md", ours / "report.md"):
+        markdown.assert_tables_well_formed(rep.read_text(), at_least=5)
+    text = design.comparison_md(read_results(paper), read_results(ours), gains, design.MARGIN)
+    tabs = markdown.assert_tables_well_formed(text, at_least=3)
+    assert "max \\|\\|q_tilde\\|\\| given [deg]" in tabs[2][0]

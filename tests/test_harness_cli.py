@@ -3,6 +3,7 @@ command with stand-in checks (passing and failing), and the report."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import sys
 import types
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import markdown
 from harness import cli
 from harness.system import paths
 from harness.output.results import read_results
@@ -51,7 +53,8 @@ def fake_checks(monkeypatch, passed: bool, with_bound: bool = False) -> types.Mo
     def run_checks(results, workers=1):  # noqa: ANN001
         rows = [{"case": c.name, "beta": c.beta, "eps_q": 12.5, "V0": 0.1, "delta_beta": 0.02} for c in results.cases]
         curves = {"bound": {c.name: np.full(len(c.data["t"]), 1.0) for c in results.cases}} if with_bound else {}
-        return [FakeCheck("preconditions (39)", True, "beta >= 2", [{"beta": 2.0, "holds": True}]),
+        return [FakeCheck("preconditions (39)", True, "beta >= 2 and ||q_tilde|| | |u_P| fine",
+                          [{"beta": 2.0, "holds": True, "max |x| [V]": "a | b"}]),
                 FakeCheck("bound (40)", passed, "delta serves every beta", rows, curves)]
 
     mod.run_checks = run_checks
@@ -77,6 +80,32 @@ def test_help_explains_commands_and_exit_status(capsys):
     assert rc == 0 and "--allow-unstable-step" in out and "--plant" in out
 
 
+COMMANDS = ("paper", "main", "run", "check", "report", "bench", "ssp", "crosscheck", "campaign", "design", "map")
+
+
+def test_the_command_list_is_in_the_top_level_help_only(capsys):
+    """python -m harness --help lists every command; a command's own --help gives its options,
+    not the whole list again."""
+    rc, top, _ = run(capsys, "--help")
+    assert rc == 0
+    listed = [ln.split()[0] for ln in top.split("commands (")[1].split("\n\n")[0].splitlines()[1:]
+              if ln.startswith("  ") and not ln.startswith("   ")]
+    assert sorted(listed) == sorted(COMMANDS)
+    for cmd in COMMANDS:
+        rc, out, _ = run(capsys, cmd, "--help")
+        assert rc == 0 and f"usage: python -m harness {cmd}" in out, cmd
+        others = [c for c in COMMANDS if c != cmd and any(ln.startswith(f"  {c} ") for ln in out.splitlines())]
+        assert not others, f"{cmd} --help lists the commands {others}"
+        assert "commands (" not in out, cmd
+
+
+def test_a_bad_option_of_a_command_points_to_that_commands_help(capsys):
+    rc, _, err = run(capsys, "check", "--checks-workers", "zero", "x")
+    assert rc == 2 and "(see python -m harness check --help)" in one_line(err)
+    rc, _, err = run(capsys, "bench", "--no-such-option")   # bench parses its own options
+    assert rc == 2 and "--no-such-option (see python -m harness bench --help)" in one_line(err)
+
+
 def test_bad_option_is_one_line_exit_2(capsys):
     rc, _, err = run(capsys, "paper", "--betas", "two")
     assert rc == 2 and "--betas" in one_line(err)
@@ -99,7 +128,7 @@ def test_check_fails_with_exit_1(results_dir, capsys, monkeypatch):
     fake_checks(monkeypatch, False)
     rc, out, err = run(capsys, "check", str(results_dir))
     assert rc == 1
-    assert "FAIL  bound (40)" in out and "bound (40)" in one_line(err)
+    assert re.search(r"^  FAIL +bound \(40\)  ", out, re.M) and "bound (40)" in one_line(err)
 
 
 def test_checks_unavailable_exit_1(results_dir, capsys, monkeypatch):
@@ -137,6 +166,8 @@ def test_report_renders_the_checks_and_plots(results_dir, tmp_path, capsys, monk
     assert "**FAIL**: 1 of 2 checks pass" in rep
     assert "| bound (40) | **FAIL** |" in rep and "eps_q" in rep and "delta_beta" in rep
     assert "| caption_beta2 | 2 |" in rep and "h_lim [us]" in rep and "Wall time" in rep
+    tabs = markdown.assert_tables_well_formed(rep, at_least=4)   # a pipe in a cell is escaped
+    assert any("max \\|x\\| [V]" in head for head, _ in tabs)
     for f in ("fig3_trajectory.svg", "q_tilde_caption.svg", "bound_caption.svg", "inputs_caption.svg"):
         assert (out / f).is_file() and f"]({f})" in rep
         ET.fromstring((out / f).read_bytes())   # well-formed XML
@@ -152,6 +183,44 @@ def test_paper_run_end_to_end_exit_0(tmp_path, capsys, monkeypatch):
     assert read_results(out).cases[0].name == "caption_beta2"
     doc = json.loads((out / "checks.json").read_text())
     assert doc["all_pass"] is True and [c["name"] for c in doc["checks"]]
+
+
+def test_the_console_gives_the_steps_taken_not_the_newton_step_cap(tmp_path, capsys):
+    """A variable-step run's header cannot know its steps: it prints h as a cap, and each case's
+    line at the end gives the steps it took (summary.json's); a fixed-step run's header gives
+    its steps, which are the ones taken."""
+    out = tmp_path / "n"
+    rc, stdout, err = run(capsys, "paper", "--T", "0.05", "--betas", "2,4", "--cases", "caption", "--progress",
+                          "--coupling", "newton", "--no-check", "-o", str(out))
+    assert rc == 0, err
+    assert "finished caption_beta2" in err and "steps/s" not in err   # no rate of steps it cannot count
+    cases = json.loads((out / "summary.json").read_text())["cases"]
+    head = stdout.split("\n  caption_beta2")[0]
+    assert "steps = " not in stdout and "variable steps" in head
+    for c in cases:
+        plan_line, end_line = [ln for ln in stdout.splitlines() if ln.startswith(f"  {c['name']} ")]
+        assert plan_line.endswith(f"h <= {c['h_max'] * 1e6:g} us (cap)")
+        assert f", {c['n_steps']:,} macro steps" in end_line and c["n_steps"] > 10 and "us/macro step)" in end_line
+    assert f"{sum(c['n_steps'] for c in cases):,} steps taken" in stdout
+    from harness.output.report import cases_rows   # the report's cases table says the same
+    rows = cases_rows(read_results(out))
+    assert [r["macro steps"] for r in rows] == [c["n_steps"] for c in cases]
+    assert all("longest h [us]" in r and r["Newton iterations"] > 0 for r in rows)
+    from harness.output.report import render   # and "how the numbers were made" describes this master
+    how = render(read_results(out), None, "not run", []).split("## How the numbers were made")[1]
+    assert "harness/coupling/newton.py" in how and "h_fraction" not in how and "error control" in how
+    out = tmp_path / "e"
+    rc, stdout, err = run(capsys, "paper", *SHORT[:-1], "--progress", "--no-check", "-o", str(out))
+    assert rc == 0, err
+    assert "Msteps/s" in err
+    (c,) = json.loads((out / "summary.json").read_text())["cases"]
+    assert f"1 case(s), T = 0.003 s, {c['n_steps']:,} steps," in stdout and f"steps = {c['n_steps']:,}" in stdout
+    assert f", {c['n_steps']:,} steps, " in stdout.splitlines()[-2]
+    (row,) = cases_rows(read_results(out))
+    assert row["steps"] == c["n_steps"] and "h [us]" in row
+    assert not {"Newton iterations", "rollbacks", "halvings", "macro steps"} & set(row)   # not the explicit's zeros
+    how = render(read_results(out), None, "not run", []).split("## How the numbers were made")[1]
+    assert "Gauss-Seidel coupling" in how and "h_fraction x h_lim" in how and "newton.py" not in how
 
 
 # ----------------------------------------------------------------------------------- bad inputs

@@ -9,6 +9,7 @@ Every run here holds the reference constant (exponential trajectory with q_f = q
 from __future__ import annotations
 
 import math
+import os
 import xml.etree.ElementTree as ET
 import zipfile
 
@@ -102,6 +103,30 @@ def test_libcosim_direct_matches_the_jacobi_run(jacobi_plan):
     # and it is a different scheme from the harness's Gauss-Seidel one
     gs, _ = interop.harness_rows(jacobi_plan)
     assert interop.max_rel_diff(rows[1:], gs[1:]) > 1e-3
+
+
+def test_libcosim_executions_in_threads_at_once_equal_one_alone(jacobi_plan):
+    """Three libcosim executions of the pair stepped from three threads at the same time (each
+    step a ctypes call, which releases the GIL; libcosim's fixed-step algorithm steps the slaves
+    on its own worker pool, whose size libcosimpy does not expose): each bitwise the run alone.
+    The executions are set up before the threads: loading an FMU changes the process's working
+    directory for a moment, in fmpy and in libcosim (set up from threads at once, the directory
+    was once left in a folder libcosim had deleted), so interop.libcosim_execution is not for
+    several threads at once."""
+    from concurrent.futures import ThreadPoolExecutor
+    cwd = os.getcwd()
+    try:
+        sv = interop.start_values(jacobi_plan)
+        alone = interop.run_libcosim(jacobi_plan, sv)
+        executions = [interop.libcosim_execution(jacobi_plan, sv) for _ in range(3)]
+        with ThreadPoolExecutor(3) as pool:
+            runs = list(pool.map(lambda ex: interop.libcosim_rows(ex, jacobi_plan.n_steps, jacobi_plan.h),
+                                 executions))
+        assert os.getcwd() == cwd
+    finally:
+        os.chdir(cwd)   # a failure here must not leave the next tests in another directory
+    assert all(np.array_equal(r, alone, equal_nan=True) for r in runs)   # row 0: NaN (not observed)
+    assert np.isfinite(alone[1:]).all()
 
 
 def test_libcosim_matches_the_harness_jacobi_mode(jacobi_plan):
@@ -253,3 +278,26 @@ def test_ssp_archive_validates_against_the_ssp_1_0_schemas(ssp_case):
         (pb,) = e.parameterBindings
         got = {p.name: float(p.value) for ps in pb.parameterValues for p in ps.parameters}
         assert got == want
+
+
+def test_ssp_carries_both_masters_annotations_with_the_same_step(ssp_case):
+    """OMSimulator builds the system only with its own annotation on the System (org.openmodelica:
+    oms:SimulationInformation/oms:FixedStepMaster with the step); libcosim reads OSP's on the
+    DefaultExperiment. Both are there, with the archive's one step, where each master looks."""
+    _, out, plan = ssp_case
+    with zipfile.ZipFile(out) as z:
+        root = ET.fromstring(z.read("SystemStructure.ssd"))
+    ssc = "{http://ssp-standard.org/SSP1/SystemStructureCommon}"
+    oms = "{https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd}"
+    osp = "{http://opensimulationplatform.com/SSP/OSPAnnotations}"
+    system = root.find(f"{SSD}System")
+    annotations = system.findall(f"{SSD}Annotations/{ssc}Annotation")
+    assert [a.get("type") for a in annotations] == ["org.openmodelica"]
+    (master,) = annotations[0].findall(f"{oms}Annotations/{oms}SimulationInformation/{oms}FixedStepMaster")
+    assert master.get("description") == "oms-ma"
+    (osp_step,) = root.findall(f"{SSD}DefaultExperiment/{SSD}Annotations/{ssc}Annotation/{osp}Algorithm/"
+                               f"{osp}FixedStepAlgorithm")
+    assert float(master.get("stepSize")) == float(osp_step.get("baseStepSize")) == ssp.ssp_step(plan) == 5e-7
+    # the System's annotations come last in it, where SSP 1.0's TSystem has them
+    assert list(system)[-1].tag == f"{SSD}Annotations"
+    assert len(root.findall(f".//{oms}FixedStepMaster")) == 1

@@ -8,6 +8,7 @@
                           os.replace) before the run is counted: a killed campaign leaves whole
                           files only, and a run written twice is the same file
     OUT/samples.csv       rebuilt from runs/ in (sample, beta) order once every run is there
+                          (left untouched when it already says that)
     OUT/worst_case.json, OUT/summary.json, OUT/report.md, OUT/*.svg   the analysis
 
 Floats in runs/ and samples.csv are written with repr (they read back to the same double), so
@@ -37,8 +38,15 @@ def run_file(out: Path, sample: int, k: int) -> Path:
     return out / RUNS / f"s{sample:07d}_b{k}.json"
 
 
+OVERWRITTEN = ("summary.json", "report.md")   # files a campaign writes that a run's results folder has too
+
+
 def prepare(out: Path, meta: dict[str, Any]) -> None:
     """Create OUT, or check that it belongs to the same campaign (CampaignError otherwise)."""
+    theirs = [f for f in OVERWRITTEN if (out / f).is_file()]
+    if theirs and not (out / META).is_file():   # e.g. -o results/paper: a run's results
+        raise CampaignError(f"{out}: holds {' and '.join(theirs)} of something else than a campaign (a run's "
+                            "results?), which a campaign would overwrite; choose another -o")
     try:
         if out.exists() and not out.is_dir():
             raise CampaignError(f"{out}: the output folder is a file")
@@ -125,5 +133,11 @@ def write_samples(out: Path, sampled: list[str], values: list[list[float]], beta
             records.append(r)
     cols = columns(sampled, records)
     lines = [",".join(cols)] + [",".join(cell(r.get(c)) for c in cols) for r in records]
-    atomic_write_text(out / SAMPLES, "\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n"
+    try:
+        same = (out / SAMPLES).read_text(encoding="utf-8") == text
+    except (OSError, UnicodeDecodeError):
+        same = False
+    if not same:  # a rerun of a finished campaign leaves the file as it is
+        atomic_write_text(out / SAMPLES, text)
     return records

@@ -166,7 +166,8 @@ def add_parser(sub: Any, debug_default: Any) -> None:
     from harness.system import paths
     sp = sub.add_parser("design", help="gains that satisfy Theorem 2's hypotheses (35)-(38), or with --for drive gains "
                                           "for the scenario's drive (harness/tools/design.py)",
-                        description=__doc__.split("\n\n")[0] + " See harness/tools/design.py.")
+                        description=" ".join(__doc__.split("\n\n")[i] for i in (0, 2)).replace(
+                            ": ``python -m harness design``.", ".") + " See harness/tools/design.py.")
     sp.add_argument("scenario", nargs="?", help="scenario file (default: the paper's)")
     sp.add_argument("-o", "--out", metavar="GAINS.json", required=True, help="the gains to write")
     sp.add_argument("--margin", type=float, default=MARGIN,
@@ -182,6 +183,8 @@ def add_parser(sub: Any, debug_default: Any) -> None:
                          "(default: the --run folder, else the gains file's folder)")
     sp.add_argument("--run", metavar="OUT", help="then run the scenario with these gains and as given, and compare")
     sp.add_argument("--baseline", metavar="DIR", help="with --run: an existing results folder of the given design")
+    sp.add_argument("--junit", metavar="FILE",
+                    help="with --run: both runs' cases and checks as JUnit XML (one testsuite per run)")
     sp.add_argument("--coupling", choices=coupling.NAMES, help="with --run: coupling scheme")
     sp.add_argument("-j", "--jobs", metavar="N", help="with --run: worker processes")
     paths.add_fmu_arguments(sp)

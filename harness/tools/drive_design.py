@@ -254,8 +254,7 @@ def front_figure(cands: list[Candidate], best: Candidate, prob: Problem) -> str:
                 continue
             x = np.array([getattr(c, xkey) for c in cs], dtype=float) * (100.0 if xkey == "saturated" else 1.0)
             y = np.array([c.objective for c in cs], dtype=float)
-            ax.scatter(x, y, label=label, size_px=4.0 if label in ("front", "chosen") else 2.5,
-                       alpha=1.0 if label == "chosen" else 0.6)
+            ax.scatter(x, y, label=label, size_px=4.0 if label in ("front", "chosen") else 2.5)
         if xkey == "kick":
             ax.set_xscale("log")
             if prob.u_max > 0:
