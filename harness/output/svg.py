@@ -523,6 +523,8 @@ def _cells(ln: Line, to_px, ax: Axes) -> str:  # noqa: ANN001
             x0, x1 = sorted((float(px[j]), float(px[j + 1])))
             if not all(math.isfinite(v) for v in (x0, x1, y0, y1)):
                 continue
+            if ln.width <= 0:   # no gap: overlap a little, or the viewer's antialiasing shows seams
+                y0, y1 = y0 - 0.3, y1 + 0.3
             out.append(f'<rect x="{x0:.2f}" y="{y0:.2f}" width="{x1 - x0:.2f}" height="{y1 - y0:.2f}" '
                        f'fill="{colour}"{edge}/>')
             if ln.crossed is not None and ln.crossed[i, j]:
