@@ -58,7 +58,11 @@ commands (python -m harness COMMAND --help for each one's options):
             samples.csv, the worst case, report.md.
   design    the smallest gains that satisfy Theorem 2's hypotheses (35)-(38) for a scenario
             under every reading of the text, as a "controller" table (-o gains.json); with
-            --run OUT, the scenario run with them and with its own gains, compared."""
+            --run OUT, the scenario run with them and with its own gains, compared; with
+            --for drive, gains for the scenario's drive found by runs of its sampled loop.
+  map       the sampled loop over a grid of sample periods x beta, each cell a short run on
+            the scenario's drive, with the stability boundary predicted from the linearised
+            loop: OUT/map.svg, map.csv, map.md."""
 
 SCHEMES = """\
 coupling schemes (--coupling): gauss-seidel (default, explicit, h <= h_lim), jacobi (libcosim's,
@@ -212,6 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     ssp.add_parser(sub, _Parser, argparse.SUPPRESS)
     from harness.tools import design
     design.add_parser(sub, argparse.SUPPRESS)
+    from harness.tools import stability_map
+    stability_map.add_parser(sub, argparse.SUPPRESS)
     from harness.tools import crosscheck
     crosscheck.add_parser(sub, argparse.SUPPRESS)
     from harness.campaign import command as campaign_command
@@ -669,6 +675,9 @@ def _dispatch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tupl
         if args.command == "design":
             from harness.tools import design
             return design.cli_main(args, main), None
+        if args.command == "map":
+            from harness.tools import stability_map
+            return stability_map.cli_main(args), None
         if args.command == "ssp":
             from harness.tools import ssp
             return ssp.cli_main(args), None

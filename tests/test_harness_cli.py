@@ -80,7 +80,7 @@ def test_help_explains_commands_and_exit_status(capsys):
     assert rc == 0 and "--allow-unstable-step" in out and "--plant" in out
 
 
-COMMANDS = ("paper", "main", "run", "check", "report", "bench", "ssp", "crosscheck", "campaign", "design")
+COMMANDS = ("paper", "main", "run", "check", "report", "bench", "ssp", "crosscheck", "campaign", "design", "map")
 
 
 def test_the_command_list_is_in_the_top_level_help_only(capsys):
