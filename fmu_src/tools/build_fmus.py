@@ -22,6 +22,7 @@ is. A five-platform archive therefore also serves a native build; a changed inpu
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -185,20 +186,21 @@ def stage(fd: FmuDef, gen: Path) -> tuple[str, dict[str, bytes]]:
     return ident, files
 
 
-def compiler_versions(targets: list[Target]) -> str:
-    """What else decides the binaries' bytes: the system gcc's version line, zig's package version."""
-    out = subprocess.run(["gcc", "--version"], capture_output=True, text=True).stdout.splitlines()[:1]
-    if any(t.zig for t in targets):
+@functools.lru_cache(maxsize=None)
+def compiler_version(zig: bool) -> str:
+    """What else decides a binary's bytes: the system gcc's version line, or zig's package version
+    (per target: a native binary's inputs do not depend on whether zig is installed)."""
+    if zig:
         from importlib.metadata import version
-        out.append(f"ziglang {version('ziglang')}")
-    return "\n".join(out)
+        return f"ziglang {version('ziglang')}"
+    return subprocess.run(["gcc", "--version"], capture_output=True, text=True).stdout.split("\n", 1)[0]
 
 
-def fingerprint(files: dict[str, bytes], target: Target, cflags: list[str], compilers: str) -> str:
+def fingerprint(files: dict[str, bytes], target: Target, cflags: list[str]) -> str:
     """A hash of everything one platform's binary is made from: its sources, flags, compiler and
     this build script (the way they are put together)."""
     h = hashlib.sha256(Path(__file__).read_bytes() + Path(reference_results.__file__).read_bytes())
-    h.update(repr((COMMON, WARN, GENERATED_WARN, cflags, target, compilers)).encode())
+    h.update(repr((COMMON, WARN, GENERATED_WARN, cflags, target, compiler_version(target.zig is not None))).encode())
     for name in sorted(files):
         h.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
     return h.hexdigest()
@@ -225,8 +227,7 @@ def build_one(fd: FmuDef, build: Path, dist: Path, gen: Path, cflags: list[str],
     fmu = dist / fd.fmu_name(ident)
     # one stamp per archive path (a build folder may serve several dist folders)
     stamp = build / "stamps" / f"{hashlib.sha256(str(fmu.resolve()).encode()).hexdigest()[:12]}-{fmu.name}.json"
-    compilers = compiler_versions(targets)
-    want = {t.tuple: fingerprint(files, t, cflags, compilers) for t in targets}
+    want = {t.tuple: fingerprint(files, t, cflags) for t in targets}
     if up_to_date(fmu, stamp, want):
         return fmu, False
     work = build / (ident if fd.fmi == 2 else f"{ident}_fmi3")

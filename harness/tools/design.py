@@ -305,7 +305,7 @@ def drive_main(args: Any, scen: Any, inputs: dict[str, Any], harness_main: Calla
           f"{b.kick:.3g} V per encoder count ({res.runs} runs, {res.wall_s:.1f} s"
           + (", the --max-runs budget ended the search)" if res.exhausted else ")"))
     print("Theorem 2's hypotheses " + ("hold for these gains" if ok_all else
-          "FAIL for these gains: the guarantee is given up (" + theorem2.describe(thm_rows) + ")"))
+          "do not hold for these gains, NOT GUARANTEED: the guarantee is given up (" + theorem2.describe(thm_rows) + ")"))
     print(f"{out}: the gains (a scenario's \"controller\" table; run them at beta = {b.beta:g}: "
           f"{rep / 'designed.json'}); the report: {rep / 'design.md'}")
     if not args.run:
