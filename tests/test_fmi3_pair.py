@@ -133,9 +133,10 @@ def test_the_wrapper_loads_both_versions_and_names_their_functions(tmp_path: Pat
         f3.free()
     p3 = load(P3, "p3")
     try:
-        assert p3.derivative_inputs() == {}
-        with pytest.raises(KeyError, match=r"has no input der_1_u_P\[1\]"):
-            p3.input_derivative_vrs(["u_P[1]"], [1])
+        assert p3.derivative_inputs() == {(f"u_P[{i}]", k): f"der_{k}_u_P[{i}]" for i in (1, 2) for k in (1, 2)}
+        assert p3.input_derivative_vrs(["u_P[2]"], [1]) == [p3.vr["der_1_u_P[2]"]]
+        with pytest.raises(KeyError, match=r"has no input der_3_u_P\[1\]"):
+            p3.input_derivative_vrs(["u_P[1]"], [3])
     finally:
         p3.free()
 

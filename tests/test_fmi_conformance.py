@@ -146,8 +146,9 @@ CONTROLLER = Model(
     n_settable=8 + 39,
 )
 
-# the FMI 3.0 FMUs: the same interface, plus the controller's 12 derivative inputs (der_k_q[i], der_k_q_d[i])
-PLANT3 = replace(PLANT, fmi=3)
+# the FMI 3.0 FMUs: the same interface, plus the derivative inputs: the plant's 4 (der_k_u_P[i]), the
+# controller's 12 (der_k_q[i], der_k_q_d[i])
+PLANT3 = replace(PLANT, fmi=3, n_settable=4 + 23 + 4)
 CONTROLLER3 = replace(CONTROLLER, fmi=3, n_settable=8 + 39 + 12)
 
 MODELS = {m.key: m for m in (PLANT, CONTROLLER, PLANT3, CONTROLLER3)}

@@ -262,7 +262,9 @@ def test_merged_subexpressions_change_no_value() -> None:
         pv = pvec(PAPER_TRUE) * rng.uniform(0.5, 2.0, model.N_P)
         x = np.concatenate([rng.uniform(-math.pi, math.pi, 2), rng.uniform(-3, 3, 2), rng.uniform(-10, 10, 2)])
         u, tau, h = rng.uniform(-60, 60, 2), rng.uniform(-20, 20, 2), 10.0 ** rng.uniform(-7, -2)
-        args = {"rled_rhs": (x, u, tau, pv), "rled_rk4": (x, u, tau, pv, h), "rled_hold": (x[:2], pv),
+        d1, d2, s0 = rng.uniform(-1e3, 1e3, 2), rng.uniform(-1e5, 1e5, 2), h * rng.integers(0, 50)
+        args = {"rled_rhs": (x, u, tau, pv), "rled_rk4": (x, u, tau, pv, h),
+                "rled_rk4_poly": (x, u, d1, d2, tau, pv, s0, h), "rled_hold": (x[:2], pv),
                 "rled_mass": (x[:2], pv), "rled_gravity": (x[:2], pv)}
         for name, a in args.items():
             got = [np.array(v) for v in merged[name].call(list(a))]

@@ -157,6 +157,7 @@ static void set_start_values(fmu_instance *inst) {
     inst->last_successful_time = 0.0;
     inst->dirty = 1;
     inst->initialized = 0;
+    inst->pass_derivatives = 1;
 }
 
 /* Bring outputs up to date with the current parameters, inputs and state. */
@@ -562,6 +563,7 @@ fmu_status fmu_set_state(fmu_instance *inst, const char *fn, const void *state) 
     memcpy(inst->x, s->x, sizeof(double) * m->n_states);
     inst->dirty = 1; /* recompute outputs from the restored state */
     inst->initialized = s->h.initialized;
+    inst->pass_derivatives = 1; /* the restored model state may hold derivatives of a refused step */
     fmu_log(inst, FMU_LOGEVENTS, FMU_OK, "state restored at t = %g", inst->time);
     return FMU_OK;
 }
@@ -698,9 +700,20 @@ fmu_status fmu_do_step(fmu_instance *inst, const char *fn, double t, double h) {
         LOG_ERROR(inst, "%s: communicationStepSize %g must be finite and > 0, and t + h finite", fn, h);
         return FMU_ERROR;
     }
-    for (size_t k = 0; k < inst->model->n_derivative_inputs; k++) {
-        const fmu_derivative_input *d = &inst->model->derivative_inputs[k];
-        if (inst->model->set_input_derivative(inst, d->of, d->order, inst->r[d->vr], 1) != 0) return FMU_ERROR;
+    if (inst->model->n_derivative_inputs > 0) {
+        /* A model forgets its derivatives after each step, so while every derivative input is zero
+         * there is nothing to pass (the controller's 12 hook calls were half of its step) */
+        int any = 0;
+        for (size_t k = 0; k < inst->model->n_derivative_inputs; k++)
+            any |= inst->r[inst->model->derivative_inputs[k].vr] != 0.0;
+        if (any || inst->pass_derivatives) {
+            for (size_t k = 0; k < inst->model->n_derivative_inputs; k++) {
+                const fmu_derivative_input *d = &inst->model->derivative_inputs[k];
+                if (inst->model->set_input_derivative(inst, d->of, d->order, inst->r[d->vr], 1) != 0)
+                    return FMU_ERROR;
+            }
+        }
+        inst->pass_derivatives = any;
     }
     {
         const int rc = inst->model->do_step(inst, t, h);

@@ -130,7 +130,8 @@ typedef struct {
     int (*do_step)(fmu_instance *inst, double t, double h);
     /* Check (apply = 0) or store (apply = 1) the order-th time derivative of input vr for the
      * next step; NULL when the model cannot interpolate its inputs. Return 0 when accepted,
-     * else log why. */
+     * else log why. A model forgets them after each successful step (they hold for one step):
+     * the core relies on it and passes derivative inputs that are all zero only once. */
     int (*set_input_derivative)(fmu_instance *inst, unsigned vr, int order, double value, int apply);
     /* inputs that carry derivatives of other inputs (mdgen's table; none in an FMI 2.0 build) */
     size_t n_derivative_inputs;
@@ -152,6 +153,8 @@ struct fmu_instance {
     void *work;         /* model scratch, owned by the model */
     void *api_env;      /* the instance's copy of the API's environment (cb.env), or NULL */
     const char *fn;     /* the API function being executed (fmu_begin's fn): fmu_function() */
+    int pass_derivatives; /* the model may still hold derivatives: pass the derivative inputs
+                             before the next step even when all are zero */
 };
 
 /* The model file defines exactly one of these. */

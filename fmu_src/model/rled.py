@@ -140,6 +140,25 @@ def functions(merged: bool = True) -> dict[str, ca.Function]:
     rk4 = _function("rled_rk4", [x, u, tau, s.p, h], [x_next], ["x", "u_P", "tau_dist", "p", "h"], ["x_next"],
                     merged=merged)
 
+    # The same RK4 step with u_P a polynomial over the communication step (input derivatives,
+    # fmi2SetRealInputDerivatives): u_P(sigma) = u_P + d1 sigma + d2 sigma^2 / 2 at the step's
+    # time sigma; the sub-step starts at sigma = s, its stages take u_P at s, s + h/2, s + h.
+    d1, d2 = ca.SX.sym("der_1_u_P", N_Q), ca.SX.sym("der_2_u_P", N_Q)
+    sig = ca.SX.sym("s")
+
+    def u_at(a: ca.SX) -> ca.SX:
+        return u + d1 * a + d2 * (a * a / 2.0)
+
+    u_a, u_m, u_b = u_at(sig), u_at(sig + 0.5 * h), u_at(sig + h)
+    r1 = f(x, u_a, tau, s.p)
+    r2 = f(x + 0.5 * h * r1, u_m, tau, s.p)
+    r3 = f(x + 0.5 * h * r2, u_m, tau, s.p)
+    r4 = f(x + h * r3, u_b, tau, s.p)
+    x_ramp = x + (h / 6.0) * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
+    rk4_poly = _function("rled_rk4_poly", [x, u, d1, d2, tau, s.p, sig, h], [x_ramp],
+                         ["x", "u_P", "der_1_u_P", "der_2_u_P", "tau_dist", "p", "s", "h"], ["x_next"],
+                         merged=merged)
+
     M = mass_matrix(s)
     g_P = gravity(s)
     # Holding current and voltage at rest: K_PN I_P(0) = g_P(q0), u_hold = R I_P(0).
@@ -148,7 +167,7 @@ def functions(merged: bool = True) -> dict[str, ca.Function]:
                      merged=merged)
     mass = _function("rled_mass", [s.q, s.p], [M], ["q", "p"], ["M_P"], merged=merged)
     grav = _function("rled_gravity", [s.q, s.p], [g_P], ["q", "p"], ["g_P"], merged=merged)
-    return {"rled_rhs": f, "rled_rk4": rk4, "rled_hold": hold, "rled_mass": mass, "rled_gravity": grav}
+    return {"rled_rhs": f, "rled_rk4": rk4, "rled_rk4_poly": rk4_poly, "rled_hold": hold, "rled_mass": mass, "rled_gravity": grav}
 
 
 def numeric_functions() -> dict[str, ca.Function]:

@@ -1,5 +1,6 @@
 /* The RLED plant FMU's model: eqs. (1)-(2) through the CasADi-generated code of fmu_src/model/rled.py,
- * integrated by fixed-step RK4 with inputs held over the communication step. The FMI glue is in
+ * integrated by fixed-step RK4 with inputs held over the communication step, or u_P a polynomial
+ * over it when input derivatives are set (orders 1-2; a strong-coupling master's ramp). The FMI glue is in
  * fmi2_api.c and fmu_instance.c; this file only knows the plant. */
 #include <math.h>
 #include <stdlib.h>
@@ -32,8 +33,11 @@
 #define RUNAWAY_Q_DOT 1e5  /* rad/s */
 #define RUNAWAY_I 1e7      /* A */
 
-/* x = [q (2), q_dot (2), I_P (2)] */
-enum { X_Q = 0, X_QD = 2, X_I = 4 };
+/* x = [q (2), q_dot (2), I_P (2), the input derivatives of u_P for the next step: order 1 (2),
+ * order 2 (2)] -- the derivatives are part of the FMU state, so a master that saves a state
+ * after setting them steps the same polynomial after a restore */
+#define U_POLY_ORDER 2
+enum { X_Q = 0, X_QD = 2, X_I = 4, X_DU = RLED_N_X, N_X = RLED_N_X + 2 * U_POLY_ORDER };
 
 typedef struct {
     cas_work cw;
@@ -41,7 +45,7 @@ typedef struct {
 } plant_work;
 
 static int alloc_work(fmu_instance *inst) {
-    static const cas_work_fn fns[] = {rled_rk4_work, rled_hold_work, rled_mass_work};
+    static const cas_work_fn fns[] = {rled_rk4_work, rled_rk4_poly_work, rled_hold_work, rled_mass_work};
     plant_work *pw = (plant_work *)calloc(1, sizeof *pw);
     if (pw == NULL) return -1;
     inst->work = pw;
@@ -126,6 +130,7 @@ static int init_state(fmu_instance *inst) {
     inst->x[X_QD] = inst->x[X_QD + 1] = 0.0;
     inst->x[X_I] = I0[0];
     inst->x[X_I + 1] = I0[1];
+    for (int j = X_DU; j < N_X; j++) inst->x[j] = 0.0;
     inst->r[VR_u_hold_1] = uh[0];
     inst->r[VR_u_hold_2] = uh[1];
     return substep_bound(inst, pw);
@@ -141,12 +146,34 @@ static int calc_outputs(fmu_instance *inst) {
     return 0;
 }
 
+_Static_assert(VR_u_P_2 == VR_u_P_1 + 1, "u_P[i] have contiguous value references");
+
+/* input derivatives of u_P[i], orders 1..2, for the next step (fmi2SetRealInputDerivatives;
+ * FMI 3.0: the derivative inputs der_k_u_P[i], passed on by the core before each step) */
+static int set_input_derivative(fmu_instance *inst, unsigned vr, int order, double value, int apply) {
+    if (vr != VR_u_P_1 && vr != VR_u_P_2) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR, "%s: %s takes no derivatives (only u_P[i] does)",
+                fmu_function(inst), inst->model->vars[vr].name);
+        return -1;
+    }
+    if (order < 1 || order > U_POLY_ORDER) {
+        fmu_log(inst, FMU_LOGSTATUSERROR, FMU_ERROR, "%s: order %d of %s refused (1 to %d)", fmu_function(inst),
+                order, inst->model->vars[vr].name, U_POLY_ORDER);
+        return -1;
+    }
+    if (apply) inst->x[X_DU + 2 * (order - 1) + (int)(vr - VR_u_P_1)] = value;
+    return 0;
+}
+
 static int do_step(fmu_instance *inst, double t, double h) {
     plant_work *pw = load_params(inst);
     const double h_max = inst->r[VR_h_substep];
     const double n_real = ceil(h / h_max);
     const double u[2] = {inst->r[VR_u_P_1], inst->r[VR_u_P_2]};
     const double tau[2] = {inst->r[VR_tau_dist_1], inst->r[VR_tau_dist_2]};
+    const double *d1 = &inst->x[X_DU], *d2 = &inst->x[X_DU + 2];
+    /* zero derivatives take the held-input code: bit for bit the step without them */
+    const int poly = d1[0] != 0.0 || d1[1] != 0.0 || d2[0] != 0.0 || d2[1] != 0.0;
     double x[RLED_N_X], xn[RLED_N_X], dt;
     long n;
     if (n_real > MAX_SUBSTEPS) {
@@ -160,9 +187,15 @@ static int do_step(fmu_instance *inst, double t, double h) {
     dt = h / (double)n;
     memcpy(x, inst->x, sizeof x);
     for (long k = 0; k < n; k++) {
-        const double *in[5] = {x, u, tau, pw->pp.p, &dt};
         double *out[1] = {xn};
-        cas_call(&pw->cw, rled_rk4, in, 5, out, 1);
+        if (poly) {
+            const double s = (double)k * dt; /* the sub-step's start, from t */
+            const double *in[8] = {x, u, d1, d2, tau, pw->pp.p, &s, &dt};
+            cas_call(&pw->cw, rled_rk4_poly, in, 8, out, 1);
+        } else {
+            const double *in[5] = {x, u, tau, pw->pp.p, &dt};
+            cas_call(&pw->cw, rled_rk4, in, 5, out, 1);
+        }
         memcpy(x, xn, sizeof x);
         if ((k + 1) % FINITE_CHECK_EVERY == 0 || k + 1 == n) {
             for (int i = 0; i < RLED_N_X; i++) {
@@ -183,11 +216,13 @@ static int do_step(fmu_instance *inst, double t, double h) {
         return -1;
     }
     memcpy(inst->x, x, sizeof x);
+    /* derivatives hold for one step: the next one starts from held inputs unless set again */
+    for (int j = X_DU; j < N_X; j++) inst->x[j] = 0.0;
     return 0;
 }
 
 const fmu_model_t FMU_MODEL = {
-    MODEL_IDENTIFIER_STR, MODEL_GUID, N_VARS, MODEL_VARS, RLED_N_X,
-    alloc_work, free_work, check_parameters, init_state, calc_outputs, do_step, NULL,
+    MODEL_IDENTIFIER_STR, MODEL_GUID, N_VARS, MODEL_VARS, N_X,
+    alloc_work, free_work, check_parameters, init_state, calc_outputs, do_step, set_input_derivative,
     N_DERIVATIVE_INPUTS, MODEL_DERIVATIVE_INPUTS,
 };
