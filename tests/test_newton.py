@@ -103,11 +103,11 @@ def test_a_rolled_back_macro_step_redone_is_bitwise_identical(tmp_path: Path) ->
     with at_start(plan, "_rb") as (nm, y, u, keep):
         H = 20 * plan.h_lim
         jac = list(nm.jac)   # the master's own memory of the step: its Jacobians
-        first = nm.macro_step(0.0, H, u, y)
+        first = nm.macro_step(0.0, H, u, u, y)
         for s in keep:
             s.restore()
         nm.jac = list(jac)
-        second = nm.macro_step(0.0, H, u, y)
+        second = nm.macro_step(0.0, H, u, u, y)
         assert first is not None and second is not None
         for a, b in zip(first, second):
             assert np.array_equal(a, b)
@@ -120,12 +120,12 @@ def test_a_stale_jacobian_is_refreshed_and_the_step_converges_to_the_same_u(tmp_
     plan = plans(tmp_path, 0.05, [10.0], ["caption"])[0]
     with at_start(plan, "_stale") as (nm, y, u, keep):
         H = 20 * plan.h_lim
-        fresh = nm.macro_step(0.0, H, u, y)
+        fresh = nm.macro_step(0.0, H, u, u, y)
         evaluations = nm.counts.plant_steps
         for s in keep:
             s.restore()
         nm.jac = [[[-5.0, 3.0], [2.0, 40.0]], None]   # nothing like I - dC/du
-        stale = nm.macro_step(0.0, H, u, y)
+        stale = nm.macro_step(0.0, H, u, u, y)
         assert fresh is not None and stale is not None
         assert nm.counts.plant_steps - evaluations > 3   # it had to refresh (2 evaluations) after stalling
         scale = 1.0 + math.hypot(*fresh[0])
@@ -141,8 +141,8 @@ def test_the_step_policy_recovers_from_a_non_convergence(tmp_path: Path, monkeyp
     real = newton.NewtonMaster.evaluate
     failed: list[float] = []
 
-    def flaky(self, t, H, u, y0, ref0, ref1, rollback):  # noqa: ANN001, ANN202
-        out = real(self, t, H, u, y0, ref0, ref1, rollback)
+    def flaky(self, t, H, pu, pd, y0, ref0, ref1, rollback):  # noqa: ANN001, ANN202
+        out = real(self, t, H, pu, pd, y0, ref0, ref1, rollback)
         if t > 0.01 and not failed:
             failed.append(t)
             raise newton.FMICallException("fmi2DoStep", 3)
@@ -157,17 +157,29 @@ def test_the_step_policy_recovers_from_a_non_convergence(tmp_path: Path, monkeyp
 
 
 def test_the_accepted_state_is_that_of_the_converged_u(tmp_path: Path) -> None:
+    """After a converged macro step the FMUs are at the end of the ramp to the converged u: the
+    plant's input still reads the ramp's start u(t), its outputs are those of the last evaluation;
+    a plant stepped from the same start over the same ramp by hand gives them bitwise."""
     plan = plans(tmp_path, 0.05, [2.0], ["caption"])[0]
     cp = pair.initialise(plan, "_acc")
     nm = newton.NewtonMaster(cp, plan.make_trajectory())
+    keep = newton.FmuState(nm.P)
     try:
+        keep.save()
         y = nm.plant_outputs()
         u = np.array(nm.C.slave.getReal(nm.c_out))[:2]
-        res = nm.macro_step(0.0, 20 * plan.h_lim, u, y)
+        H = 20 * plan.h_lim
+        res = nm.macro_step(0.0, H, u, u, y)
         assert res is not None
-        assert np.array_equal(np.array(nm.P.slave.getReal(nm.p_u)), res[0])
+        assert np.array_equal(np.array(nm.P.slave.getReal(nm.p_u)), u)
+        assert np.array_equal(nm.plant_outputs(), res[2])
+        keep.restore()
+        nm.P.set_real(nm.p_u, list(u))
+        nm.P.set_input_derivatives(nm.p_der_names, nm.p_der_order, newton.ramp(0.0, u, res[0], H, None))
+        nm.P.do_step(0.0, H, False)
         assert np.array_equal(nm.plant_outputs(), res[2])
     finally:
+        keep.free()
         nm.free()
         cp.free()
 
@@ -232,7 +244,7 @@ def test_the_c_kernel_continues_across_row_buffers(tmp_path: Path, monkeypatch: 
     monkeypatch.setattr(newton.Reference, "evaluate", lambda self, n: (fills.append(n), real_evaluate(self, n)))
     sim = simulate(plan, h_first=plan.h_lim, h_max=MULT * plan.h_lim)
     assert np.array_equal(sim.rows, ref.rows) and sim.summary["counts"] == ref.summary["counts"]
-    assert len(fills) >= sim.summary["counts"]["macro_steps"] // 2 and max(fills) == 2
+    assert len(fills) >= sim.summary["counts"]["macro_steps"] and max(fills) == 1
 
 
 def test_the_kernels_own_exponential_reference_is_the_callbacks_bitwise(tmp_path: Path,
@@ -453,9 +465,9 @@ def controlled(plan: CasePlan, h_first: float | None = None, **run_options) -> c
 def test_a_step_with_a_large_error_estimate_is_rejected_and_redone_smaller(tmp_path: Path, loop: str) -> None:
     """The first attempt's error estimate forced to infinity: it is rejected, both FMUs are
     rolled back to t = 0 and the step is redone FAC_MIN times shorter; what follows is bitwise
-    what a fresh run does from the initial state with that first step (the redone attempt has
-    the same error estimate in both, so both accept or both reject it alike): the same first
-    accepted macro steps."""
+    what a fresh run does from the initial state with that first step, except that the step
+    controller does not let the step grow right after a rejection: the same first accepted
+    macro step."""
     def new_plan() -> CasePlan:
         return plans(tmp_path, 0.002, [2.0], ["zero"], loop=loop, coupling="newton")[0]
 
@@ -464,10 +476,10 @@ def test_a_step_with_a_large_error_estimate_is_rejected_and_redone_smaller(tmp_p
     forced = controlled(new_plan(), force_reject=0)
     H = newton.FAC_MIN * h0
     assert forced.summary["counts"]["rejections"] >= 1
-    assert forced.rows[1, 0] == H / 2.0 and forced.rows[2, 0] == H   # redone and accepted: its two halves
-    assert base.rows[2, 0] > H                                         # unforced, the first step is longer
+    assert forced.rows[1, 0] == H                  # redone and accepted
+    assert base.rows[1, 0] > H                     # unforced, the first step is longer
     fresh = controlled(new_plan(), h_first=H)
-    assert np.array_equal(forced.rows[:3], fresh.rows[:3])
+    assert np.array_equal(forced.rows[:2], fresh.rows[:2])
 
 
 def test_a_forced_rejection_later_in_the_run_is_the_same_in_both_loops(tmp_path: Path) -> None:
@@ -514,58 +526,92 @@ def test_the_rollback_of_an_attempt_restores_both_fmus_bitwise(tmp_path: Path) -
             c.free()
 
 
-def _stiff_run(rtol: float, lam: float = 1e4, T: float = 1.0):  # noqa: ANN202
-    """y' = -lam (y - cos t) - sin t, y(0) = 2: y = cos t + e^(-lam t), by implicit Euler with
-    step doubling and newton.StepControl (the controller of the Python loop, which the kernel's
-    control() mirrors). Returns (t, y, worst error relative to rtol (1 + |y|), steps, rejections, H)."""
-    def be(t0: float, y0: float, h: float) -> float:
-        t1 = t0 + h
-        return (y0 + h * (lam * math.cos(t1) - math.sin(t1))) / (1.0 + h * lam)
+def _second_order_run(rtol: float, T: float = 4.0):  # noqa: ANN202
+    """y' = -2 (y - cos 3t) - 3 sin 3t, y(0) = 2: y = cos 3t + e^(-2t), advanced by the midpoint
+    rule (second order, as the ramp coupling) with the difference to the Bogacki-Shampine
+    third-order solution of the same step as its error estimate (O(H^3), as the companion's)
+    and newton.StepControl (the controller of the Python loop, which the kernel's control()
+    mirrors). Returns (t, y, worst error relative to rtol (1 + |y|), steps, rejections, H)."""
+    def f(t: float, y: float) -> float:
+        return -2.0 * (y - math.cos(3 * t)) - 3.0 * math.sin(3 * t)
 
-    ctl = newton.StepControl(h_max=0.1)
-    t, y, H = 0.0, 2.0, 1e-7
+    ctl = newton.StepControl(h_max=0.5)
+    t, y, H = 0.0, 2.0, 1e-4
     ts, ys, hs, rejections = [t], [y], [], 0
     while t < T * (1 - 1e-14):
         Hs = min(H, T - t)
-        big = be(t, y, Hs)
-        mid = be(t, y, Hs / 2.0)
-        end = be(t + Hs / 2.0, mid, Hs / 2.0)
-        err = abs(end - big) / (rtol * max(abs(end), abs(y)) + rtol * 1e-3)
+        k1 = f(t, y)
+        k2 = f(t + Hs / 2, y + Hs / 2 * k1)
+        k3 = f(t + 3 * Hs / 4, y + 3 * Hs / 4 * k2)
+        y2 = y + Hs * k2
+        y3 = y + Hs * (2 * k1 + 3 * k2 + 4 * k3) / 9
+        err = abs(y2 - y3) / (rtol * max(abs(y2), abs(y)) + rtol * 1e-3)
         ok, H = ctl.propose(Hs, err)
         if not ok:
             rejections += 1
             continue
-        t, y = t + Hs, end
+        t, y = t + Hs, y2
         ts.append(t)
         ys.append(y)
         hs.append(Hs)
     ts, ys = np.array(ts), np.array(ys)
-    exact = np.cos(ts) + np.exp(-lam * ts)
+    exact = np.cos(3 * ts) + np.exp(-2 * ts)
     return ts, ys, float(np.max(np.abs(ys - exact) / (1 + np.abs(exact)))), len(hs), rejections, np.array(hs)
 
 
-
-
-def test_the_step_controller_on_a_stiff_scalar_problem() -> None:
-    """The controller follows the fast transient (steps of about 1/lam and shorter), then grows
-    the step by orders of magnitude once it has decayed; the error against the exact solution
-    shrinks with the tolerance. Implicit Euler's local error is O(H^2) and the controller holds
-    it at rtol per step, so H ~ sqrt(rtol) and the global error O(H) ~ sqrt(rtol) (measured:
-    0.11-0.12 sqrt(rtol), 3x per decade)."""
-    res = {r: _stiff_run(r) for r in (1e-2, 1e-3, 1e-4)}
+def test_the_step_controller_on_a_second_order_scheme() -> None:
+    """With a second-order scheme and an O(H^3) estimate the controller's law H err^(-1/3) holds
+    the local error at rtol per step: H ~ rtol^(1/3) and the global error O(H^2) ~ rtol^(2/3)
+    (4.6x per decade; measured here: above 3.5x), the number of steps 10^(1/3) times per decade."""
+    res = {r: _second_order_run(r) for r in (1e-2, 1e-3, 1e-4, 1e-5)}
+    errs = [res[r][2] for r in sorted(res, reverse=True)]
+    steps = [res[r][3] for r in sorted(res, reverse=True)]
+    for a, b in zip(errs, errs[1:]):
+        assert a > 3.5 * b, errs
+    for a, b in zip(steps, steps[1:]):
+        assert 1.6 < b / a < 2.8, steps       # 10^(1/3) = 2.15 per decade
     for rtol, (t, y, err, n, rej, hs) in res.items():
-        assert err <= 0.2 * math.sqrt(rtol), (rtol, err)
-        assert hs[: max(1, np.searchsorted(t, 1e-4))].min() < 1e-4   # inside the transient (1/lam = 1e-4 s)
-        assert hs.max() > 100 * (1 / 1e4)                            # after it: far longer steps
-        assert np.all(hs <= 0.1)
-    errs = [res[r][2] for r in (1e-2, 1e-3, 1e-4)]
-    assert errs[0] > 2.5 * errs[1] > 6.25 * errs[2], errs
-    steps = [res[r][3] for r in (1e-2, 1e-3, 1e-4)]
-    assert steps[0] < steps[1] < steps[2]
+        assert err <= 3.0 * rtol ** (2.0 / 3.0), (rtol, err)
     # a rejected step is followed by no growth, a rejection shrinks by at least FAC_MIN
     ctl = newton.StepControl(h_max=1.0)
-    assert ctl.propose(1.0, 4.0) == (False, pytest.approx(newton.SAFETY / 2.0))
+    assert ctl.propose(1.0, 8.0) == (False, pytest.approx(newton.SAFETY / 2.0))   # 8^(1/3) = 2
     assert ctl.propose(0.45, 1e-6) == (True, 0.45)
-    assert ctl.propose(0.45, 1e-6) == (True, 0.9)
+    assert ctl.propose(0.45, 1e-6) == (True, 0.45 * newton.FAC_MAX)
     assert ctl.propose(0.9, math.inf) == (False, 0.9 * newton.FAC_MIN)
     assert ctl.propose(0.18, math.nan) == (False, 0.18 * newton.FAC_MIN)
+
+
+def _stiff_limit_amplification(omega: float, damping: float, n: int = 60) -> float:
+    """The current loop's stiff mode under the plant's ramp (newton.ramp) in the limit of an
+    infinitely fast loop (L I' = u, u = -G I, G H / L -> oo: each step's integral of u is zero):
+    steps of constant ratio omega from a disturbance, the geometric mean of |u_{k+1} / u_k|."""
+    real = newton.DAMPING
+    newton.DAMPING = damping
+    try:
+        H, t, u_p, u_t, hp = 1.0, 0.0, 0.0, 1.0, 1.0 / omega
+
+        def mean(u1: float) -> float:
+            d = newton.ramp(t, (u_t, 0.0), (u1, 0.0), H, (t - hp, (u_p, 0.0)))
+            return u_t + d[0] * H / 2.0 + d[2] * H * H / 6.0
+
+        start = abs(u_t)
+        for _ in range(n):
+            a, b = mean(0.0), mean(1.0)
+            u1 = -a / (b - a)          # the step's integral of u vanishes
+            u_p, u_t, hp = u_t, u1, H   # time from the step's start: t stays 0
+            H *= omega
+        return (abs(u_t) / start) ** (1.0 / n)
+    finally:
+        newton.DAMPING = real
+
+
+def test_the_bent_ramp_damps_the_current_loops_stiff_mode() -> None:
+    """The plain ramp is the trapezoidal rule for the current loop: its stiff mode comes out of
+    every step multiplied by -1. The bend damps it for every step ratio the controller makes
+    (FAC_MIN after a rejection to FAC_MAX), and the ramp still reaches u(t + H)."""
+    for omega in (newton.FAC_MIN, 0.5, 1.0, newton.FAC_MAX):
+        assert _stiff_limit_amplification(omega, 0.0) == pytest.approx(1.0, abs=1e-9)
+        assert _stiff_limit_amplification(omega, newton.DAMPING) < 0.75, omega
+    d = newton.ramp(0.2, (3.0, -1.0), (3.5, -2.0), 0.1, (0.15, (2.0, 0.5)))
+    for i, (u_t, u1) in enumerate(((3.0, 3.5), (-1.0, -2.0))):
+        assert u_t + d[i] * 0.1 + d[2 + i] * 0.1 ** 2 / 2.0 == pytest.approx(u1, rel=1e-14)

@@ -1,45 +1,54 @@
-"""A strong-coupling master: implicit-Euler coupling solved by Newton with rollback.
+"""A strong-coupling master: second-order (ramp) coupling solved by Newton with rollback.
 
 The explicit (Gauss-Seidel) master must keep h below h_lim because the controller's -gamma_I I
 feedback crosses the interface. This master takes macro steps hundreds of times longer, with
 only what FMI 2.0 co-simulation offers (fmi2GetFMUstate / fmi2SetFMUstate, input derivatives;
-FMI 3.0: its FMU states, and the derivatives as the controller's derivative inputs der_k_q[i],
-der_k_q_d[i], set before each step: harness.system.fmu.Fmu.set_input_derivatives):
+FMI 3.0: its FMU states, and the derivatives as derivative inputs, the controller's
+der_k_q[i], der_k_q_d[i] and the plant's der_k_u_P[i], set before each step:
+harness.system.fmu.Fmu.set_input_derivatives):
 
-Per macro step [t, t + H], with both FMUs' states saved at t:
-  r(u) = u - C(u): hold u on the plant over the step; step the plant; give the controller q(t)
-  over the step as the cubic Hermite curve through q, q_dot at both ends (and q_d likewise from
-  the reference), as input derivatives of orders 1-3 at t; step the controller; set its inputs
-  to the plant's outputs and the reference at t + H and read u_P there (feedthrough): that is
-  C(u). Solve r(u) = 0 by a quasi-Newton iteration: the 2x2 Jacobian of the last converged step
-  of the same kind (full step, half step), Broyden-updated after each iteration; by finite
-  differences through rollback (perturbation 1e-3 (1 + |u_j|), 2 evaluations) when there is none
-  or an iteration reduced |r| by less than REFRESH. The start: u extrapolated from the last two
-  accepted points (the full step), the midpoint of u(t) and the full step's u (the first half),
-  the full step's u (the second half). Converged when |r| <= NEWTON_TOL (1 + |u|). Measured on
-  the paper: 31 % fewer plant steps than a fresh finite-difference Jacobian at every step, the
-  same agreement with the monolithic solution. A rejected or failed attempt leaves none of its
-  Jacobians behind (forget_attempt): the step redone is that of a run that never tried it.
-  An FMU call failing (status > 1) or a non-finite residual or Newton step inside the iteration
-  is a non-convergence; a failing fmi2GetFMUstate / fmi2SetFMUstate stops the run.
+Per macro step [t, t + H], with both FMUs' states saved at t, the unknown u = u_P(t + H):
+  r(u) = u - C(u): give the plant its voltage over the step as a polynomial from u_P(t) to u
+  (ramp(): the ramp bent by the step's second difference, input derivatives of orders 1-2 at
+  t); step the plant; give the controller q(t) over the step as the cubic Hermite curve through
+  q, q_dot at both ends (and q_d likewise from the reference), as input derivatives of orders
+  1-3 at t; step the controller; set its inputs to the plant's outputs and the reference at
+  t + H and read u_P there (feedthrough): that is C(u). Solve r(u) = 0 by a quasi-Newton
+  iteration: the 2x2 Jacobian of the last converged step, Broyden-updated after each iteration;
+  by finite differences through rollback (perturbation 1e-3 (1 + |u_j|), 2 evaluations) when
+  there is none or an iteration reduced |r| by less than REFRESH. The start: u extrapolated from
+  the last two accepted points. Converged when |r| <= NEWTON_TOL (1 + |u|). A rejected or failed
+  attempt leaves none of its Jacobians behind (forget_attempt): the step redone is that of a run
+  that never tried it. An FMU call failing (status > 1) or a non-finite residual or Newton step
+  inside the iteration is a non-convergence; a failing fmi2GetFMUstate / fmi2SetFMUstate stops
+  the run.
 
-Step policy (error control, the default): each attempt over [t, t + H] is the macro step H from
-t and, from the state at t again (a second pair of FMU states), two macro steps H/2 (step
-doubling). The difference of the two results at t + H on q, q_dot, I_P, u_P, weighted by
+The coupling is second order: holding u(t + H) over the step (implicit Euler) has a local error
+O(H^2); the ramp's is O(H^3) (the trapezoidal rule for the plant's voltage). The plain ramp
+would carry the current loop's stiff mode (rate ~1/h_lim, far beyond 1/H) on undamped, its sign
+flipped at every step; the bend (DAMPING, ramp()) damps it to at most 0.7 per step for every
+step ratio the controller makes and keeps the order (tests/test_newton.py).
+
+Step policy (error control, the default): each attempt over [t, t + H] is the ramp step and,
+from the state at t again, one evaluation of the companion (companion_input()): the parabola
+through u at the accepted point before t, at t and the ramp step's u(t + H), one order more
+than the ramp; its difference to the ramp step's result at t + H on q, q_dot, I_P, u_P (u_P
+the companion's after one Newton step with the ramp's Jacobian, consistent()), weighted by
 rtol m + atol_x (m the larger of |x(t + H)| and the signal's fading scale, q weighted by
-|q_tilde|; atol_x = atol ATOL_SCALE_x), is the error estimate err (max norm). err <= 1: accepted,
-the two halves are the next two rows; else both FMUs go back to t (rollback) and the attempt is
-redone shorter. Either way the next H is H SAFETY / sqrt(err) (the scheme's local error grows
-like H^2), within [FAC_MIN, FAC_MAX] times H (at most 1 right after a rejection) and at most
-h_max, a safety cap (step.newton_max_factor h_lim, step.newton_max_h) no accuracy depends on.
-A step whose Newton iteration does not converge in MAX_ITER iterations is rolled back and
-halved, at most MAX_HALVINGS times in a row; more than MAX_REJECTIONS error-test failures in a
-row stop the run with a clear error. Step doubling rather than a predictor: the plant integrates
-q and q_dot accurately on its own, so the difference to an extrapolation measures the signals'
-curvature, not the coupling's error; doubling measures the scheme's actual error on every
-signal (measured: the worst u_P, I_P error against the monolithic solution 1.1 %, 0.11 %,
-0.02 % at rtol 1e-2, 1e-3, 1e-4, beta = 10, case zero). Fixed steps (step.h): every macro step
-h from the first one on, halved on non-convergence and doubled back, no error control.
+|q_tilde|; atol_x = atol ATOL_SCALE_x), is the error estimate err (max norm): the ramp's local
+error, at the cost of one plant and one controller doStep. (The first step, with no point before
+it, compares with u(t + H) held, a first-order difference.) err <= 1: accepted, the FMUs go to
+the ramp step's end (a third pair of FMU states), one row; else both go back to t (rollback) and
+the attempt is redone shorter. Either way the next H is H SAFETY / err^(1/3) (the local error of
+the ramp coupling grows like H^3), within [FAC_MIN, FAC_MAX] times H (at most 1 right after a
+rejection) and at most h_max, a safety cap (step.newton_max_factor h_lim, step.newton_max_h) no
+accuracy depends on. FAC_MAX is 1.5, not 2: a step that doubles excites the stiff mode more
+than the bend damps at that ratio (measured at beta = 10, case stated: u_P 0.98 % off the
+monolithic solution with 2, 0.10 % with 1.5, at about the same cost). A step whose Newton
+iteration does not converge in MAX_ITER iterations is rolled back and halved, at most
+MAX_HALVINGS times in a row; more than MAX_REJECTIONS error-test failures in a row stop the run
+with a clear error. Fixed steps (step.h): every macro step h from the first one on, the same
+coupling, halved on non-convergence and doubled back, no error control.
 
 What it models: the explicit master is a digital implementation sampled at 1/h; this one
 approximates the continuous-time closed loop that Theorem 2 is about (the controller sees the
@@ -53,7 +62,7 @@ harness/coupling/kernels/newton.py, which calls the FMUs' own FMI functions; "py
 in this file. Both use plain scalar double arithmetic written the same way (norms as
 sqrt(a*a + b*b), the 2x2 Newton step by Cramer's rule, the kernel compiled without contraction
 into fused multiply-adds), and the same reference values: q_d, q_d_dot come from the
-trajectory's own (Python) point(), once per attempt on its 1 or 2 end times (Reference).
+trajectory's own (Python) point(), once per attempt at its end time (Reference).
 """
 from __future__ import annotations
 
@@ -84,15 +93,17 @@ EXPONENTIAL_IN_C = True  # the C kernel computes an exponential reference itself
 REF_CAP = 4         # entries of the reference table (the ends of one attempt: at most 2 are used)
 ROWS_BLOCK = 4096   # macro steps per call of the C kernel (rows buffer, progress)
 
-# Error control (step doubling): the signals whose local error is estimated, in this order
+# Error control (embedded estimate): the signals whose local error is estimated, in this order
 SIGNALS = ("q[1]", "q[2]", "q_dot[1]", "q_dot[2]", "I_P[1]", "I_P[2]", "u_P[1]", "u_P[2]")
 RTOL = 1e-3           # default relative tolerance (step.rtol, --rtol)
 ATOL = 1e-6           # default absolute tolerance (step.atol, --atol), times ATOL_SCALE per signal
+EXPONENT = 1.0 / 3.0  # the step law's: the ramp coupling's local error grows like H^3
+DAMPING = 1.0 / 4.0   # the ramp's bend (ramp())
 # per-signal absolute scales: rad for q (weighted by |q_tilde|, not |q|), rad/s, A, V
 ATOL_SCALE = (1e-2, 1e-2, 1e-1, 1e-1, 1.0, 1.0, 10.0, 10.0)
 SAFETY = 0.9          # the controller's safety factor
 FAC_MIN = 0.2         # the step shrinks at most by this factor at a time
-FAC_MAX = 2.0         # and grows at most by this one (1 right after a rejection)
+FAC_MAX = 1.5         # and grows at most by this one (1 right after a rejection)
 MAX_REJECTIONS = 40   # error-test failures in a row before the run stops
 MAX_FACTOR = 1e6      # default safety caps of the macro step (step.newton_max_factor h_lim,
 MAX_H = 0.05          # step.newton_max_h s): no accuracy depends on them
@@ -102,6 +113,9 @@ Ref = tuple[float, float, float, float]  # q_d[1], q_d[2], q_d_dot[1], q_d_dot[2
 # the controller's input derivatives: orders 1-3 of q[1], q[2], q_d[1], q_d[2]
 DER_INPUTS = tuple(n for n in ("q[1]", "q[2]", "q_d[1]", "q_d[2]") for _ in range(3))
 DER_ORDERS = (1, 2, 3) * 4
+# the plant's input derivatives: orders 1 and 2 of u_P[1], u_P[2] (the ramp sets order 2 to zero)
+PLANT_DER_INPUTS = ("u_P[1]", "u_P[2]", "u_P[1]", "u_P[2]")
+PLANT_DER_ORDERS = (1, 1, 2, 2)
 
 
 def derivative_vrs(controller: Fmu) -> list[int]:
@@ -112,6 +126,87 @@ def derivative_vrs(controller: Fmu) -> list[int]:
     except KeyError as exc:
         raise InputError(f"{controller.path}: the Newton master needs the controller's input derivatives: "
                          f"{exc.args[0]}") from None
+
+
+def plant_derivative_vrs(plant: Fmu) -> list[int]:
+    """The value references the plant's input derivatives PLANT_DER_INPUTS, PLANT_DER_ORDERS are
+    set on; InputError when the plant cannot take its voltage as a polynomial (FMI 2.0:
+    canInterpolateInputs="false"; FMI 3.0: no der_1_u_P[i], der_2_u_P[i] inputs)."""
+    need = f"{plant.path}: the Newton master gives the plant's u_P as a ramp over each macro step"
+    if plant.fmi == 2 and not getattr(plant.model_description.coSimulation, "canInterpolateInputs", False):
+        raise InputError(f"{need}: the plant has canInterpolateInputs=\"false\"")
+    try:
+        return plant.input_derivative_vrs(PLANT_DER_INPUTS, PLANT_DER_ORDERS)
+    except KeyError as exc:
+        raise InputError(f"{need}: {exc.args[0]}") from None
+
+
+def ramp(t: float, u_t, u1, H: float, prev) -> tuple[float, float, float, float]:  # noqa: ANN001
+    """The plant's input derivatives (orders 1, 1, 2, 2) of its voltage over [t, t + H] (the
+    kernel's ramp(), operation for operation): from u_t at t to u1 at t + H, the ramp
+    u_t + (u1 - u_t) x bent by kappa x (1 - x) (x = s / H), kappa = 6 DAMPING H (D1 - D0) with D1
+    the step's slope and D0 that of the accepted step before (no bend before there is one).
+
+    Why the bend: the plain ramp is the trapezoidal rule for the current loop that the
+    controller's -gamma_I I closes through the interface; its stiff mode (rate ~1/h_lim, far
+    beyond 1/H) comes out of each macro step multiplied by -1, undamped, and the error estimate
+    then sees it at every step. The bend adds DAMPING H (D1 - D0) (a second difference: O(H^2)
+    for a smooth u) to the step's mean of u, which keeps the coupling second order and, in the
+    stiff limit, gives the mode the amplification of the roots of
+    (1/2 + c) z^2 + (1/2 - c (1 + w)) z + c w = 0 (c = DAMPING, w = H / H_before): |z| <= 0.6
+    for every step ratio w up to FAC_MAX."""
+    if prev is None:
+        return (u1[0] - u_t[0]) / H, (u1[1] - u_t[1]) / H, 0.0, 0.0
+    tp, up = prev
+    hp = t - tp
+    d = [0.0, 0.0, 0.0, 0.0]
+    for i in range(2):
+        D1 = (u1[i] - u_t[i]) / H
+        D0 = (u_t[i] - up[i]) / hp
+        kappa = 6.0 * DAMPING * H * (D1 - D0)
+        d[i] = D1 + kappa / H
+        d[2 + i] = -2.0 * kappa / (H * H)
+    return d[0], d[1], d[2], d[3]
+
+
+def companion_input(t: float, u_t, u1, H: float, prev):  # noqa: ANN001, ANN201
+    """The plant's voltage of the error estimate's companion over [t, t + H] (the kernel's
+    companion_input(), operation for operation): (its value at t, derivatives orders 1, 1, 2, 2).
+    With the accepted point (t_p, u_p) before t: the parabola through u_p, u_t and the ramp
+    step's u1 at t_p, t, t + H, of one order more than the ramp, so the difference of the two
+    results is the ramp's own local error (O(H^3)); before there is one (the first step): u1 held, the first-order coupling (an O(H^2)
+    difference: a cautious start)."""
+    if prev is None:
+        return (u1[0], u1[1]), (0.0, 0.0, 0.0, 0.0)
+    tp, up = prev
+    hp = t - tp
+    d1, d2 = [0.0, 0.0], [0.0, 0.0]
+    for i in range(2):
+        D1 = (u1[i] - u_t[i]) / H
+        D0 = (u_t[i] - up[i]) / hp
+        b = (D1 - D0) / (H + hp)
+        d1[i] = D1 - b * H
+        d2[i] = 2.0 * b
+    return (u_t[0], u_t[1]), (d1[0], d1[1], d2[0], d2[1])
+
+
+def consistent(J, u1, out_c):  # noqa: ANN001, ANN201
+    """The companion's controller outputs with u_P replaced by its consistent value, one Newton
+    step of u = C_c(u) from u1 with the ramp step's Jacobian J of r (the kernel's consistent(),
+    operation for operation): the companion reads u_P = C_c(u1) with the plant driven to u1, and the
+    electrical loop's gain turns the small current difference into a large u_P difference that
+    the closed loop would not have. Unchanged without a usable Jacobian."""
+    if J is None:
+        return out_c
+    r0, r1 = u1[0] - out_c[0], u1[1] - out_c[1]
+    det = J[0][0] * J[1][1] - J[0][1] * J[1][0]
+    if det == 0.0:
+        return out_c
+    st0 = (J[1][1] * r0 - J[0][1] * r1) / det
+    st1 = (J[0][0] * r1 - J[1][0] * r0) / det
+    if not (math.isfinite(st0) and math.isfinite(st1)):
+        return out_c
+    return [u1[0] - st0, u1[1] - st1, out_c[2], out_c[3]]
 
 
 @dataclass
@@ -144,10 +239,9 @@ def _norm2(a: float, b: float) -> float:
 
 
 class Reference:
-    """q_d, q_d_dot at the ends of an attempted step, from the trajectory's point(): the step
+    """q_d, q_d_dot at the end of an attempted step, from the trajectory's point(): the step
     sizes come from the error controller, so the times are not known in advance; each attempt
-    writes its 1 (fixed steps: t + H) or 2 (error control: t + H/2, t + H) times into the table
-    and evaluates them in one call. The C kernel writes the same times into the same table and
+    writes its time t + H into the table and evaluates it in one call. The C kernel writes the same times into the same table and
     calls evaluate() through a callback: the same values, bitwise. (One call per attempt: the
     table is read and written through a ctypes view, the values come from point(), not from
     numpy's evaluate(), whose overhead on two values was half of a Newton run.)"""
@@ -172,13 +266,6 @@ class Reference:
         self._cells[0] = t1
         self.evaluate(1)
         return self.entry(0)
-
-    def at2(self, t_mid: float, t1: float) -> tuple[Ref, Ref]:
-        """q_d, q_d_dot at t_mid and t1 (the kernel's ref_at2())."""
-        self._cells[0] = t_mid
-        self._cells[5] = t1
-        self.evaluate(2)
-        return self.entry(0), self.entry(1)
 
 
 class FmuState:
@@ -209,28 +296,33 @@ class NewtonMaster:
         self.ref = Reference(traj)
         self.counts = Counts()
         self.sP, self.sC = FmuState(self.P), FmuState(self.C)     # at the start of a macro step
-        self.oP, self.oC = FmuState(self.P), FmuState(self.C)     # at the start of an attempt
+        self.eP, self.eC = FmuState(self.P), FmuState(self.C)     # at the end of an attempt's ramp step
         self.p_out = self.P.vrs(PLANT_OUT)            # q_dot, q, I_P
         self.p_u = self.P.vrs(PLANT_IN)
         self.c_in = self.C.vrs(CTRL_IN)        # q, I_P, q_d, q_d_dot
         self.c_out = self.C.vrs(CTRL_OUT)
         self.c_der_names, self.c_der_order = list(DER_INPUTS), list(DER_ORDERS)
         self.c_der_vr = derivative_vrs(self.C)   # FMI 3.0: the derivative inputs' value references
-        self.jac: list[list[list[float]] | None] = [None, None]   # the last converged Jacobians (full, half step)
+        self.p_der_names, self.p_der_order = list(PLANT_DER_INPUTS), list(PLANT_DER_ORDERS)
+        self.p_der_vr = plant_derivative_vrs(self.P)
+        self.jac: list[list[list[float]] | None] = [None, None]   # the last converged Jacobian (kind 0)
         self.jac_attempt = list(self.jac)                         # at the start of the current attempt
         self.prev: tuple[float, tuple[float, float]] | None = None   # (t, u) accepted before the current t
+
 
     # -- one evaluation of C(u) over [t, t + H] from the saved states
     def plant_outputs(self) -> list[float]:
         return self.P.get_real(self.p_out)
 
-    def evaluate(self, t: float, H: float, u, y0, ref0: Ref, ref1: Ref, rollback: bool):  # noqa: ANN001, ANN201
-        """(u_P of the controller, its outputs, the plant's outputs y(t + H))."""
+    def evaluate(self, t: float, H: float, pu, pd, y0, ref0: Ref, ref1: Ref, rollback: bool):  # noqa: ANN001, ANN201
+        """(u_P of the controller, its outputs, the plant's outputs y(t + H)) with the plant's
+        voltage pu + pd[0:2] s + pd[2:4] s^2 / 2 over the step (PLANT_DER_INPUTS)."""
         if rollback:
             self.sP.restore()
             self.sC.restore()
             self.counts.rollbacks += 1
-        self.P.set_real(self.p_u, [u[0], u[1]])
+        self.P.set_real(self.p_u, [pu[0], pu[1]])
+        self.P.set_input_derivatives(self.p_der_names, self.p_der_order, [pd[0], pd[1], pd[2], pd[3]])
         self.P.do_step(t, H, False)
         self.counts.plant_steps += 1
         y1 = self.P.get_real(self.p_out)
@@ -243,13 +335,19 @@ class NewtonMaster:
         out = self.C.get_real(self.c_out)
         return out[:2], out, y1
 
-    def macro_step(self, t: float, H: float, u, y0, ref0: Ref | None = None,  # noqa: ANN001, ANN201
+    def plant_input(self, t: float, u_t, u1, H: float):  # noqa: ANN001, ANN201
+        """The plant's voltage over [t, t + H] for the iterate u1 (the kernel's plant_input()):
+        the bent ramp from u_t (ramp()), or u1 held in a restart (restart_input())."""
+        return (u_t[0], u_t[1]), ramp(t, u_t, u1, H, self.prev)
+
+    def macro_step(self, t: float, H: float, u, u_t, y0, ref0: Ref | None = None,  # noqa: ANN001, ANN201
                    ref1: Ref | None = None, kind: int = 0):
-        """Newton on r(u) = u - C(u) from the guess u; returns (u, controller outputs, y(t+H)) or
-        None, and then both FMUs are back at t (ref0, ref1: q_d, q_d_dot at t and t + H; default:
-        from the trajectory). kind: 0 a full step, 1 a half step: the iteration starts from the
-        last converged Jacobian of its kind, Broyden-updated, refreshed by finite differences
-        when there is none or the residual fell by less than REFRESH (the kernel's macro_step())."""
+        """Newton on r(u) = u - C(u) for u = u_P(t + H) from the guess u, the plant's voltage the
+        ramp from u_t = u_P(t) to u; returns (u, controller outputs, y(t+H)) or None, and then both
+        FMUs are back at t (ref0, ref1: q_d, q_d_dot at t and t + H; default: from the trajectory).
+        The iteration starts from the last converged Jacobian of its kind (0; the C kernel's
+        table has room for two), Broyden-updated, refreshed by finite differences when there is
+        none or the residual fell by less than REFRESH (the kernel's macro_step())."""
         if ref0 is None:
             ref0 = self.traj.point(t)
         if ref1 is None:
@@ -264,7 +362,8 @@ class NewtonMaster:
         for _ in range(MAX_ITER):
             self.counts.newton_iterations += 1
             try:  # an FMU refusing a wild iterate is a non-convergence: roll back and halve
-                uc, out, y1 = self.evaluate(t, H, (u0, u1), y0, ref0, ref1, rollback)
+                uc, out, y1 = self.evaluate(t, H, *self.plant_input(t, u_t, (u0, u1), H), y0, ref0, ref1,
+                                            rollback)
                 rollback = True
                 r0, r1 = u0 - uc[0], u1 - uc[1]
                 if not (math.isfinite(r0) and math.isfinite(r1)):
@@ -282,7 +381,7 @@ class NewtonMaster:
                         up = [u0, u1]
                         du = FD_REL * (1.0 + abs(up[j]))
                         up[j] = up[j] + du
-                        ucp, _, _ = self.evaluate(t, H, up, y0, ref0, ref1, True)
+                        ucp, _, _ = self.evaluate(t, H, *self.plant_input(t, u_t, up, H), y0, ref0, ref1, True)
                         J[0][j] = ((up[0] - ucp[0]) - r0) / du
                         J[1][j] = ((up[1] - ucp[1]) - r1) / du
                     valid = True
@@ -306,42 +405,43 @@ class NewtonMaster:
 
     def attempt(self, t: float, H: float, u, y0, M: tuple[float, ...], ref0: Ref,  # noqa: ANN001, ANN201
                 tol: Tolerance):
-        """One error-controlled attempt over [t, t + H] (step doubling): the macro step H from t,
-        then, from the state at t again, two macro steps H/2; the error estimate is the
-        difference of the two results at t + H (error_norm, with the signals' scales M at t).
-        Returns None when a Newton
-        iteration did not converge (both FMUs back at t), else (err, half1, half2), each half
-        (t_end, u, controller outputs, y, ref at t_end), both FMUs at t + H (the two halves'
-        state; reject() goes back to t)."""
+        """One error-controlled attempt over [t, t + H] (the kernel's attempt()): the ramp step,
+        solved by Newton from u extrapolated from the accepted point before t; then, from the state
+        at t again, the companion (companion_input: one evaluation, no iteration) whose difference
+        to the ramp's result at t + H is the error estimate err (error_norm, the signals' scales M
+        at t). Returns None when the Newton iteration did not converge (both FMUs back at t), else
+        (err, (t + H, u, controller outputs, y, ref at t + H)) with the FMUs at the end of the
+        companion: accept_attempt() brings them to the ramp's end, restore_attempt() back to t."""
         t1 = t + H
-        t_mid = t + H / 2.0
-        ref_mid, ref1 = self.ref.at2(t_mid, t1)
-        self.oP.save()
-        self.oC.save()
+        ref1 = self.ref.at(t1)
         self.jac_attempt = list(self.jac)
-        # the guesses: u extrapolated from the accepted point before t (prev); the halves from
-        # the full step's u (its midpoint with u(t), and itself)
         g = (u[0], u[1])
         if self.prev is not None:
             tp, up = self.prev
             g = (u[0] + H * ((u[0] - up[0]) / (t - tp)), u[1] + H * ((u[1] - up[1]) / (t - tp)))
-        big = self.macro_step(t, H, g, y0, ref0, ref1, 0)
-        if big is None:
+        res = self.macro_step(t, H, g, u, y0, ref0, ref1, 0)
+        if res is None:
             self.forget_attempt()
             return None
-        self.restore_attempt()
-        ub = big[0]
-        a = self.macro_step(t, H / 2.0, ((u[0] + ub[0]) / 2.0, (u[1] + ub[1]) / 2.0), y0, ref0, ref_mid, 1)
-        if a is None:
-            self.forget_attempt()
-            return None
-        b = self.macro_step(t_mid, t1 - t_mid, ub, a[2], ref_mid, ref1, 1)
-        if b is None:
-            self.restore_attempt()
-            self.forget_attempt()
-            return None
-        err = error_norm(big[2], big[1], b[2], b[1], ref1, M, tol)
-        return err, (t_mid, a[0], a[1], a[2], ref_mid), (t1, b[0], b[1], b[2], ref1)
+        u1, out1, y1 = res
+        self.eP.save()
+        self.eC.save()
+        self.sP.restore()
+        self.sC.restore()
+        self.counts.rollbacks += 1
+        pu, pd = companion_input(t, u, u1, H, self.prev)
+        try:
+            _, out_c, y_c = self.evaluate(t, H, pu, pd, y0, ref0, ref1, False)
+            err = error_norm(y_c, consistent(self.jac[0], u1, out_c), y1, out1, ref1, M, tol)
+        except FMICallException:   # the companion refused: no estimate, the step is too long
+            err = math.inf
+        return err, (t1, u1, out1, y1, ref1)
+
+    def accept_attempt(self) -> None:
+        """Both FMUs to the end of the ramp step of the last attempt."""
+        self.eP.restore()
+        self.eC.restore()
+        self.counts.rollbacks += 1
 
     def forget_attempt(self) -> None:
         """The Jacobians back to the start of the last attempt (the kernel's forget_attempt()): a
@@ -351,12 +451,12 @@ class NewtonMaster:
 
     def restore_attempt(self) -> None:
         """Both FMUs back to the start of the last attempt."""
-        self.oP.restore()
-        self.oC.restore()
+        self.sP.restore()
+        self.sC.restore()
         self.counts.rollbacks += 1
 
     def free(self) -> None:
-        for s in (self.sP, self.sC, self.oP, self.oC):
+        for s in (self.sP, self.sC, self.eP, self.eC):
             s.free()
 
 
@@ -416,7 +516,7 @@ def error_norm(y_big, out_big, y1, out1, ref1: Ref, M: tuple[float, ...], tol: T
 class StepControl:
     """The step-size controller of the error-controlled loop (the kernel's control(), operation
     for operation): an attempt is accepted when err <= 1; the next step is H times
-    SAFETY / sqrt(err) (the local error of the scheme grows like H^2), clipped to
+    SAFETY / err^EXPONENT (the local error of the ramp coupling grows like H^3), clipped to
     [FAC_MIN, FAC_MAX] (at most 1 right after a rejection), and to h_max."""
 
     def __init__(self, h_max: float) -> None:
@@ -426,7 +526,7 @@ class StepControl:
 
     def propose(self, H: float, err: float) -> tuple[bool, float]:
         """(accepted, the next step) after an attempt of H with error estimate err."""
-        f = FAC_MAX if err == 0.0 else SAFETY / math.sqrt(err)
+        f = FAC_MAX if err == 0.0 else SAFETY / math.pow(err, EXPONENT)
         if not (f >= FAC_MIN):    # NaN too
             f = FAC_MIN
         accepted = err <= 1.0
@@ -513,7 +613,7 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
         Hs = min(H, T - t)
         if tol is None:
             ref1 = nm.ref.at(t + Hs)
-            res = nm.macro_step(t, Hs, u, y, ref, ref1)
+            res = nm.macro_step(t, Hs, u, u, y, ref, ref1)
         else:
             res = nm.attempt(t, Hs, u, y, M, ref, tol)
         if res is None:
@@ -527,10 +627,11 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
         if tol is None:
             u1, out1, y1 = res
             accept(t, Hs, y, ref, t + Hs, u1, out1, y1, ref1)
+            nm.prev = (t, u)
             t, u, out, y, ref = t + Hs, u1, out1, y1, ref1
             H = min(2.0 * Hs, h_max)
             continue
-        err, a, b = res
+        err, b = res
         if attempts == force_reject:
             err = math.inf
         attempts += 1
@@ -542,13 +643,11 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
             if ctl.rejections_in_a_row >= MAX_REJECTIONS:
                 raise _too_many_rejections(t, Hs)
             continue
-        t_mid, u_mid, out_mid, y_mid, ref_mid = a
-        accept(t, t_mid - t, y, ref, t_mid, u_mid, out_mid, y_mid, ref_mid)
-        M = fade(M, y_mid, out_mid, ref_mid, t, t_mid)
-        nm.prev = (t_mid, u_mid)
+        nm.accept_attempt()
         t1, u1, out1, y1, ref1 = b
-        accept(t_mid, t1 - t_mid, y_mid, ref_mid, t1, u1, out1, y1, ref1)
-        M = fade(M, y1, out1, ref1, t_mid, t1)
+        accept(t, t1 - t, y, ref, t1, u1, out1, y1, ref1)
+        M = fade(M, y1, out1, ref1, t, t1)
+        nm.prev = (t, u)
         t, u, out, y, ref = t1, u1, out1, y1, ref1
     feed.rows(np.array(pending).reshape(-1, nk.COLS), final=True)
     return peak, nm.counts
@@ -569,13 +668,15 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
 
     cb = nk.REF_EVAL(ref_eval)
     vrs = {"vr_pout": nm.p_out, "vr_pu": nm.p_u, "vr_cin": nm.c_in, "vr_cout": nm.c_out,
-           "vr_cder": nm.c_der_vr, "der_order": nm.c_der_order}
+           "vr_cder": nm.c_der_vr, "der_order": nm.c_der_order, "vr_pder": nm.p_der_vr,
+           "pder_order": nm.p_der_order}
     control = None if tol is None else {
         "rtol": tol.rtol, "atol": list(tol.atol), "safety": SAFETY, "fac_min": FAC_MIN, "fac_max": FAC_MAX,
-        "max_rejections": MAX_REJECTIONS, "force_reject": force_reject}
+        "max_rejections": MAX_REJECTIONS, "force_reject": force_reject, "exponent": EXPONENT}
     closed = getattr(nm.ref.traj, "closed_form", None)
     k = nk.Kernel(nm.P, nm.C, vrs, T, h_max, NEWTON_TOL, FD_REL, MAX_ITER, MAX_HALVINGS, nm.ref.table, cb,
-                  control, REFRESH, exponential=closed() if closed is not None and EXPONENTIAL_IN_C else None)
+                  control, REFRESH, exponential=closed() if closed is not None and EXPONENTIAL_IN_C else None,
+                  damping=DAMPING)
     st = k.st
     st.t, st.H = 0.0, h_first
     st.u[:] = out[:2]
@@ -630,8 +731,9 @@ class Newton(Scheme):
 
     name = "newton"
     fixed_steps = False
-    description = ("newton: implicit coupling solved by Newton with rollback, controller inputs as cubic "
-                   "Hermite curves over each macro step (approximates the continuous-time closed loop)")
+    description = ("newton: implicit coupling solved by Newton with rollback, the plant's voltage a ramp and "
+                   "the controller's inputs cubic Hermite curves over each macro step (approximates the "
+                   "continuous-time closed loop)")
 
     def limit(self, cp: Coupled) -> float:
         """No stability limit of its own: the explicit h_lim is the unit of its macro steps."""
@@ -639,6 +741,7 @@ class Newton(Scheme):
 
     def plan(self, plan: CasePlan, cp: Coupled) -> None:
         derivative_vrs(cp.controller)   # refused here, before any run, when the controller has none
+        plant_derivative_vrs(cp.plant)  # or the plant
         plan.h_lim = self.limit(cp)
         max_factor = float(plan.step.get("newton_max_factor", MAX_FACTOR))
         max_h = plan.step.get("newton_max_h", MAX_H)
@@ -657,7 +760,7 @@ class Newton(Scheme):
             plan.options = {"fixed": False, "h_first": min(plan.h_lim, plan.h), "rtol": rtol, "atol": atol}
             plan.n_steps = max(1, math.ceil(plan.T / plan.h))  # at least: the policy starts small
             plan.step_note = (f"Newton, error-controlled macro steps (rtol = {rtol:g}, atol = {atol:g}; "
-                              f"step doubling), from h_lim, capped at {plan.h:.3g} s "
+                              f"ramp coupling, embedded estimate), from h_lim, capped at {plan.h:.3g} s "
                               f"(min({max_factor:g} h_lim, {cap:g} s), a safety limit)")
         plan.stride = 1
 

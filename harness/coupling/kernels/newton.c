@@ -186,26 +186,13 @@ static int ref_at(const nw_config *c, double t1, double ref1[4])
     return 0;
 }
 
-/* q_d, q_d_dot at t_mid and t1 (Reference.at2) */
-static int ref_at2(const nw_config *c, double t_mid, double t1, double ref_mid[4], double ref1[4])
-{
-    if (c->ref_cap < 2)
-        return 1;
-    c->ref[0] = t_mid;
-    c->ref[5] = t1;
-    if (ref_eval_n(c, 2) != 0)
-        return 1;
-    ref_entry(c, 0, ref_mid);
-    ref_entry(c, 1, ref1);
-    return 0;
-}
-
 enum { EV_OK = 0, EV_FMU = 1, EV_STATE = 2 };
 
-/* one evaluation of C(u): uc = the controller's u_P, out its outputs, y1 the plant's at t + H */
-static int evaluate(const nw_config *c, nw_state *s, double t, double H, const double u[2],
-                    const double y0[6], const double ref0[4], const double ref1[4], int rollback,
-                    double out[4], double y1[6])
+/* one evaluation of C(u): out the controller's outputs (u_P first), y1 the plant's at t + H, with
+ * the plant's voltage pu + pd[0..1] s + pd[2..3] s^2 / 2 over the step */
+static int evaluate(const nw_config *c, nw_state *s, double t, double H, const double pu[2],
+                    const double pd[4], const double y0[6], const double ref0[4], const double ref1[4],
+                    int rollback, double out[4], double y1[6])
 {
     double der[12], cin[8];
     if (rollback) {
@@ -213,7 +200,9 @@ static int evaluate(const nw_config *c, nw_state *s, double t, double H, const d
             return EV_STATE;
         s->rollbacks++;
     }
-    if (nw_set(&c->plant, c->vr_pu, 2, u) > 1)
+    if (nw_set(&c->plant, c->vr_pu, 2, pu) > 1)
+        return EV_FMU;
+    if (nw_set_der(&c->plant, c->vr_pder, 4, c->pder_order, pd) > 1)
         return EV_FMU;
     if (nw_step(&c->plant, t, H) > 1)
         return EV_FMU;
@@ -244,19 +233,52 @@ static int evaluate(const nw_config *c, nw_state *s, double t, double H, const d
     return EV_OK;
 }
 
+/* the plant's input derivatives of its voltage over [t, t + H] from u_t to u1: the ramp, bent by
+ * the step's second difference to damp the current loop's stiff mode (newton.py's ramp) */
+static void ramp(const nw_config *c, const nw_state *s, double t, const double u_t[2], const double u1[2],
+                 double H, double pd[4])
+{
+    int i;
+    if (!s->have_prev) {
+        pd[0] = (u1[0] - u_t[0]) / H;
+        pd[1] = (u1[1] - u_t[1]) / H;
+        pd[2] = 0.0;
+        pd[3] = 0.0;
+        return;
+    }
+    for (i = 0; i < 2; i++) {
+        const double hp = t - s->t_prev;
+        const double D1 = (u1[i] - u_t[i]) / H;
+        const double D0 = (u_t[i] - s->u_prev[i]) / hp;
+        const double kappa = 6.0 * c->damping * H * (D1 - D0);
+        pd[i] = D1 + kappa / H;
+        pd[2 + i] = -2.0 * kappa / (H * H);
+    }
+}
+
+/* the plant's voltage over [t, t + H] for the iterate u1: *pu at t and pd; u1 held in an attempt
+ * right after a rejection (a restart), else the bent ramp from u_t (newton.py's plant_input) */
+static void plant_input(const nw_config *c, const nw_state *s, double t, const double u_t[2], const double u1[2],
+                        double H, double pu[2], double pd[4])
+{
+    pu[0] = u_t[0];
+    pu[1] = u_t[1];
+    ramp(c, s, t, u_t, u1, H, pd);
+}
+
 enum { MS_REJECTED = 0, MS_ACCEPTED = 1, MS_STATE = 2 };
 
-/* Newton on r(u) = u - C(u) over [t, t + H] from the guess u_start, the plant's outputs y0 and
- * the reference ref0 at t, with the last converged Jacobian of its kind (0 full step, 1 half
- * step; Broyden-updated, refreshed by finite differences when missing or when the residual fell
- * by less than c->refresh); accepted: u, out, y1 of the converged u (both FMUs at t + H);
- * rejected: both FMUs back at t */
+/* Newton on r(u) = u - C(u) for u = u_P(t + H) over [t, t + H] from the guess u_start, the plant's
+ * voltage the ramp from u_t = u_P(t) to u, the plant's outputs y0 and the reference ref0 at t, with
+ * the last converged Jacobian of its kind (Broyden-updated, refreshed by finite differences when
+ * missing or when the residual fell by less than c->refresh); accepted: u, out, y1 of the
+ * converged u (both FMUs at t + H); rejected: both FMUs back at t */
 static int macro_step(const nw_config *c, nw_state *s, int kind, double t, double H, const double u_start[2],
-                      const double y0[6], const double ref0[4], const double ref1[4],
+                      const double u_t[2], const double y0[6], const double ref0[4], const double ref1[4],
                       double u[2], double out[4], double y1[6])
 {
     int rollback = 0, it, j, ev, valid = s->jac_valid[kind], have_step = 0;
-    double scratch_out[4], scratch_y[6], J[2][2], r_prev = -1.0, s0 = 0.0, s1 = 0.0;
+    double scratch_out[4], scratch_y[6], J[2][2], r_prev = -1.0, s0 = 0.0, s1 = 0.0, pu[2], pd[4];
     for (j = 0; j < 2; j++) {
         J[j][0] = s->jac[kind][j][0];
         J[j][1] = s->jac[kind][j][1];
@@ -269,7 +291,8 @@ static int macro_step(const nw_config *c, nw_state *s, int kind, double t, doubl
         double r[2], rn, det, st0, st1;
         int failed = 0;
         s->newton_iterations++;
-        ev = evaluate(c, s, t, H, u, y0, ref0, ref1, rollback, out, y1);
+        plant_input(c, s, t, u_t, u, H, pu, pd);
+        ev = evaluate(c, s, t, H, pu, pd, y0, ref0, ref1, rollback, out, y1);
         if (ev == EV_STATE)
             return MS_STATE;
         if (ev == EV_FMU)
@@ -302,7 +325,8 @@ static int macro_step(const nw_config *c, nw_state *s, int kind, double t, doubl
                 up[0] = u[0];
                 up[1] = u[1];
                 up[j] = up[j] + du;
-                ev = evaluate(c, s, t, H, up, y0, ref0, ref1, 1, scratch_out, scratch_y);
+                plant_input(c, s, t, u_t, up, H, pu, pd);
+                ev = evaluate(c, s, t, H, pu, pd, y0, ref0, ref1, 1, scratch_out, scratch_y);
                 if (ev == EV_STATE)
                     return MS_STATE;
                 if (ev == EV_FMU) {
@@ -420,7 +444,7 @@ static double error_norm(const nw_config *c, const nw_state *s, const double y_b
 /* the step-size controller (newton.py's StepControl.propose): 1 when accepted; *H_next */
 static int control(const nw_config *c, nw_state *s, double H, double err, double *H_next)
 {
-    double f = err == 0.0 ? c->fac_max : c->safety / sqrt(err);
+    double f = err == 0.0 ? c->fac_max : c->safety / pow(err, c->exponent);
     const int accepted = err <= 1.0;
     double Hn;
     if (!(f >= c->fac_min))
@@ -448,60 +472,92 @@ static void forget_attempt(nw_state *s)
     memcpy(s->jac_valid, s->jac_valid_attempt, sizeof s->jac_valid);
 }
 
-/* one error-controlled attempt over [t, t + H] (NewtonMaster.attempt): *err, the halves' ends
- * (u, out, y, ref) in um/om/ym/rm (t + H/2) and u1/o1/y1/r1 (t + H), both FMUs at t + H */
+/* the plant's voltage of the error estimate's companion over [t, t + H] (newton.py's
+ * companion_input): *pu at t and the derivatives pd; the parabola through the accepted point
+ * before t, u_t and u1, or u1 held when there is none */
+static void companion_input(const nw_state *s, double t, const double u_t[2], const double u1[2], double H,
+                            double pu[2], double pd[4])
+{
+    int i;
+    if (!s->have_prev) {
+        pu[0] = u1[0];
+        pu[1] = u1[1];
+        pd[0] = pd[1] = pd[2] = pd[3] = 0.0;
+        return;
+    }
+    for (i = 0; i < 2; i++) {
+        const double hp = t - s->t_prev;
+        const double D1 = (u1[i] - u_t[i]) / H;
+        const double D0 = (u_t[i] - s->u_prev[i]) / hp;
+        const double b = (D1 - D0) / (H + hp);
+        pd[i] = D1 - b * H;
+        pd[2 + i] = 2.0 * b;
+        pu[i] = u_t[i];
+    }
+}
+
+/* the companion's outputs oc with u_P replaced by one Newton step of u = C_c(u) from u1 with the
+ * ramp step's Jacobian (newton.py's consistent); unchanged without a usable one */
+static void consistent(const nw_state *s, const double u1[2], double oc[4])
+{
+    const double r0 = u1[0] - oc[0], r1 = u1[1] - oc[1];
+    double det, st0, st1;
+    if (!s->jac_valid[0])
+        return;
+    det = s->jac[0][0][0] * s->jac[0][1][1] - s->jac[0][0][1] * s->jac[0][1][0];
+    if (det == 0.0)
+        return;
+    st0 = (s->jac[0][1][1] * r0 - s->jac[0][0][1] * r1) / det;
+    st1 = (s->jac[0][0][0] * r1 - s->jac[0][1][0] * r0) / det;
+    if (!(isfinite(st0) && isfinite(st1)))
+        return;
+    oc[0] = u1[0] - st0;
+    oc[1] = u1[1] - st1;
+}
+
+/* one error-controlled attempt over [t, t + H] (NewtonMaster.attempt): the ramp step solved by
+ * Newton (its end u1, o1, y1, r1), then from t again the companion; *err the weighted difference
+ * at t + H; the FMUs at the companion's end, the ramp's end in end_plant, end_ctrl */
 static int attempt(const nw_config *c, nw_state *s, double t, double H, double *err,
-                   double um[2], double om[4], double ym[6], double rm[4],
                    double u1[2], double o1[4], double y1[6], double r1[4])
 {
     const double t1 = t + H;
-    const double t_mid = t + H / 2.0;
-    double ub[2], ob[4], yb[6], g[2];
-    int rc;
-    if (ref_at2(c, t_mid, t1, rm, r1))
+    double g[2], pu[2], pd[4], oc[4], yc[6];
+    int rc, ev;
+    if (ref_at(c, t1, r1))
         return AT_REF;
-    if (states_save(c, s, &s->attempt_plant, &s->attempt_ctrl))
-        return AT_STATE;
     memcpy(s->jac_attempt, s->jac, sizeof s->jac);
     memcpy(s->jac_valid_attempt, s->jac_valid, sizeof s->jac_valid);
-    /* the guesses: u extrapolated from the accepted point before t; the halves from the full
-     * step's u (its midpoint with u(t), and itself) */
+    /* the guess: u extrapolated from the accepted point before t */
     g[0] = s->u[0];
     g[1] = s->u[1];
     if (s->have_prev) {
         g[0] = s->u[0] + H * ((s->u[0] - s->u_prev[0]) / (t - s->t_prev));
         g[1] = s->u[1] + H * ((s->u[1] - s->u_prev[1]) / (t - s->t_prev));
     }
-    rc = macro_step(c, s, 0, t, H, g, s->y, s->ref, r1, ub, ob, yb);
+    rc = macro_step(c, s, 0, t, H, g, s->u, s->y, s->ref, r1, u1, o1, y1);
     if (rc == MS_STATE)
         return AT_STATE;
     if (rc == MS_REJECTED) {
         forget_attempt(s);
         return AT_FAILED;
     }
-    if (states_restore(c, s, s->attempt_plant, s->attempt_ctrl))
+    if (states_save(c, s, &s->end_plant, &s->end_ctrl))
+        return AT_STATE;
+    if (state_restore(c, s))
         return AT_STATE;
     s->rollbacks++;
-    g[0] = (s->u[0] + ub[0]) / 2.0;
-    g[1] = (s->u[1] + ub[1]) / 2.0;
-    rc = macro_step(c, s, 1, t, H / 2.0, g, s->y, s->ref, rm, um, om, ym);
-    if (rc == MS_STATE)
+    companion_input(s, t, s->u, u1, H, pu, pd);
+    ev = evaluate(c, s, t, H, pu, pd, s->y, s->ref, r1, 0, oc, yc);
+    if (ev == EV_STATE)
         return AT_STATE;
-    if (rc == MS_REJECTED) {
-        forget_attempt(s);
-        return AT_FAILED;
+    /* a companion the FMUs refuse gives no estimate: the step is too long */
+    if (ev == EV_FMU) {
+        *err = INFINITY;
+        return AT_DONE;
     }
-    rc = macro_step(c, s, 1, t_mid, t1 - t_mid, ub, ym, rm, r1, u1, o1, y1);
-    if (rc == MS_STATE)
-        return AT_STATE;
-    if (rc == MS_REJECTED) {
-        if (states_restore(c, s, s->attempt_plant, s->attempt_ctrl))
-            return AT_STATE;
-        s->rollbacks++;
-        forget_attempt(s);
-        return AT_FAILED;
-    }
-    *err = error_norm(c, s, yb, ob, y1, o1, r1);
+    consistent(s, u1, oc);
+    *err = error_norm(c, s, yc, oc, y1, o1, r1);
     return AT_DONE;
 }
 
@@ -557,7 +613,7 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
     while (s->t < t_stop) {
         const double t = s->t;
         const double Hs = pmin(s->H, c->T - t);
-        double err = 0.0, um[2], om[4], ym[6], rm[4], u1[2], o1[4], y1[6], r1[4], H_next;
+        double err = 0.0, u1[2], o1[4], y1[6], r1[4], H_next;
         int rc;
         if (n + 2 > cap || n >= max_steps) {
             *n_rows = n;
@@ -567,11 +623,11 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             if (ref_at(c, t + Hs, r1))
                 rc = AT_REF;
             else {
-                rc = macro_step(c, s, 0, t, Hs, s->u, s->y, s->ref, r1, u1, o1, y1);
+                rc = macro_step(c, s, 0, t, Hs, s->u, s->u, s->y, s->ref, r1, u1, o1, y1);
                 rc = rc == MS_STATE ? AT_STATE : rc == MS_REJECTED ? AT_FAILED : AT_DONE;
             }
         } else
-            rc = attempt(c, s, t, Hs, &err, um, om, ym, rm, u1, o1, y1, r1);
+            rc = attempt(c, s, t, Hs, &err, u1, o1, y1, r1);
         if (rc == AT_REF || rc == AT_STATE) {
             s->err_t = t;
             s->err_H = Hs;
@@ -592,6 +648,7 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
         }
         s->halvings = 0;
         if (!c->controlled) {
+            const double u_t[2] = {s->u[0], s->u[1]};
             if (accept(s, t, Hs, t + Hs, u1, o1, y1, r1, rows + (size_t)n * NW_COLS)) {
                 n++;
                 s->err_t = s->t;
@@ -600,6 +657,10 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
                 return s->error = NW_NON_FINITE;
             }
             n++;
+            s->have_prev = 1;
+            s->t_prev = t;
+            s->u_prev[0] = u_t[0];
+            s->u_prev[1] = u_t[1];
             s->H = pmin(2.0 * Hs, c->h_max);
             continue;
         }
@@ -608,7 +669,7 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
         s->attempts++;
         if (!control(c, s, Hs, err, &H_next)) {
             s->H = H_next;
-            if (states_restore(c, s, s->attempt_plant, s->attempt_ctrl)) {
+            if (state_restore(c, s)) {
                 s->err_t = t;
                 s->err_H = Hs;
                 *n_rows = n;
@@ -626,9 +687,16 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             continue;
         }
         s->H = H_next;
+        if (states_restore(c, s, s->end_plant, s->end_ctrl)) {
+            s->err_t = t;
+            s->err_H = Hs;
+            *n_rows = n;
+            return s->error = NW_STATE_FAILED;
+        }
+        s->rollbacks++;
         {
-            const double t_mid = t + Hs / 2.0, t1 = t + Hs;
-            if (accept(s, t, t_mid - t, t_mid, um, om, ym, rm, rows + (size_t)n * NW_COLS)) {
+            const double u_t[2] = {s->u[0], s->u[1]};
+            if (accept(s, t, Hs, t + Hs, u1, o1, y1, r1, rows + (size_t)n * NW_COLS)) {
                 n++;
                 s->err_t = s->t;
                 s->err_H = Hs;
@@ -636,20 +704,11 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
                 return s->error = NW_NON_FINITE;
             }
             n++;
-            fade(s, ym, om, rm, t, t_mid);
+            fade(s, y1, o1, r1, t, t + Hs);
             s->have_prev = 1;
-            s->t_prev = t_mid;
-            s->u_prev[0] = um[0];
-            s->u_prev[1] = um[1];
-            if (accept(s, t_mid, t1 - t_mid, t1, u1, o1, y1, r1, rows + (size_t)n * NW_COLS)) {
-                n++;
-                s->err_t = s->t;
-                s->err_H = Hs;
-                *n_rows = n;
-                return s->error = NW_NON_FINITE;
-            }
-            n++;
-            fade(s, y1, o1, r1, t_mid, t1);
+            s->t_prev = t;
+            s->u_prev[0] = u_t[0];
+            s->u_prev[1] = u_t[1];
         }
     }
     *n_rows = n;
@@ -671,17 +730,17 @@ int nw_release(const nw_config *c, nw_state *s)
             st = r;
         s->state_ctrl = NULL;
     }
-    if (s->attempt_plant != NULL) {
-        r = nw_free_state(&c->plant, &s->attempt_plant);
+    if (s->end_plant != NULL) {
+        r = nw_free_state(&c->plant, &s->end_plant);
         if (r != 0 && st == 0)
             st = r;
-        s->attempt_plant = NULL;
+        s->end_plant = NULL;
     }
-    if (s->attempt_ctrl != NULL) {
-        r = nw_free_state(&c->ctrl, &s->attempt_ctrl);
+    if (s->end_ctrl != NULL) {
+        r = nw_free_state(&c->ctrl, &s->end_ctrl);
         if (r != 0 && st == 0)
             st = r;
-        s->attempt_ctrl = NULL;
+        s->end_ctrl = NULL;
     }
     return st;
 }

@@ -1,15 +1,17 @@
 /* newton: the Newton (strong-coupling) master's loop in C (see harness/coupling/newton.py, the Python
  * reference, and harness/coupling/kernels/newton.py, the ctypes binding).
  *
- * All macro steps of a run: per macro step [t, t + H], the implicit-Euler coupling r(u) = u - C(u)
- * solved by Newton with a finite-difference Jacobian and rollback through fmi2GetFMUstate /
- * fmi2SetFMUstate, the controller's inputs q and q_d given as cubic Hermite curves through
- * fmi2SetRealInputDerivatives (orders 1-3; FMI 3.0: the FMU states of fmi3GetFMUState /
- * fmi3SetFMUState, the derivatives as inputs of their own, see nw_fmu); the step policy (error
- * control by step doubling:
- * each attempt is the macro step H and two of H/2 from the same state, accepted when the weighted
- * difference at t + H is <= 1, resized by the controller; or fixed steps: doubling up to h_max;
- * halving on a non-convergence, at most max_halvings in a row); one row (harness.results.COLUMNS) per accepted
+ * All macro steps of a run: per macro step [t, t + H], the second-order coupling r(u) = u - C(u)
+ * for u = u_P(t + H), the plant's voltage the bent ramp from u_P(t) to u (fmi2SetRealInputDerivatives
+ * orders 1-2; FMI 3.0: its derivative inputs), solved by Newton with a finite-difference Jacobian
+ * and rollback through fmi2GetFMUstate / fmi2SetFMUstate, the controller's inputs q and q_d given
+ * as cubic Hermite curves through fmi2SetRealInputDerivatives (orders 1-3; FMI 3.0: the FMU
+ * states of fmi3GetFMUState / fmi3SetFMUState, the derivatives as inputs of their own, see
+ * nw_fmu); the step policy (error control by an embedded estimate: each attempt is the ramp
+ * step and one evaluation of its companion from the same state, accepted when the weighted
+ * difference at t + H is <= 1, resized by the controller with exponent 1/3; or fixed steps:
+ * doubling up to h_max; halving on a non-convergence, at most max_halvings in a row); one row
+ * (harness.results.COLUMNS) per accepted
  * macro step; the interior peak of ||q_tilde|| and the counts. The FMUs are called through their
  * own FMI functions (the pointers of the libraries fmpy loaded), in exactly the order of the
  * Python reference, with the same scalar arithmetic (compiled without floating-point
@@ -59,25 +61,31 @@ typedef struct {
     double fd_rel;             /* Jacobian perturbation fd_rel (1 + |u_j|) */
     int max_iter, max_halvings;
     /* the reference table, rows of 5: t, q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]; the kernel writes
-     * the times of an attempt (t + H; with error control t + H/2, t + H), ref_eval the values */
+     * the time of an attempt (t + H), ref_eval the values */
     double *ref;
     long long ref_cap;
     nw_ref_eval ref_eval;
-    /* error control (step doubling; controlled 0: fixed steps, doubled after each step) */
+    /* error control (embedded estimate; controlled 0: fixed steps, doubled after each step) */
     int controlled;
     double rtol;
     double atol[8];            /* q[1..2], q_dot[1..2], I_P[1..2], u_P[1..2] */
     double safety, fac_min, fac_max;
     int max_rejections;
     long long force_reject;    /* the attempt whose error estimate is taken as infinite (-1: none) */
-    /* Jacobian reuse: a macro step starts from the last converged Jacobian of its kind (full
-     * step, half step), Broyden-updated; refreshed by finite differences when it has none or
+    /* Jacobian reuse: a macro step starts from the last converged Jacobian of its kind
+     * (only kind 0 is used), Broyden-updated; refreshed by finite differences when it has none or
      * the residual fell by less than this factor in an iteration */
     double refresh;
     /* the exponential reference of harness/system/trajectory.py (ExponentialTrajectory.point:
      * q_d = q_f + d (1 + a t) e^(-a t), q_d_dot = -d a^2 t e^(-a t), d = q_d(0) - q_f), computed
      * here with the same operations when ref_exp_a > 0: ref_eval is then not called */
     double ref_exp_a, ref_exp_qf[2], ref_exp_d[2];
+    /* plant: u_P[1], u_P[2], u_P[1], u_P[2] with orders 1, 1, 2, 2 (FMI 3.0: der_1_u_P[1],
+     * der_1_u_P[2], der_2_u_P[1], der_2_u_P[2]; pder_order unused) */
+    unsigned int vr_pder[4];
+    int pder_order[4];
+    double exponent;           /* the step law's: H SAFETY / err^exponent */
+    double damping;            /* the ramp's bend (newton.py's DAMPING) */
 } nw_config;
 
 /* nw_run's status (and nw_state.error) */
@@ -102,7 +110,7 @@ typedef struct {
     long long halvings;        /* in a row */
     void *state_plant, *state_ctrl;   /* the FMU states at the start of a macro step (fmi2GetFMUstate
                                          overwrites them in place) */
-    void *attempt_plant, *attempt_ctrl;  /* at the start of an attempt (error control) */
+    void *end_plant, *end_ctrl;  /* at the end of an attempt's ramp step (error control) */
     long long attempts, rejections_in_a_row;
     int rejected_last;
     double scale[8];           /* the signals' scales (newton.py's fade); the caller sets |x(0)| */
@@ -114,7 +122,7 @@ typedef struct {
     /* the failure (status >= 2) */
     int error, err_fmu, err_call;   /* err_fmu: 0 plant, 1 controller */
     double err_t, err_H;
-    /* the last converged Jacobians of r(u) (kind 0: a full step, 1: a half step) and whether
+    /* the last converged Jacobians of r(u) (kind 0; kind 1 unused) and whether
      * they are there; the accepted point before t (t_prev, u_prev), for the predictor */
     double jac[2][2][2];
     int jac_valid[2];

@@ -47,7 +47,9 @@ class nw_config(ctypes.Structure):
                 ("controlled", ctypes.c_int), ("rtol", ctypes.c_double), ("atol", ctypes.c_double * 8),
                 ("safety", ctypes.c_double), ("fac_min", ctypes.c_double), ("fac_max", ctypes.c_double),
                 ("max_rejections", ctypes.c_int), ("force_reject", ctypes.c_longlong), ("refresh", ctypes.c_double),
-                ("ref_exp_a", ctypes.c_double), ("ref_exp_qf", ctypes.c_double * 2), ("ref_exp_d", ctypes.c_double * 2)]
+                ("ref_exp_a", ctypes.c_double), ("ref_exp_qf", ctypes.c_double * 2), ("ref_exp_d", ctypes.c_double * 2),
+                ("vr_pder", ctypes.c_uint * 4), ("pder_order", ctypes.c_int * 4), ("exponent", ctypes.c_double),
+                ("damping", ctypes.c_double)]
 
 
 D, LL = ctypes.c_double, ctypes.c_longlong
@@ -55,8 +57,8 @@ D, LL = ctypes.c_double, ctypes.c_longlong
 
 class nw_state(ctypes.Structure):
     _fields_ = [("t", D), ("H", D), ("u", D * 2), ("y", D * 6), ("out", D * 4), ("ref", D * 4),
-                ("halvings", LL), ("state_plant", _V), ("state_ctrl", _V), ("attempt_plant", _V),
-                ("attempt_ctrl", _V), ("attempts", LL), ("rejections_in_a_row", LL), ("rejected_last", ctypes.c_int),
+                ("halvings", LL), ("state_plant", _V), ("state_ctrl", _V), ("end_plant", _V),
+                ("end_ctrl", _V), ("attempts", LL), ("rejections_in_a_row", LL), ("rejected_last", ctypes.c_int),
                 ("scale", D * 8),
                 ("plant_steps", LL), ("controller_steps", LL), ("rollbacks", LL), ("newton_iterations", LL),
                 ("macro_steps", LL), ("halvings_total", LL), ("rejections", LL), ("peak", D), ("t_peak", D),
@@ -95,11 +97,13 @@ class Kernel:
     def __init__(self, plant: Any, ctrl: Any, vrs: dict[str, list[int]], T: float, h_max: float,
                  tol: float, fd_rel: float, max_iter: int, max_halvings: int, ref_table: Any,
                  ref_eval: Any, control: dict[str, Any] | None = None, refresh: float = 0.25,
-                 exponential: tuple[float, tuple[float, float], tuple[float, float]] | None = None) -> None:
+                 exponential: tuple[float, tuple[float, float], tuple[float, float]] | None = None,
+                 damping: float = 0.0) -> None:
         """plant, ctrl: harness.system.fmu.Fmu (FMI 2.0 or 3.0); vrs: vr_pout, vr_pu, vr_cin, vr_cout,
         vr_cder (the controller's Fmu.input_derivative_vrs), der_order;
         ref_table: a C-contiguous float64 array (cap >= 2, 5); ref_eval(n) -> 0 (a REF_EVAL);
         refresh: the Jacobian is refreshed when the residual fell by less than this factor;
+        damping: the bend of the plant's ramp by the history (harness.coupling.newton.ramp);
         exponential: (a, q_f, d) of an exponential reference, computed in the kernel (ref_eval unused);
         control: the error control (rtol, atol (8), safety, fac_min, fac_max, max_rejections,
         force_reject), None for fixed steps."""
@@ -118,6 +122,7 @@ class Kernel:
         self._ref_eval = ref_eval
         c.ref_eval = ctypes.cast(ref_eval, ctypes.c_void_p).value
         c.force_reject = -1
+        c.damping = damping
         if exponential is not None:
             a, qf, d = exponential
             if not (a > 0.0):
