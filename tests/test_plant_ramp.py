@@ -196,3 +196,31 @@ def test_a_refused_step_leaves_no_derivative_behind_in_fmi3(make_fmu: Callable[.
         assert state(f).tobytes() == state(g).tobytes()
     finally:
         g.free()
+
+
+def test_fmi3_derivative_inputs_restored_with_a_state_are_passed_on(make_fmu: Callable[..., Fmu]) -> None:
+    """FMI 3.0: a state saved with non-zero derivative inputs, the inputs set to zero and a held
+    step taken, the state restored: its step is the ramp again (the core looks at the restored
+    inputs), bitwise the FMI 2.0 FMU's ramp step from the same start."""
+    if not PLANT3.is_file():
+        pytest.fail(f"{PLANT3} is missing: run ./build.sh first")
+    f = make_fmu("plant")
+    g = load(PLANT3, "plant3")
+    try:
+        start(f)
+        start(g)
+        d1, d2 = np.array([900.0, -300.0]), np.array([2e5, 1e5])
+        set_derivatives(g, d1, d2)
+        s = g.get_fmu_state()
+        set_derivatives(g, np.zeros(2), np.zeros(2))
+        g.do_step(0.0, 1e-3)
+        held = state(g)
+        g.set_fmu_state(s)
+        g.do_step(0.0, 1e-3)
+        set_derivatives(f, d1, d2)
+        f.do_step(0.0, 1e-3)
+        assert state(f).tobytes() == state(g).tobytes()
+        assert state(g).tobytes() != held.tobytes()
+        g.free_fmu_state(s)
+    finally:
+        g.free()

@@ -158,6 +158,7 @@ static void set_start_values(fmu_instance *inst) {
     inst->dirty = 1;
     inst->initialized = 0;
     inst->pass_derivatives = 1;
+    inst->derivative_inputs_set = 1;
 }
 
 /* Bring outputs up to date with the current parameters, inputs and state. */
@@ -250,6 +251,9 @@ fmu_instance *fmu_instantiate(const fmu_model_t *m, const fmu_callbacks *cb, siz
     for (int j = 0; j < FMU_N_LOG_CATEGORIES; j++) inst->log_on[j] = logging_on && j != FMU_LOGCALLS;
     inst->mode = FMU_MODE_INSTANTIATED;
     inst->fn = fn;
+    inst->derivative_vr_min = (fmu_vr)m->n_vars;
+    for (size_t k = 0; k < m->n_derivative_inputs; k++)
+        if (m->derivative_inputs[k].vr < inst->derivative_vr_min) inst->derivative_vr_min = m->derivative_inputs[k].vr;
     set_start_values(inst);
     LOG_CALL(inst, "%s(\"%s\")", fn, instance_name);
     return inst;
@@ -399,6 +403,7 @@ fmu_status fmu_set_real(fmu_instance *inst, const char *fn, const fmu_vr vr[], s
         if (inst->r[vr[i]] != value[i]) {
             inst->r[vr[i]] = value[i];
             inst->dirty = 1;
+            if (value[i] != 0.0 && vr[i] >= inst->derivative_vr_min) inst->derivative_inputs_set = 1;
             if (inst->mode == FMU_MODE_INIT) inst->initialized = 0;
         }
     }
@@ -564,6 +569,7 @@ fmu_status fmu_set_state(fmu_instance *inst, const char *fn, const void *state) 
     inst->dirty = 1; /* recompute outputs from the restored state */
     inst->initialized = s->h.initialized;
     inst->pass_derivatives = 1; /* the restored model state may hold derivatives of a refused step */
+    inst->derivative_inputs_set = 1;
     fmu_log(inst, FMU_LOGEVENTS, FMU_OK, "state restored at t = %g", inst->time);
     return FMU_OK;
 }
@@ -700,9 +706,10 @@ fmu_status fmu_do_step(fmu_instance *inst, const char *fn, double t, double h) {
         LOG_ERROR(inst, "%s: communicationStepSize %g must be finite and > 0, and t + h finite", fn, h);
         return FMU_ERROR;
     }
-    if (inst->model->n_derivative_inputs > 0) {
+    if (inst->derivative_inputs_set || inst->pass_derivatives) {
         /* A model forgets its derivatives after each step, so while every derivative input is zero
-         * there is nothing to pass (the controller's 12 hook calls were half of its step) */
+         * there is nothing to pass: the inputs are looked at only after a non-zero value was set
+         * (the controller's 12 hook calls and the look at its 12 inputs were half of its step) */
         int any = 0;
         for (size_t k = 0; k < inst->model->n_derivative_inputs; k++)
             any |= inst->r[inst->model->derivative_inputs[k].vr] != 0.0;
@@ -714,6 +721,7 @@ fmu_status fmu_do_step(fmu_instance *inst, const char *fn, double t, double h) {
             }
         }
         inst->pass_derivatives = any;
+        inst->derivative_inputs_set = any;
     }
     {
         const int rc = inst->model->do_step(inst, t, h);

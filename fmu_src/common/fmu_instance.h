@@ -155,6 +155,8 @@ struct fmu_instance {
     const char *fn;     /* the API function being executed (fmu_begin's fn): fmu_function() */
     int pass_derivatives; /* the model may still hold derivatives: pass the derivative inputs
                              before the next step even when all are zero */
+    int derivative_inputs_set; /* a derivative input may be non-zero: look at them before the next step */
+    fmu_vr derivative_vr_min;  /* the least value reference of a derivative input (n_vars: none) */
 };
 
 /* The model file defines exactly one of these. */

@@ -275,6 +275,19 @@ def dostep_ns(plan: CasePlan, h: float, n: int) -> dict[str, float]:
         cp.free()
 
 
+def controller_fmi3_over_fmi2(beta: float, work: Path, n: int, reps: int = 5) -> dict[str, Any]:
+    """The controller's fmi3DoStep against its fmi2DoStep (held inputs, h = 1e-6 s, n calls timed
+    in C per repetition), the two versions alternating in the same run: ns per call, median of
+    each, and their ratio."""
+    plans = {v: bench_plan(beta, 1, "c", work / f"fmi{v}", v) for v in (2, 3)}
+    ns: dict[int, list[float]] = {2: [], 3: []}
+    for _ in range(reps):
+        for v, plan in plans.items():
+            ns[v].append(dostep_ns(plan, 1e-6, n)["controller"])
+    med = {v: statistics.median(x) for v, x in ns.items()}
+    return {"ns_fmi2": med[2], "ns_fmi3": med[3], "ratio": med[3] / med[2], "runs_fmi2": ns[2], "runs_fmi3": ns[3]}
+
+
 def rk4_floor_ns(plan: CasePlan, n: int, work: Path) -> dict[str, Any]:
     """ns per rled_rk4 call, compiled from the plant FMU's sources/ like the FMU."""
     src = work / "plant_sources"
@@ -566,6 +579,14 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
                 f"{compute_out['controller_dostep_over_floor']:.2f}")
         else:
             log(f"  controller floor: not measured ({cfloor.get('error')})")
+        try:
+            versions = controller_fmi3_over_fmi2(beta, work, max(1, dostep_calls // 5))
+            log(f"  controller fmi3DoStep / fmi2DoStep (held inputs, alternating, median of 5): "
+                f"{versions['ns_fmi3']:.0f} / {versions['ns_fmi2']:.0f} ns = {versions['ratio']:.2f}")
+        except Exception as exc:  # noqa: BLE001
+            versions = {"error": str(exc)}
+            log(f"  controller fmi3DoStep / fmi2DoStep: not measured ({exc})")
+        compute_out["controller_fmi3_over_fmi2"] = versions
         end_to_end = run_end_to_end(paper_runs, work, only, log, fmi)
         convergence = run_convergence(work, log, fmi=fmi) if (not only or "newton_convergence" in only) else {}
         return {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
