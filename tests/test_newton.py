@@ -615,3 +615,26 @@ def test_the_bent_ramp_damps_the_current_loops_stiff_mode() -> None:
     d = newton.ramp(0.2, (3.0, -1.0), (3.5, -2.0), 0.1, (0.15, (2.0, 0.5)))
     for i, (u_t, u1) in enumerate(((3.0, 3.5), (-1.0, -2.0))):
         assert u_t + d[i] * 0.1 + d[2 + i] * 0.1 ** 2 / 2.0 == pytest.approx(u1, rel=1e-14)
+
+
+def test_a_csv_trajectory_runs_in_both_loops_bitwise(tmp_path: Path) -> None:
+    """A reference from a CSV file has no closed form: the kernel asks for it through the callback
+    (before, the base class's closed_form() failed on the missing exponential's parameters)."""
+    csv = tmp_path / "traj.csv"
+    lines = ["t,q_d[1],q_d[2],q_d_dot[1],q_d_dot[2]"]
+    for k in range(41):
+        t = 0.05 * k
+        s, ds = math.sin(math.pi * t / 2.0) ** 2, math.pi / 2.0 * math.sin(math.pi * t)
+        lines.append(f"{t!r},{60 + 25 * s!r},{-45 - 30 * s!r},{25 * ds!r},{-30 * ds!r}")
+    csv.write_text("\n".join(lines) + "\n")
+    out = {}
+    for loop in ("c", "python"):
+        sc = load_scenario(None)
+        sc.data["step"]["coupling"] = "newton"
+        sc.data["T"], sc.data["betas"] = 0.05, [4.0]
+        sc.data["cases"] = [c for c in sc.data["cases"] if c["name"] == "zero"]
+        sc.data["trajectory"] = {"type": "csv", "path": str(csv), "units": "deg"}
+        plan = planning.make_plans(sc, tmp_path / loop, paths.DEFAULT_PLANT, paths.DEFAULT_CONTROLLER, loop=loop)[0]
+        assert plan.make_trajectory().closed_form() is None
+        out[loop] = case_run.simulate(plan)
+    assert_same(out)

@@ -65,9 +65,10 @@ class Trajectory:
         qd, qdd = self.evaluate(t)
         return qd.T, qdd.T
 
-    def closed_form(self) -> tuple[float, tuple[float, float], tuple[float, float]]:
-        """(a, q_f, d = q_d(0) - q_f) as point() uses them (for a compiled copy of point())."""
-        return self.a, self._qf, self._d
+    def closed_form(self) -> tuple[float, tuple[float, float], tuple[float, float]] | None:
+        """The parameters of a closed form a compiled copy of point() can use; None: there is none
+        (point() is evaluate())."""
+        return None
 
     def point(self, t: float) -> tuple[float, float, float, float]:
         """q_d[1], q_d[2], q_d_dot[1], q_d_dot[2] at one time, as Python floats: what a master
