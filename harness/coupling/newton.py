@@ -17,7 +17,7 @@ Per macro step [t, t + H], with both FMUs' states saved at t, the unknown u = u_
   iteration: the 2x2 Jacobian of the last converged step, Broyden-updated after each iteration;
   by finite differences through rollback (perturbation 1e-3 (1 + |u_j|), 2 evaluations) when
   there is none or an iteration reduced |r| by less than REFRESH. The start: u extrapolated from
-  the last two accepted points. Converged when |r| <= NEWTON_TOL (1 + |u|). A rejected or failed
+  the last two accepted points. Converged when |r_i| <= NEWTON_TOL (1 + |u_i|) for both components. A rejected or failed
   attempt leaves none of its Jacobians behind (forget_attempt): the step redone is that of a run
   that never tried it. An FMU call failing (status > 1) or a non-finite residual or Newton step
   inside the iteration is a non-convergence; a failing fmi2GetFMUstate / fmi2SetFMUstate stops
@@ -369,7 +369,9 @@ class NewtonMaster:
                 if not (math.isfinite(r0) and math.isfinite(r1)):
                     break
                 rn = _norm2(r0, r1)
-                if rn <= NEWTON_TOL * (1.0 + _norm2(u0, u1)):
+                # each component to its own size: with the norm of both, a large u_P[1] let u_P[2]
+                # keep a residual above its error tolerance, which no shorter step removes
+                if abs(r0) <= NEWTON_TOL * (1.0 + abs(u0)) and abs(r1) <= NEWTON_TOL * (1.0 + abs(u1)):
                     self.jac[kind] = J if valid else None
                     return (u0, u1), out, y1
                 if valid and have_step and s0 * s0 + s1 * s1 > 0.0:   # Broyden: J += r s^T / (s^T s), s the last step

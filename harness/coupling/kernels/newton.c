@@ -303,7 +303,7 @@ static int macro_step(const nw_config *c, nw_state *s, int kind, double t, doubl
         if (!(isfinite(r[0]) && isfinite(r[1])))
             break;
         rn = norm2(r[0], r[1]);
-        if (rn <= c->tol * (1.0 + norm2(u[0], u[1]))) {
+        if (fabs(r[0]) <= c->tol * (1.0 + fabs(u[0])) && fabs(r[1]) <= c->tol * (1.0 + fabs(u[1]))) {
             for (j = 0; j < 2; j++) {
                 s->jac[kind][j][0] = J[j][0];
                 s->jac[kind][j][1] = J[j][1];

@@ -57,7 +57,7 @@ typedef struct {
                                   inputs der_1_q[1], der_2_q[1], ... that carry those derivatives) */
     int der_order[12];         /* 1, 2, 3, ... */
     double T, h_max;
-    double tol;                /* converged when |r| <= tol (1 + |u|) */
+    double tol;                /* converged when |r_i| <= tol (1 + |u_i|), i = 1, 2 */
     double fd_rel;             /* Jacobian perturbation fd_rel (1 + |u_j|) */
     int max_iter, max_halvings;
     /* the reference table, rows of 5: t, q_d[1], q_d[2], q_d_dot[1], q_d_dot[2]; the kernel writes
