@@ -451,7 +451,7 @@ def test_a_fixed_macro_step_from_the_first_step_on(tmp_path: Path) -> None:
     assert abs(qt(sim) - qt(grow)) <= 0.01 * np.max(sim.rows[:, 15])
 
 
-# ------------------------------------------------------------------ error control (step doubling)
+# ------------------------------------------------------------------ error control (embedded estimate)
 
 def controlled(plan: CasePlan, h_first: float | None = None, **run_options) -> case_run.Simulated:  # noqa: ANN003
     """One Newton case with the default error control (h_first: the first attempt's step)."""
@@ -638,3 +638,18 @@ def test_a_csv_trajectory_runs_in_both_loops_bitwise(tmp_path: Path) -> None:
         assert plan.make_trajectory().closed_form() is None
         out[loop] = case_run.simulate(plan)
     assert_same(out)
+
+
+def test_a_restart_after_rejections_is_the_same_in_both_loops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """RESTART_AFTER rejections in a row (here one, forced): the next attempt holds u(t + H) over a
+    step of at most RESTART_H h_lim and is accepted without the error test; both loops alike."""
+    monkeypatch.setattr(newton, "RESTART_AFTER", 1)
+    out = {}
+    for loop in ("c", "python"):
+        plan = plans(tmp_path, 0.003, [10.0], ["caption"], loop=loop, coupling="newton")[0]
+        out[loop] = controlled(plan, force_reject=30)
+        c = out[loop].summary["counts"]
+        assert c["restarts"] >= 1 and c["rejections"] >= 1
+    assert_same(out)
+    t = out["c"].rows[:, 0]
+    assert np.min(np.diff(t)) <= newton.RESTART_H * plans(tmp_path, 0.003, [10.0], ["caption"])[0].h_lim * (1 + 1e-12)

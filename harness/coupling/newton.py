@@ -99,6 +99,12 @@ RTOL = 1e-3           # default relative tolerance (step.rtol, --rtol)
 ATOL = 1e-6           # default absolute tolerance (step.atol, --atol), times ATOL_SCALE per signal
 EXPONENT = 1.0 / 3.0  # the step law's: the ramp coupling's local error grows like H^3
 DAMPING = 1.0 / 4.0   # the ramp's bend (ramp())
+# After this many rejections in a row the attempt restarts: u(t + H) held over a step of at most
+# RESTART_H h_lim (implicit Euler, which damps the current loop's stiff mode at once), accepted
+# without the error test. The ramp's error estimate sees a stiff residual left by an earlier
+# step as an error that no step longer than the loop's time constant (~h_lim) shrinks.
+RESTART_AFTER = 30
+RESTART_H = 10.0
 # per-signal absolute scales: rad for q (weighted by |q_tilde|, not |q|), rad/s, A, V
 ATOL_SCALE = (1e-2, 1e-2, 1e-1, 1e-1, 1.0, 1.0, 10.0, 10.0)
 SAFETY = 0.9          # the controller's safety factor
@@ -218,6 +224,7 @@ class Counts:
     macro_steps: int = 0
     halvings: int = 0
     rejections: int = 0   # attempts rolled back because their error estimate was above the tolerance
+    restarts: int = 0     # attempts that restarted from u(t + H) held (RESTART_AFTER)
 
 
 def hermite(y0: float, v0: float, y1: float, v1: float, H: float) -> tuple[float, float, float]:
@@ -308,6 +315,8 @@ class NewtonMaster:
         self.jac: list[list[list[float]] | None] = [None, None]   # the last converged Jacobian (kind 0)
         self.jac_attempt = list(self.jac)                         # at the start of the current attempt
         self.prev: tuple[float, tuple[float, float]] | None = None   # (t, u) accepted before the current t
+        self.restart = False   # the attempt is a restart (RESTART_AFTER)
+        self.restart_h = RESTART_H * h_limit(cp.L, cp.R, cp.gamma_I)
 
 
     # -- one evaluation of C(u) over [t, t + H] from the saved states
@@ -337,7 +346,9 @@ class NewtonMaster:
 
     def plant_input(self, t: float, u_t, u1, H: float):  # noqa: ANN001, ANN201
         """The plant's voltage over [t, t + H] for the iterate u1 (the kernel's plant_input()):
-        the bent ramp from u_t (ramp()), or u1 held in a restart (restart_input())."""
+        the bent ramp from u_t (ramp()), or u1 held in a restart (RESTART_AFTER)."""
+        if self.restart:
+            return (u1[0], u1[1]), (0.0, 0.0, 0.0, 0.0)
         return (u_t[0], u_t[1]), ramp(t, u_t, u1, H, self.prev)
 
     def macro_step(self, t: float, H: float, u, u_t, y0, ref0: Ref | None = None,  # noqa: ANN001, ANN201
@@ -428,6 +439,8 @@ class NewtonMaster:
         u1, out1, y1 = res
         self.eP.save()
         self.eC.save()
+        if self.restart:   # no error test (restart_after)
+            return 0.0, (t1, u1, out1, y1, ref1)
         self.sP.restore()
         self.sC.restore()
         self.counts.rollbacks += 1
@@ -617,6 +630,10 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
             ref1 = nm.ref.at(t + Hs)
             res = nm.macro_step(t, Hs, u, u, y, ref, ref1)
         else:
+            nm.restart = ctl.rejections_in_a_row >= RESTART_AFTER
+            if nm.restart:
+                Hs = min(Hs, nm.restart_h)
+                nm.counts.restarts += 1
             res = nm.attempt(t, Hs, u, y, M, ref, tol)
         if res is None:
             halvings += 1
@@ -674,7 +691,8 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
            "pder_order": nm.p_der_order}
     control = None if tol is None else {
         "rtol": tol.rtol, "atol": list(tol.atol), "safety": SAFETY, "fac_min": FAC_MIN, "fac_max": FAC_MAX,
-        "max_rejections": MAX_REJECTIONS, "force_reject": force_reject, "exponent": EXPONENT}
+        "max_rejections": MAX_REJECTIONS, "force_reject": force_reject, "exponent": EXPONENT,
+        "restart_after": RESTART_AFTER, "restart_h": nm.restart_h}
     closed = getattr(nm.ref.traj, "closed_form", None)
     k = nk.Kernel(nm.P, nm.C, vrs, T, h_max, NEWTON_TOL, FD_REL, MAX_ITER, MAX_HALVINGS, nm.ref.table, cb,
                   control, REFRESH, exponential=closed() if closed is not None and EXPONENTIAL_IN_C else None,
@@ -718,7 +736,7 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
     feed.rows(pending, final=True)
     counts = Counts(plant_steps=st.plant_steps, controller_steps=st.controller_steps, rollbacks=st.rollbacks,
                     newton_iterations=st.newton_iterations, macro_steps=st.macro_steps,
-                    halvings=st.halvings_total, rejections=st.rejections)
+                    halvings=st.halvings_total, rejections=st.rejections, restarts=st.restarts)
     return (st.peak, st.t_peak), counts
 
 

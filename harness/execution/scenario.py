@@ -29,7 +29,7 @@ mapping with these keys (all optional; a missing key takes the value shown, the 
                   "newton_max_factor": 1e6, "newton_max_h": 0.05, "rtol": 1e-3, "atol": 1e-6}
                  coupling: "gauss-seidel" (explicit, the default), "jacobi" (libcosim's scheme) or
                  "newton" (strong coupling, harness/coupling/newton.py: error-controlled macro
-                 steps, the local error of q, q_dot, I_P, u_P estimated by step doubling and kept
+                 steps, the local error of q, q_dot, I_P, u_P estimated by an embedded companion and kept
                  below rtol |x| + atol scale_x (rtol, atol in (0, 1); scale_x per signal, see
                  newton.ATOL_SCALE); the macro step is capped at min(newton_max_factor h_lim,
                  newton_max_h s), a safety limit no accuracy depends on; newton_max_h null: no cap);

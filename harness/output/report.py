@@ -90,7 +90,7 @@ def tolerance_lines(results: Results) -> list[str]:
         tol = c.extra.get("tolerance")
         if tol and tol not in seen:
             seen.append(tol)
-    return [f"- Error control (Newton macro steps, step doubling): rtol = {t['rtol']:g}, atol = {t['atol']:g} "
+    return [f"- Error control (Newton macro steps, ramp coupling, embedded estimate): rtol = {t['rtol']:g}, atol = {t['atol']:g} "
             f"(absolute tolerance per signal: " + ", ".join(f"{k} {v:.3g}" for k, v in t["atol_signals"].items())
             + "); each macro step's local error on q, q_dot, I_P, u_P kept below rtol x scale + atol "
               "(harness/coupling/newton.py)." for t in seen]

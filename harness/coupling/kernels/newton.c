@@ -261,6 +261,12 @@ static void ramp(const nw_config *c, const nw_state *s, double t, const double u
 static void plant_input(const nw_config *c, const nw_state *s, double t, const double u_t[2], const double u1[2],
                         double H, double pu[2], double pd[4])
 {
+    if (s->restart) {
+        pu[0] = u1[0];
+        pu[1] = u1[1];
+        pd[0] = pd[1] = pd[2] = pd[3] = 0.0;
+        return;
+    }
     pu[0] = u_t[0];
     pu[1] = u_t[1];
     ramp(c, s, t, u_t, u1, H, pd);
@@ -544,6 +550,10 @@ static int attempt(const nw_config *c, nw_state *s, double t, double H, double *
     }
     if (states_save(c, s, &s->end_plant, &s->end_ctrl))
         return AT_STATE;
+    if (s->restart) { /* no error test */
+        *err = 0.0;
+        return AT_DONE;
+    }
     if (state_restore(c, s))
         return AT_STATE;
     s->rollbacks++;
@@ -612,7 +622,7 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
     }
     while (s->t < t_stop) {
         const double t = s->t;
-        const double Hs = pmin(s->H, c->T - t);
+        double Hs = pmin(s->H, c->T - t);
         double err = 0.0, u1[2], o1[4], y1[6], r1[4], H_next;
         int rc;
         if (n + 2 > cap || n >= max_steps) {
@@ -626,8 +636,14 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
                 rc = macro_step(c, s, 0, t, Hs, s->u, s->u, s->y, s->ref, r1, u1, o1, y1);
                 rc = rc == MS_STATE ? AT_STATE : rc == MS_REJECTED ? AT_FAILED : AT_DONE;
             }
-        } else
+        } else {
+            s->restart = s->rejections_in_a_row >= c->restart_after;
+            if (s->restart) {
+                Hs = pmin(Hs, c->restart_h);
+                s->restarts++;
+            }
             rc = attempt(c, s, t, Hs, &err, u1, o1, y1, r1);
+        }
         if (rc == AT_REF || rc == AT_STATE) {
             s->err_t = t;
             s->err_H = Hs;

@@ -86,6 +86,8 @@ typedef struct {
     int pder_order[4];
     double exponent;           /* the step law's: H SAFETY / err^exponent */
     double damping;            /* the ramp's bend (newton.py's DAMPING) */
+    int restart_after;         /* rejections in a row before a restart (newton.py's RESTART_AFTER) */
+    double restart_h;          /* a restart's longest step (s) */
 } nw_config;
 
 /* nw_run's status (and nw_state.error) */
@@ -130,6 +132,8 @@ typedef struct {
     int jac_valid_attempt[2];      /* attempt leaves nothing behind */
     int have_prev;
     double t_prev, u_prev[2];
+    int restart;               /* the current attempt restarts: u(t + H) held, no error test */
+    long long restarts;
 } nw_state;
 
 /* Continue the run: accepted macro steps as rows of 16 doubles (harness.results.COLUMNS) into

@@ -49,7 +49,7 @@ class nw_config(ctypes.Structure):
                 ("max_rejections", ctypes.c_int), ("force_reject", ctypes.c_longlong), ("refresh", ctypes.c_double),
                 ("ref_exp_a", ctypes.c_double), ("ref_exp_qf", ctypes.c_double * 2), ("ref_exp_d", ctypes.c_double * 2),
                 ("vr_pder", ctypes.c_uint * 4), ("pder_order", ctypes.c_int * 4), ("exponent", ctypes.c_double),
-                ("damping", ctypes.c_double)]
+                ("damping", ctypes.c_double), ("restart_after", ctypes.c_int), ("restart_h", ctypes.c_double)]
 
 
 D, LL = ctypes.c_double, ctypes.c_longlong
@@ -65,7 +65,8 @@ class nw_state(ctypes.Structure):
                 ("error", ctypes.c_int), ("err_fmu", ctypes.c_int), ("err_call", ctypes.c_int),
                 ("err_t", D), ("err_H", D), ("jac", D * 8), ("jac_valid", ctypes.c_int * 2),
                 ("jac_attempt", D * 8), ("jac_valid_attempt", ctypes.c_int * 2),
-                ("have_prev", ctypes.c_int), ("t_prev", D), ("u_prev", D * 2)]
+                ("have_prev", ctypes.c_int), ("t_prev", D), ("u_prev", D * 2), ("restart", ctypes.c_int),
+                ("restarts", LL)]
 
 
 ROLES = ("get", "set", "step", "get_state", "set_state", "free_state")   # harness.system.fmu.FMI_FUNCTIONS
