@@ -46,8 +46,12 @@ accuracy depends on. FAC_MAX is 1.5, not 2: a step that doubles excites the stif
 than the bend damps at that ratio (measured at beta = 10, case stated: u_P 0.98 % off the
 monolithic solution with 2, 0.10 % with 1.5, at about the same cost). A step whose Newton
 iteration does not converge in MAX_ITER iterations is rolled back and halved, at most
-MAX_HALVINGS times in a row; more than MAX_REJECTIONS error-test failures in a row stop the run
-with a clear error. Fixed steps (step.h): every macro step h from the first one on, the same
+MAX_HALVINGS times in a row. After RESTART_AFTER error-test failures in a row the attempt
+restarts: u(t + H) held (implicit Euler, which damps the current loop's stiff mode at once) over
+at most RESTART_H h_lim, accepted without the error test (a stiff residual left by an earlier
+step looks to the estimate like an error that no step longer than ~h_lim shrinks: measured, 2 of
+2,000 campaign runs at beta = 10 stopped there); more than MAX_REJECTIONS error-test failures in
+a row stop the run with a clear error. Fixed steps (step.h): every macro step h from the first one on, the same
 coupling, halved on non-convergence and doubled back, no error control.
 
 What it models: the explicit master is a digital implementation sampled at 1/h; this one
