@@ -65,11 +65,14 @@ def _diverged_at(tmp_path: Path, scheme: str) -> float:
 
 def test_a_late_runaway_is_caught_by_every_scheme_at_the_same_time(tmp_path: Path) -> None:
     """q[1] follows q_d[1] (60 -> 80 deg) across 1.2 rad at about 0.64 s: every scheme stops at its
-    first row past it. They model the loop differently (Jacobi's controller answers a step late,
-    Newton's macro steps reach 3 ms), so their crossings differ by about a millisecond, not more."""
+    first row past it. The explicit ones model the loop differently (Jacobi's controller answers a
+    step late), so their crossings differ by about a millisecond, not more; Newton's rows are its
+    macro steps, tens of ms there, so it stops at most one macro step (the cap, plan.h) after."""
     t = {s: _diverged_at(tmp_path, s) for s in SCHEMES}
     assert 0.5 < t["gauss-seidel"] < 1.0
-    assert max(t.values()) - min(t.values()) < 5e-3, t
+    assert abs(t["jacobi"] - t["gauss-seidel"]) < 5e-3, t
+    cap = _plan(tmp_path, "newton", T=1.0).h
+    assert t["gauss-seidel"] - 5e-3 < t["newton"] <= t["gauss-seidel"] + cap, t
 
 
 @pytest.mark.parametrize("scheme", SCHEMES)

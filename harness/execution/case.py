@@ -74,7 +74,7 @@ def simulate(plan: CasePlan, progress: Callable[[float], None] | None = None,
         "u_bar": cp.u_hold, "I_P0": [cp.y0["I_P[1]"], cp.y0["I_P[2]"]], "tau_dist": plan.tau_dist,
         "trajectory": plan.trajectory_description, "extrema": seen["extrema"],
         "runaway_limits": cp.runaway_limits(plan.divergence), "warnings": warnings[:50],
-        "h_first": ran["h_first"], "h_max": ran["h_max"], "counts": {"rejections": 0, **ran["counts"]},
+        "h_first": ran["h_first"], "h_max": ran["h_max"], "counts": {"rejections": 0, "restarts": 0, **ran["counts"]},
         "tolerance": ran.get("tolerance"),   # an error-controlled scheme's tolerance (else None)
     }
     return Simulated(summary, rows)
