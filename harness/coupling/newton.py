@@ -108,6 +108,11 @@ DAMPING = 1.0 / 4.0   # the ramp's bend (ramp())
 # without the error test. The ramp's error estimate sees a stiff residual left by an earlier
 # step as an error that no step longer than the loop's time constant (~h_lim) shrinks.
 RESTART_AFTER = 30
+# The step after an accepted one ending at t is at most LOG_STEP t: at least ln 10 / ln 1.25 = 10
+# rows per decade of time, so the figures' log time axes draw the first milliseconds' transients
+# as curves (the error control alone lets the step grow by FAC_MAX per step there: 5.7 per
+# decade, corners in the plot); it binds only early, where the steps are short and cheap.
+LOG_STEP = 0.25
 RESTART_H = 10.0
 # per-signal absolute scales: rad for q (weighted by |q_tilde|, not |q|), rad/s, A, V
 ATOL_SCALE = (1e-2, 1e-2, 1e-1, 1e-1, 1.0, 1.0, 10.0, 10.0)
@@ -668,6 +673,8 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
             continue
         nm.accept_attempt()
         t1, u1, out1, y1, ref1 = b
+        if H > LOG_STEP * t1:   # rows dense enough on a log time axis
+            H = LOG_STEP * t1
         accept(t, t1 - t, y, ref, t1, u1, out1, y1, ref1)
         M = fade(M, y1, out1, ref1, t, t1)
         nm.prev = (t, u)
@@ -696,7 +703,7 @@ def _run_c(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: list[flo
     control = None if tol is None else {
         "rtol": tol.rtol, "atol": list(tol.atol), "safety": SAFETY, "fac_min": FAC_MIN, "fac_max": FAC_MAX,
         "max_rejections": MAX_REJECTIONS, "force_reject": force_reject, "exponent": EXPONENT,
-        "restart_after": RESTART_AFTER, "restart_h": nm.restart_h}
+        "restart_after": RESTART_AFTER, "restart_h": nm.restart_h, "log_step": LOG_STEP}
     closed = getattr(nm.ref.traj, "closed_form", None)
     k = nk.Kernel(nm.P, nm.C, vrs, T, h_max, NEWTON_TOL, FD_REL, MAX_ITER, MAX_HALVINGS, nm.ref.table, cb,
                   control, REFRESH, exponential=closed() if closed is not None and EXPONENTIAL_IN_C else None,

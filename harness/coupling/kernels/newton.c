@@ -703,6 +703,8 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             continue;
         }
         s->H = H_next;
+        if (s->H > c->log_step * (t + Hs)) /* rows dense enough on a log time axis */
+            s->H = c->log_step * (t + Hs);
         if (states_restore(c, s, s->end_plant, s->end_ctrl)) {
             s->err_t = t;
             s->err_H = Hs;

@@ -88,6 +88,7 @@ typedef struct {
     double damping;            /* the ramp's bend (newton.py's DAMPING) */
     int restart_after;         /* rejections in a row before a restart (newton.py's RESTART_AFTER) */
     double restart_h;          /* a restart's longest step (s) */
+    double log_step;           /* the step after an accepted one ending at t1 is at most log_step t1 */
 } nw_config;
 
 /* nw_run's status (and nw_state.error) */

@@ -49,7 +49,8 @@ class nw_config(ctypes.Structure):
                 ("max_rejections", ctypes.c_int), ("force_reject", ctypes.c_longlong), ("refresh", ctypes.c_double),
                 ("ref_exp_a", ctypes.c_double), ("ref_exp_qf", ctypes.c_double * 2), ("ref_exp_d", ctypes.c_double * 2),
                 ("vr_pder", ctypes.c_uint * 4), ("pder_order", ctypes.c_int * 4), ("exponent", ctypes.c_double),
-                ("damping", ctypes.c_double), ("restart_after", ctypes.c_int), ("restart_h", ctypes.c_double)]
+                ("damping", ctypes.c_double), ("restart_after", ctypes.c_int), ("restart_h", ctypes.c_double),
+                ("log_step", ctypes.c_double)]
 
 
 D, LL = ctypes.c_double, ctypes.c_longlong
