@@ -115,7 +115,7 @@ RESTART_AFTER = 30
 LOG_STEP = 0.25
 RESTART_H = 10.0
 # per-signal absolute scales: rad for q (weighted by |q_tilde|, not |q|), rad/s, A, V
-ATOL_SCALE = (1e-2, 1e-2, 1e-1, 1e-1, 1.0, 1.0, 10.0, 10.0)
+ATOL_SCALE = (1e-3, 1e-3, 1e-1, 1e-1, 1.0, 1.0, 10.0, 10.0)
 SAFETY = 0.9          # the controller's safety factor
 FAC_MIN = 0.2         # the step shrinks at most by this factor at a time
 FAC_MAX = 1.5         # and grows at most by this one (1 right after a rejection)
