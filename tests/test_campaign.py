@@ -134,7 +134,7 @@ def wait_for_runs(out: Path, n: int, proc: subprocess.Popen, timeout: float = 18
     while len(store.finished(out)) < n:
         assert proc.poll() is None, "the campaign ended before it could be killed"
         assert time.monotonic() - t0 < timeout, "no runs appeared"
-        time.sleep(0.05)
+        time.sleep(0.005)   # runs take a few ms each: a coarse poll can miss the window to kill in
 
 
 def test_killed_campaign_resumes_to_the_same_samples_csv(reference, tmp_path):
