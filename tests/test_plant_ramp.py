@@ -176,6 +176,20 @@ def test_other_inputs_and_orders_are_refused(make_fmu: Callable[..., Fmu], name:
     assert_logged(f, name)
 
 
+def test_derivatives_are_refused_under_a_voltage_limit(make_fmu: Callable[..., Fmu]) -> None:
+    """With u_max > 0 the armature sees the clamped voltage, which a polynomial over the step would
+    cross unseen: a non-zero derivative is refused with a logged reason, a zero one (held) is not."""
+    f = make_fmu("plant")
+    f.setup_experiment(0.0)
+    f.enter_initialization_mode()
+    f.set({"u_max": 48.0})
+    f.exit_initialization_mode()
+    f.set_input_derivatives(["u_P[1]"], [1], [0.0])
+    with pytest.raises(FMICallException):
+        f.set_input_derivatives(["u_P[1]"], [1], [10.0])
+    assert_logged(f, "voltage limit")
+
+
 def test_a_refused_step_leaves_no_derivative_behind_in_fmi3(make_fmu: Callable[..., Fmu]) -> None:
     """FMI 3.0: derivative inputs set, the step refused (too many sub-steps), the inputs set back to
     zero: the next step is held, bitwise the FMI 2.0 FMU's held step (the core passes the zeros on
