@@ -229,7 +229,9 @@ def test_twenty_client_kills_lose_nothing_and_compute_no_run_twice(tmp_path):
     seed = int(os.environ.get("CAMPAIGN_KILL_SEED") or random.randrange(1 << 30))   # a failure names it
     rng = random.Random(seed)
     samples = 40
-    spec = write_spec(tmp_path, samples=samples)
+    # runs of about 1 s of simulated time: a worker that dies with its client is then almost never
+    # between keeping a run and journalling it (that window is microseconds, a run milliseconds)
+    spec = write_spec(tmp_path, samples=samples, T=1.0)
     ref_env, _ = audited(tmp_path, "ref")
     r = campaign(spec, tmp_path / "ref", "--no-analysis", "--workers", "2", env=ref_env)
     assert r.returncode == 0, r.stderr

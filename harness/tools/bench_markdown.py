@@ -59,6 +59,10 @@ def table_rows(res: dict[str, Any]) -> list[tuple[str, str, str, str]]:
         rows.append((f"controller fmi{fmi}DoStep at h = 1 us", f"{comp['ns_per_controller_dostep']:.3g} ns",
                      f"its arithmetic alone: {ctrl_floor:.3g} ns" if ctrl_floor else "-",
                      _ratio(comp["ns_per_controller_dostep"], ctrl_floor)))
+    versions = comp.get("controller_fmi3_over_fmi2", {})
+    if "ratio" in versions:
+        rows.append(("controller fmi3DoStep at h = 1 us (FMI 3.0)", f"{versions['ns_fmi3']:.3g} ns",
+                     f"its fmi2DoStep (FMI 2.0), alternating: {versions['ns_fmi2']:.3g} ns", f"{versions['ratio']:.3g}x"))
     e2e = res.get("end_to_end", {})
     ex, nw = e2e.get("paper_explicit", {}), e2e.get("paper_newton", {})
     for key, label in (("paper_explicit", "`harness paper`, explicit Gauss-Seidel"),
