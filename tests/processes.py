@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import subprocess
+import time
+from pathlib import Path
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:
@@ -16,3 +18,11 @@ def stop_all(procs: list[subprocess.Popen]) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait(timeout=10)
+
+
+def wait_for_file(path: Path, what: str, timeout: float = 60.0) -> None:
+    """Until a started process has written path (a scheduler its scheduler file)."""
+    t0 = time.monotonic()
+    while not path.is_file():
+        assert time.monotonic() - t0 < timeout, f"{what} did not start"
+        time.sleep(0.1)

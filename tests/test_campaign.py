@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from processes import stop_all
+from processes import stop_all, wait_for_file
 
 import figures
 import markdown
@@ -317,10 +317,7 @@ def dask_cluster(tmp_path):
 
     try:
         start("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", str(sfile))
-        t0 = time.monotonic()
-        while not sfile.is_file():
-            assert time.monotonic() - t0 < 60, "the scheduler did not start"
-            time.sleep(0.1)
+        wait_for_file(sfile, "the scheduler")
         workers = [start("worker", "--scheduler-file", str(sfile), "--nworkers", "1", "--nthreads", "1",
                          "--no-nanny", "--host", "127.0.0.1", "--no-dashboard") for _ in range(2)]
         from distributed import Client
@@ -413,10 +410,7 @@ def tls_cluster(tmp_path):
     try:
         start("scheduler", "--protocol", "tls", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
               "--scheduler-file", str(sfile), *tls)
-        t0 = time.monotonic()
-        while not sfile.is_file():
-            assert time.monotonic() - t0 < 60, "the TLS scheduler did not start"
-            time.sleep(0.1)
+        wait_for_file(sfile, "the TLS scheduler")
         address = json.loads(sfile.read_text())["address"]
         assert address.startswith("tls://127.0.0.1:"), address
         for _ in range(2):

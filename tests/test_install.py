@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from processes import stop_all
+from processes import stop_all, wait_for_file
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -102,10 +102,7 @@ def test_a_dask_worker_of_the_venv_runs_campaign_tasks_without_pythonpath(instal
     spec.write_text(r.stdout)
     try:
         start("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", str(sfile))
-        t0 = time.monotonic()
-        while not sfile.is_file():
-            assert time.monotonic() - t0 < 60, "the scheduler did not start"
-            time.sleep(0.1)
+        wait_for_file(sfile, "the scheduler")
         start("worker", "--scheduler-file", str(sfile), "--nworkers", "1", "--nthreads", "1", "--no-nanny",
               "--host", "127.0.0.1", "--no-dashboard")
         r = subprocess.run([str(py.parent / "rled-harness"), "campaign", str(spec), "-o", "camp", "--scheduler",

@@ -114,8 +114,8 @@ def test_bad_input_still_writes_a_valid_file_with_the_error(tmp_path):
     assert len(errs) == 1 and "none.fmu" in errs[0].result[0].message
 
 
-def test_ctrl_c_leaves_a_valid_file(tmp_path):
-    out = tmp_path / "int.xml"
+def paper_under_way(tmp_path: Path, out: Path) -> subprocess.Popen:
+    """A short paper run with --junit out, returned once its sweep has run for a second."""
     p = subprocess.Popen([sys.executable, "-m", "harness", "paper", "--T", "3", *SHORT, "-o", str(tmp_path / "o"),
                           "--junit", str(out)], cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, start_new_session=True)
@@ -124,6 +124,18 @@ def test_ctrl_c_leaves_a_valid_file(tmp_path):
         while "steps =" not in p.stdout.readline():  # the plan is printed: the sweep starts
             assert p.poll() is None, p.stderr.read() if p.stderr else ""
         time.sleep(1.0)
+    except BaseException:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        raise
+    return p
+
+
+def test_ctrl_c_leaves_a_valid_file(tmp_path):
+    out = tmp_path / "int.xml"
+    p = paper_under_way(tmp_path, out)
+    try:
         os.killpg(p.pid, signal.SIGINT)
         _, err = p.communicate(timeout=60)
     finally:
@@ -256,14 +268,8 @@ def test_sigterm_stops_like_ctrl_c_and_leaves_a_valid_file(tmp_path):
     """A CI job cancelled or timed out: SIGTERM to the command (and its workers, as a runner
     sends it to the process group) leaves the JUnit file and exits as Ctrl-C does."""
     out = tmp_path / "term.xml"
-    p = subprocess.Popen([sys.executable, "-m", "harness", "paper", "--T", "3", *SHORT, "-o", str(tmp_path / "o"),
-                          "--junit", str(out)], cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)
+    p = paper_under_way(tmp_path, out)
     try:
-        assert p.stdout is not None
-        while "steps =" not in p.stdout.readline():
-            assert p.poll() is None, p.stderr.read() if p.stderr else ""
-        time.sleep(1.0)
         t0 = time.monotonic()
         os.killpg(p.pid, signal.SIGTERM)
         _, err = p.communicate(timeout=60)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -31,7 +31,6 @@ DV = np.array([5.0, -3.0])   # on top of u_hold
 # steps of one sub-step, of a few, of many (h_substep is 2.6e-4 s for the paper's arm)
 STEPS = (1e-6, 3.7e-5, 2.6e-4, 1.1e-3, 7.3e-3)
 ROOT = Path(__file__).resolve().parents[1]
-PLANT3 = ROOT / "dist" / "rled_plant_fmi3.fmu"
 
 
 def start(f: Fmu) -> np.ndarray:
@@ -42,6 +41,19 @@ def start(f: Fmu) -> np.ndarray:
     f.set(dict(zip(U, u)))
     f.exit_initialization_mode()
     return u
+
+
+@pytest.fixture
+def fmi2_and_fmi3(make_fmu: Callable[..., Fmu], plant3_path: Path) -> Iterator[tuple[Fmu, Fmu]]:
+    """The FMI 2.0 and the FMI 3.0 plant, both started by start()."""
+    f = make_fmu("plant")
+    g = load(plant3_path, "plant3")
+    try:
+        start(f)
+        start(g)
+        yield f, g
+    finally:
+        g.free()
 
 
 def set_derivatives(f: Fmu, d1: np.ndarray, d2: np.ndarray) -> None:
@@ -105,28 +117,20 @@ def test_the_polynomial_step_is_the_python_loop_bitwise(make_fmu: Callable[..., 
         assert state(f).tobytes() == x.tobytes(), f"h = {h}"
 
 
-def test_the_fmi3_derivative_inputs_step_as_fmi2_derivatives_bitwise(make_fmu: Callable[..., Fmu]) -> None:
-    if not PLANT3.is_file():
-        pytest.fail(f"{PLANT3} is missing: run ./build.sh first")
-    f = make_fmu("plant")
-    g = load(PLANT3, "plant3")
-    try:
-        start(f)
-        start(g)
-        rng = np.random.default_rng(3)
-        t = 0.0
-        for k, h in enumerate(STEPS * 2):
-            d1, d2 = rng.uniform(-2e3, 2e3, 2), rng.uniform(-1e6, 1e6, 2)
-            if k % 3 == 2:   # held steps in between: FMI 3.0's inputs set to zero again
-                d1, d2 = np.zeros(2), np.zeros(2)
-            set_derivatives(f, d1, d2)
-            set_derivatives(g, d1, d2)
-            f.do_step(t, h)
-            g.do_step(t, h)
-            t += h
-            assert state(f).tobytes() == state(g).tobytes()
-    finally:
-        g.free()
+def test_the_fmi3_derivative_inputs_step_as_fmi2_derivatives_bitwise(fmi2_and_fmi3: tuple[Fmu, Fmu]) -> None:
+    f, g = fmi2_and_fmi3
+    rng = np.random.default_rng(3)
+    t = 0.0
+    for k, h in enumerate(STEPS * 2):
+        d1, d2 = rng.uniform(-2e3, 2e3, 2), rng.uniform(-1e6, 1e6, 2)
+        if k % 3 == 2:   # held steps in between: FMI 3.0's inputs set to zero again
+            d1, d2 = np.zeros(2), np.zeros(2)
+        set_derivatives(f, d1, d2)
+        set_derivatives(g, d1, d2)
+        f.do_step(t, h)
+        g.do_step(t, h)
+        t += h
+        assert state(f).tobytes() == state(g).tobytes()
 
 
 def test_a_ramp_is_integrated_as_accurately_as_a_held_input(make_fmu: Callable[..., Fmu]) -> None:
@@ -190,51 +194,35 @@ def test_derivatives_are_refused_under_a_voltage_limit(make_fmu: Callable[..., F
     assert_logged(f, "voltage limit")
 
 
-def test_a_refused_step_leaves_no_derivative_behind_in_fmi3(make_fmu: Callable[..., Fmu]) -> None:
+def test_a_refused_step_leaves_no_derivative_behind_in_fmi3(fmi2_and_fmi3: tuple[Fmu, Fmu]) -> None:
     """FMI 3.0: derivative inputs set, the step refused (too many sub-steps), the inputs set back to
     zero: the next step is held, bitwise the FMI 2.0 FMU's held step (the core passes the zeros on
     although it skips derivative inputs that stay zero)."""
-    if not PLANT3.is_file():
-        pytest.fail(f"{PLANT3} is missing: run ./build.sh first")
-    f = make_fmu("plant")
-    g = load(PLANT3, "plant3")
-    try:
-        start(f)
-        start(g)
-        set_derivatives(g, np.array([900.0, -300.0]), np.array([2e5, 1e5]))
-        with pytest.raises(FMICallException):
-            g.do_step(0.0, 5e3)    # more than 10^7 sub-steps: refused before any work
-        set_derivatives(g, np.zeros(2), np.zeros(2))
-        g.do_step(0.0, 1e-3)
-        f.do_step(0.0, 1e-3)
-        assert state(f).tobytes() == state(g).tobytes()
-    finally:
-        g.free()
+    f, g = fmi2_and_fmi3
+    set_derivatives(g, np.array([900.0, -300.0]), np.array([2e5, 1e5]))
+    with pytest.raises(FMICallException):
+        g.do_step(0.0, 5e3)    # more than 10^7 sub-steps: refused before any work
+    set_derivatives(g, np.zeros(2), np.zeros(2))
+    g.do_step(0.0, 1e-3)
+    f.do_step(0.0, 1e-3)
+    assert state(f).tobytes() == state(g).tobytes()
 
 
-def test_fmi3_derivative_inputs_restored_with_a_state_are_passed_on(make_fmu: Callable[..., Fmu]) -> None:
+def test_fmi3_derivative_inputs_restored_with_a_state_are_passed_on(fmi2_and_fmi3: tuple[Fmu, Fmu]) -> None:
     """FMI 3.0: a state saved with non-zero derivative inputs, the inputs set to zero and a held
     step taken, the state restored: its step is the ramp again (the core looks at the restored
     inputs), bitwise the FMI 2.0 FMU's ramp step from the same start."""
-    if not PLANT3.is_file():
-        pytest.fail(f"{PLANT3} is missing: run ./build.sh first")
-    f = make_fmu("plant")
-    g = load(PLANT3, "plant3")
-    try:
-        start(f)
-        start(g)
-        d1, d2 = np.array([900.0, -300.0]), np.array([2e5, 1e5])
-        set_derivatives(g, d1, d2)
-        s = g.get_fmu_state()
-        set_derivatives(g, np.zeros(2), np.zeros(2))
-        g.do_step(0.0, 1e-3)
-        held = state(g)
-        g.set_fmu_state(s)
-        g.do_step(0.0, 1e-3)
-        set_derivatives(f, d1, d2)
-        f.do_step(0.0, 1e-3)
-        assert state(f).tobytes() == state(g).tobytes()
-        assert state(g).tobytes() != held.tobytes()
-        g.free_fmu_state(s)
-    finally:
-        g.free()
+    f, g = fmi2_and_fmi3
+    d1, d2 = np.array([900.0, -300.0]), np.array([2e5, 1e5])
+    set_derivatives(g, d1, d2)
+    s = g.get_fmu_state()
+    set_derivatives(g, np.zeros(2), np.zeros(2))
+    g.do_step(0.0, 1e-3)
+    held = state(g)
+    g.set_fmu_state(s)
+    g.do_step(0.0, 1e-3)
+    set_derivatives(f, d1, d2)
+    f.do_step(0.0, 1e-3)
+    assert state(f).tobytes() == state(g).tobytes()
+    assert state(g).tobytes() != held.tobytes()
+    g.free_fmu_state(s)
