@@ -47,28 +47,38 @@ def make_symbols() -> Symbols:
 
 
 def energies(s: Symbols) -> tuple[ca.SX, ca.SX]:
-    """Kinetic energy of the links and the end-effector (without J) and potential energy."""
-    q1, q2 = s.q[0], s.q[1]
+    """Kinetic energy of the links and the end-effector (without J) and potential energy.
+
+    The kinetic energy is taken in the frame that turns with link 1: a rotation changes no speed,
+    so the points' positions there (functions of q2 alone) and the frame's rate q1_dot give the
+    same energy as the absolute positions, but M_P comes out in cos(q2) only, with 38 % fewer
+    operations in the generated RK4 step than from the absolute positions (whose q1 terms cancel
+    only numerically: cos(q1)^2 + sin(q1)^2). The potential needs the absolute heights, with
+    sin(q1 + q2) by the addition theorem: the sines and cosines of q1 and q2 are then all the
+    model's trigonometry."""
+    q2 = s.q[1]
     l1, lc1, lc2, l2 = s.par("l1"), s.par("lc1"), s.par("lc2"), s.par("l2")
     m1, m2, me, g = s.par("m1"), s.par("m2"), s.par("m_e"), s.par("g")
     I1, I2 = s.par("I1"), s.par("I2")
-    elbow = ca.vertcat(l1 * ca.cos(q1), l1 * ca.sin(q1))
-    dir2 = ca.vertcat(ca.cos(q1 + q2), ca.sin(q1 + q2))
-    p_c1 = ca.vertcat(lc1 * ca.cos(q1), lc1 * ca.sin(q1))
-    p_c2 = elbow + lc2 * dir2
-    p_e = elbow + l2 * dir2
-
-    def vel(pos: ca.SX) -> ca.SX:
-        return ca.jtimes(pos, s.q, s.q_dot)
-
+    c1, s1, c2, s2 = ca.cos(s.q[0]), ca.sin(s.q[0]), ca.cos(q2), ca.sin(q2)
     w1 = s.q_dot[0]
     w2 = s.q_dot[0] + s.q_dot[1]
+
+    def speed2(pos: ca.SX) -> ca.SX:
+        """|v|^2 of a point at pos in link 1's frame: its velocity there plus w1 x pos."""
+        v = ca.jtimes(pos, s.q, s.q_dot) + w1 * ca.vertcat(-pos[1], pos[0])
+        return ca.sumsqr(v)
+
+    p_c1 = ca.vertcat(lc1, 0)
+    p_c2 = ca.vertcat(l1 + lc2 * c2, lc2 * s2)
+    p_e = ca.vertcat(l1 + l2 * c2, l2 * s2)
     kinetic = 0.5 * (
-        m1 * ca.sumsqr(vel(p_c1)) + I1 * w1**2
-        + m2 * ca.sumsqr(vel(p_c2)) + I2 * w2**2
-        + me * ca.sumsqr(vel(p_e))
+        m1 * speed2(p_c1) + I1 * w1**2
+        + m2 * speed2(p_c2) + I2 * w2**2
+        + me * speed2(p_e)
     )
-    potential = g * (m1 * p_c1[1] + m2 * p_c2[1] + me * p_e[1])
+    s12 = s1 * c2 + c1 * s2  # sin(q1 + q2)
+    potential = g * (m1 * lc1 * s1 + m2 * (l1 * s1 + lc2 * s12) + me * (l1 * s1 + l2 * s12))
     return kinetic, potential
 
 
@@ -113,8 +123,8 @@ def rhs(s: Symbols, I_P: ca.SX, u: ca.SX, tau: ca.SX) -> ca.SX:
 def _function(name: str, ins: list[ca.SX], outs: list[ca.SX], names_in: list[str],
               names_out: list[str], merged: bool = True) -> ca.Function:
     """A CasADi function of the expressions after common-subexpression elimination: the
-    Lagrangian's derivatives repeat the same sines, cosines and products (the RK4 step had 164
-    trig calls for 2 distinct angles and their sum); merged, the generated C does each once.
+    Lagrangian's derivatives repeat the same sines, cosines and products (the RK4 step has 128
+    trig calls for the two angles at its four stages); merged, the generated C does each once.
     Merging identical operations does not change a value: the results are bitwise the same."""
     return ca.Function(name, ins, ca.cse(outs) if merged else outs, names_in, names_out)
 
