@@ -100,8 +100,10 @@ def sup_periodic(fun: Callable[[np.ndarray], np.ndarray], axes: list[np.ndarray]
     vals = np.asarray(fun(pts), dtype=float)
     best, z = float(vals.max()), pts[int(np.argmax(vals))]
     step = np.array([float(a[1] - a[0]) if len(a) > 1 else 0.0 for a in axes])
-    offsets = np.stack([m.ravel() for m in np.meshgrid(*[np.linspace(-1.0, 1.0, 7)] * len(axes),
-                                                       indexing="ij")], axis=1)
+    # a single-point axis (an angle the function does not depend on) gets no offsets: 7 copies of
+    # every candidate would only repeat its evaluation
+    offsets = np.stack([m.ravel() for m in np.meshgrid(*[np.linspace(-1.0, 1.0, 7) if len(a) > 1 else np.zeros(1)
+                                                         for a in axes], indexing="ij")], axis=1)
     for _ in range(rounds):
         cand = z[None, :] + offsets * step[None, :]
         v = np.asarray(fun(cand), dtype=float)
@@ -146,7 +148,13 @@ def joint_axes(f: ca.Function, p: list[float], n: int) -> list[np.ndarray]:
     """The grid of the joint angles for a sup of f(q, ..., p) over q: a full turn of n points for
     each angle f depends on (joint_dependence), the single angle 0 for the others (a sup over an
     angle a function does not depend on is its value anywhere)."""
-    return [turn(n) if dep else np.zeros(1) for dep in joint_dependence(f, p)]
+    return [turn(n) if dep else np.zeros(1) for dep in _dependence(f, tuple(float(v) for v in p))]
+
+
+@lru_cache(maxsize=64)
+def _dependence(f: ca.Function, p: tuple[float, ...]) -> tuple[bool, ...]:
+    """joint_dependence, once per function and parameter vector (every sup of f asks)."""
+    return joint_dependence(f, list(p))
 
 
 @lru_cache(maxsize=64)

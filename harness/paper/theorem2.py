@@ -26,7 +26,7 @@ import itertools
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from functools import lru_cache
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import casadi as ca
 import numpy as np
@@ -136,6 +136,19 @@ def _difference(g: tuple[np.ndarray, np.ndarray], c: np.ndarray) -> np.ndarray:
     return g[0] - c[None, :, None] * g[1]
 
 
+def _by_points(f: Callable[[np.ndarray], Any]) -> Callable[[np.ndarray], Any]:
+    """f memoised on the points it is given: the sups of one matrix function in both norms (and
+    dg/dq's three) start from the same grid, evaluated once."""
+    seen: dict[tuple[tuple[int, ...], bytes], Any] = {}
+
+    def g(pts: np.ndarray) -> Any:
+        key = (pts.shape, np.ascontiguousarray(pts).tobytes())
+        if key not in seen:
+            seen[key] = f(pts)
+        return seen[key]
+    return g
+
+
 @lru_cache(maxsize=16)
 def _model_bounds(p: tuple[float, ...], p_hat: tuple[float, ...]) -> ModelBounds:
     fn = _functions()
@@ -147,8 +160,13 @@ def _model_bounds(p: tuple[float, ...], p_hat: tuple[float, ...]) -> ModelBounds
     kk = np.linalg.eigvalsh(np.diag(K_N / K_N_hat))  # (A1): x^T K_N K_N_hat^-1 x, diagonal
     c = K_N / K_N_hat
 
+    @_by_points
     def dg(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return bound.evaluate(fn["dg"], q, np.array(p)) / rho_Pm, bound.evaluate(fn["dg"], q, np.array(p_hat)) / rho_Pm_hat
+
+    @_by_points
+    def m_dot(z: np.ndarray) -> np.ndarray:
+        return bound.evaluate(fn["Mdot"], z[:, :2], bound.units(z[:, 2]), np.array(p))
 
     sups: dict[str, dict[str, float]] = {"rho_m1": {}, "rho_g1": {}, "rho_gg": {}, "rho_gg1": {}}
     joints = bound.joint_axes(fn["dg"], list(p), bound.GRID)
@@ -158,7 +176,7 @@ def _model_bounds(p: tuple[float, ...], p_hat: tuple[float, ...]) -> ModelBounds
         sups["rho_gg1"][nm] = bound.sup_periodic(                                  # (A2)
             lambda q: matrix_norm(_difference(dg(q), c), nm), joints)
         sups["rho_m1"][nm] = bound.sup_periodic(                                   # (P5)
-            lambda z: matrix_norm(bound.evaluate(fn["Mdot"], z[:, :2], bound.units(z[:, 2]), np.array(p)), nm) / rho_Pm,
+            lambda z: matrix_norm(m_dot(z), nm) / rho_Pm,
             bound.joint_axes(fn["Mdot"], list(p), bound.GRID // 4) + [np.linspace(0.0, np.pi, bound.ANGLE_GRID)])
     R, R_hat = _diag(P, "R"), _diag(Ph, "R")
     Ke, Ke_hat = _diag(P, "K_e"), _diag(Ph, "K_e")
@@ -380,9 +398,15 @@ def _relevant_axes(values: dict[Reading, float]) -> list[str]:
     """The axes that change this value somewhere."""
     out = []
     for ax, opts in AXES.items():
-        if any(values[r] != values[replace(r, **{ax: o})] for r in values for o in opts):
+        if any(values[r] != values[_neighbour(r, ax, o)] for r in values for o in opts):
             out.append(ax)
     return out
+
+
+@lru_cache(maxsize=None)
+def _neighbour(rd: Reading, axis: str, option: str) -> Reading:
+    """rd with one axis changed (dataclasses.replace made most of a hypothesis check's time)."""
+    return replace(rd, **{axis: option})
 
 
 def _rows_for(eq: str, gain: str, value: float, req: dict[Reading, float], extra: dict[str, Any]) -> list[dict[str, Any]]:
