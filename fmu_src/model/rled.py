@@ -2,7 +2,7 @@
 
 Everything downstream comes from here: the C code of the plant FMU (right-hand side, RK4 step,
 holding current), the nominal model the controller FMU evaluates (M_P_hat, g_P_hat) and, in the
-harness, the constants of the error bound (40). Nothing is typed in by hand: the inertia matrix
+harness, the constants of the error bound (40). No term of the dynamics is typed in by hand: the inertia matrix
 is the Hessian of the kinetic energy, the Coriolis matrix comes from the Christoffel symbols and
 gravity is the gradient of the potential energy.
 
@@ -46,47 +46,56 @@ def make_symbols() -> Symbols:
     return Symbols(q=ca.SX.sym("q", N_Q), q_dot=ca.SX.sym("q_dot", N_Q), p=ca.SX.sym("p", N_P))
 
 
-def energies(s: Symbols) -> tuple[ca.SX, ca.SX]:
-    """Kinetic energy of the links and the end-effector (without J) and potential energy.
-
-    The kinetic energy is taken in the frame that turns with link 1: a rotation changes no speed,
-    so the points' positions there (functions of q2 alone) and the frame's rate q1_dot give the
-    same energy as the absolute positions, but M_P comes out in cos(q2) only, with 38 % fewer
-    operations in the generated RK4 step than from the absolute positions (whose q1 terms cancel
-    only numerically: cos(q1)^2 + sin(q1)^2). The potential needs the absolute heights, with
-    sin(q1 + q2) by the addition theorem: the sines and cosines of q1 and q2 are then all the
-    model's trigonometry."""
-    q2 = s.q[1]
+def kinetic_energy(s: Symbols, cos_q2: ca.SX) -> ca.SX:
+    """Kinetic energy of the links and the end-effector (without J), with cos_q2 standing for
+    cos(q2): the points' speeds, not their positions. Link 1's centre moves at w1 lc1. A point of
+    link 2 at distance r from the elbow moves with the elbow (speed w1 l1, across link 1) plus
+    w2 r across link 2, and the two directions are q2 apart, so |v|^2 = (w1 l1)^2
+    + 2 (w1 l1)(w2 r) cos(q2) + (w2 r)^2 (the law of cosines; w1 = q1_dot, w2 = q1_dot + q2_dot).
+    From absolute positions the same energy carries cos(q1)^2 + sin(q1)^2 and cos(q2)^2 + sin(q2)^2
+    terms that only cancel numerically, and the generated RK4 step had 2.9x the operations."""
     l1, lc1, lc2, l2 = s.par("l1"), s.par("lc1"), s.par("lc2"), s.par("l2")
-    m1, m2, me, g = s.par("m1"), s.par("m2"), s.par("m_e"), s.par("g")
+    m1, m2, me = s.par("m1"), s.par("m2"), s.par("m_e")
     I1, I2 = s.par("I1"), s.par("I2")
-    c1, s1, c2, s2 = ca.cos(s.q[0]), ca.sin(s.q[0]), ca.cos(q2), ca.sin(q2)
     w1 = s.q_dot[0]
     w2 = s.q_dot[0] + s.q_dot[1]
 
-    def speed2(pos: ca.SX) -> ca.SX:
-        """|v|^2 of a point at pos in link 1's frame: its velocity there plus w1 x pos."""
-        v = ca.jtimes(pos, s.q, s.q_dot) + w1 * ca.vertcat(-pos[1], pos[0])
-        return ca.sumsqr(v)
+    def link2_speed2(r: ca.SX) -> ca.SX:
+        return (w1 * l1) ** 2 + 2 * (w1 * l1) * (w2 * r) * cos_q2 + (w2 * r) ** 2
 
-    p_c1 = ca.vertcat(lc1, 0)
-    p_c2 = ca.vertcat(l1 + lc2 * c2, lc2 * s2)
-    p_e = ca.vertcat(l1 + l2 * c2, l2 * s2)
-    kinetic = 0.5 * (
-        m1 * speed2(p_c1) + I1 * w1**2
-        + m2 * speed2(p_c2) + I2 * w2**2
-        + me * speed2(p_e)
+    return 0.5 * (
+        m1 * (w1 * lc1) ** 2 + I1 * w1**2
+        + m2 * link2_speed2(lc2) + I2 * w2**2
+        + me * link2_speed2(l2)
     )
+
+
+def potential_energy(s: Symbols) -> ca.SX:
+    """g times the heights of the masses, sin(q1 + q2) by the addition theorem: the sines and
+    cosines of q1 and q2 are all the model's trigonometry."""
+    l1, lc1, lc2, l2 = s.par("l1"), s.par("lc1"), s.par("lc2"), s.par("l2")
+    m1, m2, me, g = s.par("m1"), s.par("m2"), s.par("m_e"), s.par("g")
+    c1, s1, c2, s2 = ca.cos(s.q[0]), ca.sin(s.q[0]), ca.cos(s.q[1]), ca.sin(s.q[1])
     s12 = s1 * c2 + c1 * s2  # sin(q1 + q2)
-    potential = g * (m1 * lc1 * s1 + m2 * (l1 * s1 + lc2 * s12) + me * (l1 * s1 + l2 * s12))
-    return kinetic, potential
+    return g * (m1 * lc1 * s1 + m2 * (l1 * s1 + lc2 * s12) + me * (l1 * s1 + l2 * s12))
+
+
+def energies(s: Symbols) -> tuple[ca.SX, ca.SX]:
+    """Kinetic energy of the links and the end-effector (without J) and potential energy."""
+    return kinetic_energy(s, ca.cos(s.q[1])), potential_energy(s)
 
 
 def mass_matrix(s: Symbols) -> ca.SX:
-    """M_P(q) = D_P(q) + J, (1)."""
-    kinetic, _ = energies(s)
-    D = ca.hessian(kinetic, s.q_dot)[0]
-    return ca.simplify(D) + s.diag("J")
+    """M_P(q) = D_P(q) + J, (1): D_P the Hessian of the kinetic energy in q_dot. It is affine in
+    cos(q2), D_P = D0 + D1 cos(q2), both taken from the Hessian (and the affinity checked), so the
+    generated code computes D0, D1 (parameters alone) once per call, not at every RK4 stage."""
+    c = ca.SX.sym("cos_q2")
+    D = ca.hessian(kinetic_energy(s, c), s.q_dot)[0]
+    D1 = ca.jacobian(ca.vec(D), c)
+    if ca.depends_on(D1, c) or ca.depends_on(D, s.q):
+        raise ValueError("the kinetic energy is not affine in cos(q2)")
+    D0 = ca.substitute(D, c, ca.SX(0.0))
+    return D0 + ca.reshape(D1, N_Q, N_Q) * ca.cos(s.q[1]) + s.diag("J")
 
 
 def coriolis_matrix(s: Symbols) -> ca.SX:
@@ -123,7 +132,7 @@ def rhs(s: Symbols, I_P: ca.SX, u: ca.SX, tau: ca.SX) -> ca.SX:
 def _function(name: str, ins: list[ca.SX], outs: list[ca.SX], names_in: list[str],
               names_out: list[str], merged: bool = True) -> ca.Function:
     """A CasADi function of the expressions after common-subexpression elimination: the
-    Lagrangian's derivatives repeat the same sines, cosines and products (the RK4 step has 128
+    Lagrangian's derivatives repeat the same sines, cosines and products (the RK4 step has 44
     trig calls for the two angles at its four stages); merged, the generated C does each once.
     Merging identical operations does not change a value: the results are bitwise the same."""
     return ca.Function(name, ins, ca.cse(outs) if merged else outs, names_in, names_out)
