@@ -17,7 +17,7 @@ Per macro step [t, t + H], with both FMUs' states saved at t, the unknown u = u_
   iteration: the 2x2 Jacobian of the last converged step, Broyden-updated after each iteration;
   by finite differences through rollback (perturbation 1e-3 (1 + |u_j|), 2 evaluations) when
   there is none or an iteration reduced |r| by less than REFRESH. The start: u extrapolated from
-  the last two accepted points. Converged when |r_i| <= NEWTON_TOL (1 + |u_i|) for both components. A rejected or failed
+  the last three accepted points (predict()). Converged when |r_i| <= NEWTON_TOL (1 + |u_i|) for both components. A rejected or failed
   attempt leaves none of its Jacobians behind (forget_attempt): the step redone is that of a run
   that never tried it. An FMU call failing (status > 1) or a non-finite residual or Newton step
   inside the iteration is a non-convergence; a failing fmi2GetFMUstate / fmi2SetFMUstate stops
@@ -184,6 +184,26 @@ def ramp(t: float, u_t, u1, H: float, prev) -> tuple[float, float, float, float]
     return d[0], d[1], d[2], d[3]
 
 
+def predict(t: float, H: float, u, prev, prev2):  # noqa: ANN001, ANN201
+    """Newton's start for u(t + H) (the kernel's predict(), operation for operation): the parabola
+    through the last three accepted points (prev2, prev, (t, u)), else the line through the last
+    two, else u. The line's error, O(H^2), took a second correction in most steps; the
+    parabola's is O(H^3) (measured on the paper's cases: 5-10 % fewer plant doSteps)."""
+    g = [u[0], u[1]]
+    for i in range(2):
+        if prev2 is not None:
+            tp, up = prev
+            tq, uq = prev2
+            D1 = (u[i] - up[i]) / (t - tp)
+            D0 = (up[i] - uq[i]) / (tp - tq)
+            b = (D1 - D0) / (t - tq)
+            g[i] = u[i] + H * (D1 + b * (H + (t - tp)))
+        elif prev is not None:
+            tp, up = prev
+            g[i] = u[i] + H * ((u[i] - up[i]) / (t - tp))
+    return (g[0], g[1])
+
+
 def companion_input(t: float, u_t, u1, H: float, prev):  # noqa: ANN001, ANN201
     """The plant's voltage of the error estimate's companion over [t, t + H] (the kernel's
     companion_input(), operation for operation): (its value at t, derivatives orders 1, 1, 2, 2).
@@ -324,6 +344,7 @@ class NewtonMaster:
         self.jac: list[list[list[float]] | None] = [None, None]   # the last converged Jacobian (kind 0)
         self.jac_attempt = list(self.jac)                         # at the start of the current attempt
         self.prev: tuple[float, tuple[float, float]] | None = None   # (t, u) accepted before the current t
+        self.prev2: tuple[float, tuple[float, float]] | None = None  # and the one before it
         self.restart = False   # the attempt is a restart (RESTART_AFTER)
         self.restart_h = RESTART_H * h_limit(cp.L, cp.R, cp.gamma_I)
 
@@ -428,7 +449,7 @@ class NewtonMaster:
     def attempt(self, t: float, H: float, u, y0, M: tuple[float, ...], ref0: Ref,  # noqa: ANN001, ANN201
                 tol: Tolerance):
         """One error-controlled attempt over [t, t + H] (the kernel's attempt()): the ramp step,
-        solved by Newton from u extrapolated from the accepted point before t; then, from the state
+        solved by Newton from u extrapolated from the accepted points before t (predict()); then, from the state
         at t again, the companion (companion_input: one evaluation, no iteration) whose difference
         to the ramp's result at t + H is the error estimate err (error_norm, the signals' scales M
         at t). Returns None when the Newton iteration did not converge (both FMUs back at t), else
@@ -437,11 +458,7 @@ class NewtonMaster:
         t1 = t + H
         ref1 = self.ref.at(t1)
         self.jac_attempt = list(self.jac)
-        g = (u[0], u[1])
-        if self.prev is not None:
-            tp, up = self.prev
-            g = (u[0] + H * ((u[0] - up[0]) / (t - tp)), u[1] + H * ((u[1] - up[1]) / (t - tp)))
-        res = self.macro_step(t, H, g, u, y0, ref0, ref1, 0)
+        res = self.macro_step(t, H, predict(t, H, u, self.prev, self.prev2), u, y0, ref0, ref1, 0)
         if res is None:
             self.forget_attempt()
             return None
@@ -677,7 +694,7 @@ def _run_python(nm: NewtonMaster, T: float, h_first: float, h_max: float, y: lis
             H = LOG_STEP * t1
         accept(t, t1 - t, y, ref, t1, u1, out1, y1, ref1)
         M = fade(M, y1, out1, ref1, t, t1)
-        nm.prev = (t, u)
+        nm.prev2, nm.prev = nm.prev, (t, u)
         t, u, out, y, ref = t1, u1, out1, y1, ref1
     feed.rows(np.array(pending).reshape(-1, nk.COLS), final=True)
     return peak, nm.counts

@@ -521,6 +521,23 @@ static void consistent(const nw_state *s, const double u1[2], double oc[4])
     oc[1] = u1[1] - st1;
 }
 
+/* Newton's start for u(t + H) (newton.py's predict()): the parabola through the last three
+ * accepted points, else the line through the last two, else u(t) */
+static void predict(const nw_state *s, double t, double H, double g[2])
+{
+    for (int i = 0; i < 2; i++) {
+        g[i] = s->u[i];
+        if (s->have_prev2) {
+            const double D1 = (s->u[i] - s->u_prev[i]) / (t - s->t_prev);
+            const double D0 = (s->u_prev[i] - s->u_prev2[i]) / (s->t_prev - s->t_prev2);
+            const double b = (D1 - D0) / (t - s->t_prev2);
+            g[i] = s->u[i] + H * (D1 + b * (H + (t - s->t_prev)));
+        } else if (s->have_prev) {
+            g[i] = s->u[i] + H * ((s->u[i] - s->u_prev[i]) / (t - s->t_prev));
+        }
+    }
+}
+
 /* one error-controlled attempt over [t, t + H] (NewtonMaster.attempt): the ramp step solved by
  * Newton (its end u1, o1, y1, r1), then from t again the companion; *err the weighted difference
  * at t + H; the FMUs at the companion's end, the ramp's end in end_plant, end_ctrl */
@@ -534,13 +551,7 @@ static int attempt(const nw_config *c, nw_state *s, double t, double H, double *
         return AT_REF;
     memcpy(s->jac_attempt, s->jac, sizeof s->jac);
     memcpy(s->jac_valid_attempt, s->jac_valid, sizeof s->jac_valid);
-    /* the guess: u extrapolated from the accepted point before t */
-    g[0] = s->u[0];
-    g[1] = s->u[1];
-    if (s->have_prev) {
-        g[0] = s->u[0] + H * ((s->u[0] - s->u_prev[0]) / (t - s->t_prev));
-        g[1] = s->u[1] + H * ((s->u[1] - s->u_prev[1]) / (t - s->t_prev));
-    }
+    predict(s, t, H, g);
     rc = macro_step(c, s, 0, t, H, g, s->u, s->y, s->ref, r1, u1, o1, y1);
     if (rc == MS_STATE)
         return AT_STATE;
@@ -723,6 +734,10 @@ int nw_run(const nw_config *c, nw_state *s, double *rows, long long cap, long lo
             }
             n++;
             fade(s, y1, o1, r1, t, t + Hs);
+            s->have_prev2 = s->have_prev;
+            s->t_prev2 = s->t_prev;
+            s->u_prev2[0] = s->u_prev[0];
+            s->u_prev2[1] = s->u_prev[1];
             s->have_prev = 1;
             s->t_prev = t;
             s->u_prev[0] = u_t[0];

@@ -135,6 +135,9 @@ typedef struct {
     double t_prev, u_prev[2];
     int restart;               /* the current attempt restarts: u(t + H) held, no error test */
     long long restarts;
+    /* the accepted point before (t_prev, u_prev), for the predictor's parabola */
+    int have_prev2;
+    double t_prev2, u_prev2[2];
 } nw_state;
 
 /* Continue the run: accepted macro steps as rows of 16 doubles (harness.results.COLUMNS) into

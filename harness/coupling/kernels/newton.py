@@ -67,7 +67,7 @@ class nw_state(ctypes.Structure):
                 ("err_t", D), ("err_H", D), ("jac", D * 8), ("jac_valid", ctypes.c_int * 2),
                 ("jac_attempt", D * 8), ("jac_valid_attempt", ctypes.c_int * 2),
                 ("have_prev", ctypes.c_int), ("t_prev", D), ("u_prev", D * 2), ("restart", ctypes.c_int),
-                ("restarts", LL)]
+                ("restarts", LL), ("have_prev2", ctypes.c_int), ("t_prev2", D), ("u_prev2", D * 2)]
 
 
 ROLES = ("get", "set", "step", "get_state", "set_state", "free_state")   # harness.system.fmu.FMI_FUNCTIONS
