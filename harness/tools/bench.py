@@ -75,7 +75,8 @@ from harness.system import pair
 from harness.system import paths
 from harness.execution import planning
 from harness.execution import scenario
-from harness.tools import bench_markdown
+from harness.tools import bench_baseline, bench_markdown
+from harness.tools.end_to_end import run_paper
 
 ROOT = paths.ROOT
 DEFAULT_OUT = ROOT / "results" / "bench.json"
@@ -374,24 +375,6 @@ def ctrl_floor_ns(plan: CasePlan, n: int, work: Path, h: float = 1e-6) -> dict[s
 END_TO_END = {"paper_explicit": ("gauss-seidel", 30.0), "paper_newton": ("newton", 3.0)}  # coupling, target [s]
 
 
-def run_paper(coupling: str, out: Path, fmi: int = 2) -> dict[str, Any]:
-    """One ``python -m harness paper`` in a subprocess: its wall time and what it reported."""
-    cmd = [sys.executable, "-m", "harness", "paper", "-o", str(out), "--no-progress", "--coupling", coupling,
-           "--fmi", str(fmi)]
-    t0 = time.perf_counter()
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if r.returncode not in (0, 1):  # 1: a check failed (reported below); anything else: no result
-        last = (r.stderr.strip().splitlines() or ["(no message)"])[-1]
-        raise RuntimeError(f"{' '.join(cmd[1:])} exited {r.returncode}: {last}")
-    summ = json.loads((out / "summary.json").read_text())
-    chk = json.loads((out / "checks.json").read_text())
-    mono = next((c for c in chk["checks"] if c["name"] == "monolithic agreement"), None)
-    return {"wall_s": wall, "exit": r.returncode, "all_pass": chk.get("observed_pass", chk["all_pass"]),
-            "plant_steps": sum(int(c.get("counts", {}).get("plant_steps", c["n_steps"])) for c in summ["cases"]),
-            "max_mono_relative": max(row["relative"] for row in mono["table"]) if mono else None}
-
-
 def run_end_to_end(runs: int, work: Path, only: list[str] | None, log: Callable[[str], None],
                    fmi: int = 2) -> dict[str, Any]:
     out: dict[str, Any] = {}
@@ -484,6 +467,11 @@ def run_convergence(work: Path, log: Callable[[str], None], rtols=CONVERGENCE_RT
         out[f"worst_ratio_beta{beta:g}"] = ratio
         log(f"  beta = {beta:g}: worst error at rtol {lo['rtol']:g} / at rtol {hi['rtol']:g} = {ratio:.3g}")
     return out
+
+
+def machine() -> dict[str, Any]:
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": platform.python_version()}
 
 
 def _stats(xs: list[float]) -> dict[str, Any]:
@@ -590,8 +578,7 @@ def run_bench(steps: int = 200_000, reps: int = 5, beta: float = 2.0, only: list
         compute_out["controller_fmi3_over_fmi2"] = versions
         end_to_end = run_end_to_end(paper_runs, work, only, log, fmi)
         convergence = run_convergence(work, log, fmi=fmi) if (not only or "newton_convergence" in only) else {}
-        return {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                            "cpus": os.cpu_count(), "python": platform.python_version()},
+        return {"machine": machine(),
                 "setup": {"case": plan_c.name, "fmi": fmi, "beta": beta, "h": plan_c.h, "h_lim": plan_c.h_lim,
                           "steps": steps, "repetitions": reps, "coupling_ours": "gauss-seidel"},
                 "us_per_step": results, "notes": notes, "fmu_compute": compute_out, "end_to_end": end_to_end,
@@ -617,7 +604,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="the FMI version of the FMUs benchmarked (dist/*.fmu or dist/*_fmi3.fmu; default 2)")
     p.add_argument("--only", help=f"comma-separated subset of "
                                   f"{', '.join(MASTERS + tuple(END_TO_END) + ('newton_convergence',))}, campaign "
-                                  "(the campaign engine: harness/tools/campaign_bench.py; not in the default run)")
+                                  "(the campaign engine: harness/tools/campaign_bench.py; not in the default run), "
+                                  f"{', '.join(bench_baseline.COMPARISONS)} or {bench_baseline.ONLY_ALL} (both; "
+                                  "with --baseline)")
+    p.add_argument("--baseline", metavar="REV|DIR",
+                   help="also compare end to end with another revision, alternating ours / baseline on this "
+                        "machine with this interpreter: the Newton paper (--paper-runs each, target ratio of "
+                        "medians <= 0.75) and the campaign of --campaign-full samples (--campaign-runs each, "
+                        "target <= 0.5, samples.csv compared across reruns). DIR: a checkout with its FMUs and "
+                        "kernels built; REV: a git revision of this repository, checked out in a temporary "
+                        "worktree, built with its own build modules (not its build.sh) and removed at the end")
     p.add_argument("--paper-runs", type=int, default=3, help="runs of each end-to-end paper (default 3; 0: none)")
     p.add_argument("--dostep-calls", type=int, default=1_000_000,
                    help="DoStep calls of each FMU in the FMU compute timing (default 1000000)")
@@ -625,6 +621,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="samples (x 2 betas) of the campaign engine's scaling and overhead runs (--only campaign)")
     p.add_argument("--campaign-full", type=int, default=1000,
                    help="samples of the campaign acceptance run (0: none)")
+    p.add_argument("--campaign-runs", type=int, default=2,
+                   help="runs of each side's campaign with --baseline (default 2; 0: none)")
+    p.add_argument("--campaign-T", type=float, metavar="SECONDS",
+                   help="the horizon of the --baseline campaign's runs (default: the spec's, the paper's 5 s)")
     p.add_argument("--markdown", action="store_true",
                    help="print the results as one Markdown table (each figure, its same-run baseline, the ratio)")
     p.add_argument("--from", dest="from_json", metavar="FILE",
@@ -641,13 +641,39 @@ def main(argv: list[str] | None = None) -> int:
         print(bench_markdown.render(earlier), end="")
         return 0
     only = [x for x in a.only.split(",") if x] if a.only else None
+    names = set(bench_baseline.COMPARISONS) | {bench_baseline.ONLY_ALL}
+    baseline_only = [x for x in only if x in names] if only else None
+    if a.baseline is None and baseline_only:
+        p.error(f"--only {','.join(baseline_only)} needs --baseline REV|DIR")
+    if a.baseline is not None and only and not baseline_only:
+        p.error(f"--baseline with --only {a.only} selects no comparison (add {bench_baseline.ONLY_ALL})")
+    if a.campaign_T is not None and not a.campaign_T > 0:
+        p.error(f"--campaign-T must be positive, got {a.campaign_T:g}")
     res: dict[str, Any] = {}
+    if a.baseline is not None:
+        try:
+            res["baseline"] = bench_baseline.run_baseline(
+                a.baseline, baseline_only, a.paper_runs, a.campaign_runs, a.campaign_full, a.campaign_T, a.fmi,
+                lambda s: print(s, flush=True))
+        except bench_baseline.BaselineError as exc:
+            print(f"bench: {exc}", file=sys.stderr)
+            return 2
+        except RuntimeError as exc:
+            print(f"bench: {exc}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print("bench: interrupted", file=sys.stderr)
+            return 130
+        if only:   # the rest of the selection (none left: nothing else runs)
+            only = [x for x in only if x not in names]
     if only and "campaign" in only:
         from harness.tools.campaign_bench import run_campaign_bench
         res["campaign"] = run_campaign_bench(a.campaign_samples, a.campaign_full, lambda s: print(s, flush=True))
         only = [x for x in only if x != "campaign"]
     if only is None or only:
         res.update(run_bench(a.steps, a.reps, a.beta, only, a.dostep_calls, paper_runs=a.paper_runs, fmi=a.fmi))
+    if a.baseline is not None:
+        res.setdefault("machine", machine())   # (when run_bench did not run)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")

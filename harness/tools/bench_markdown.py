@@ -100,6 +100,35 @@ def table_rows(res: dict[str, Any]) -> list[tuple[str, str, str, str]]:
     if "wall_s" in full:
         rows.append((f"a campaign of {full['runs']:,} runs (analysis and report included)",
                      f"{full['wall_s']:.3g} s", "-", "-"))
+    rows += baseline_rows(res.get("baseline", {}))
+    return rows
+
+
+def _reruns(same: bool | None, n: int) -> str:
+    if same is None:
+        return "samples.csv of one run"
+    return f"samples.csv {'byte-identical' if same else 'NOT identical'} across {n} reruns"
+
+
+def baseline_rows(b: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """The comparisons with another revision (bench --baseline), ratios of the recorded medians."""
+    rows: list[tuple[str, str, str, str]] = []
+    rev = b.get("label") or (b.get("revision") or "?")[:12]
+    for key, label in (("paper_newton", f"`harness paper --coupling newton` against {rev}"),
+                       ("campaign", f"a campaign of {b.get('campaign', {}).get('runs', 0):,} runs against {rev} "
+                                    "(analysis and report included)")):
+        r = b.get(key, {})
+        if "ours" not in r:
+            continue
+        o, base = r["ours"], r["baseline"]
+        result, against = f"{_s(o)} wall", f"{rev}: {_s(base)} wall"
+        if key == "campaign":
+            same = r.get("identical_across_reruns", {})
+            result += "; " + _reruns(same.get("ours"), len(o["runs"]))
+            against += "; " + _reruns(same.get("baseline"), len(base["runs"]))
+        verdict = "met" if o["median"] / base["median"] <= r["target"] else "NOT met"
+        rows.append((label, result, against, f"{_ratio(o['median'], base['median'])} (target <= {r['target']:g}x: "
+                                             f"{verdict})"))
     return rows
 
 
