@@ -2,8 +2,16 @@
 from __future__ import annotations
 
 import math
+import shutil
+import statistics
+import subprocess
+import sys
+from pathlib import Path
 
-from harness.tools import bench
+import pytest
+
+from harness.system import paths
+from harness.tools import bench, bench_baseline, bench_markdown
 
 
 def test_bench_smoke_reports_ratios_and_both_floors() -> None:
@@ -32,3 +40,104 @@ def test_the_convergence_study_reports_errors_and_plant_steps_per_tolerance(tmp_
     assert (lo["rtol"], hi["rtol"]) == (1e-2, 1e-4)
     assert hi["electrical"] < lo["electrical"] and hi["plant_steps"] > lo["plant_steps"]
     assert res["worst_ratio_beta10"] > 1 and any("tolerance proportionality" in s for s in lines)
+
+
+# ------------------------------------------------------------------------- bench --baseline
+
+ROOT = paths.ROOT
+BASELINE_TREE = ("harness", "fmu_src", "modelDescription", "dist", "build/kernel")
+# the copy's own harness notes every start (harness/__main__.py is the module -m runs)
+MARK = ("import pathlib as _p, sys as _s\n"
+        "with open(_p.Path(__file__).with_name('ran.log'), 'a') as _f:\n"
+        "    _f.write(' '.join(_s.argv[1:2]) + '\\n')\n")
+
+
+def copy_of_the_working_tree(dst: Path) -> Path:
+    """The built working tree copied (mtimes kept: its kernels stay fresh), outside git, with a
+    harness that records each of its runs in harness/ran.log."""
+    for d in BASELINE_TREE:
+        shutil.copytree(ROOT / d, dst / d, ignore=shutil.ignore_patterns("__pycache__", "objcache"))
+    main = dst / "harness" / "__main__.py"
+    main.write_text(MARK + main.read_text())
+    return dst
+
+
+def test_baseline_runs_alternate_and_the_ratios_are_those_of_the_recorded_medians(tmp_path: Path) -> None:
+    base = copy_of_the_working_tree(tmp_path / "copy")
+    lines: list[str] = []
+    res = bench_baseline.run_baseline(str(base), ["baseline"], paper_runs=2, campaign_runs=2, campaign_samples=2,
+                                      campaign_T=0.05, log=lines.append)
+    assert res["folder"] == str(base.resolve()) and res["revision"] is None   # a folder outside git
+    assert res["ours"]["folder"] == str(ROOT)
+    # the baseline's runs were the copy's harness (its paper --help, the warm-up, 2 papers, 2
+    # campaigns), not ours: ours has no ran.log
+    assert (base / "harness" / "ran.log").read_text().split() == ["paper"] * 4 + ["campaign"] * 2
+    assert not (ROOT / "harness" / "ran.log").exists()
+    for key, target in (("paper_newton", 0.75), ("campaign", 0.5)):
+        r = res[key]
+        seq = r["sequence"]
+        assert [s["side"] for s in seq] == r["order"] == ["ours", "baseline"] * 2
+        for a, b in zip(seq, seq[1:]):   # one after the other, in that order
+            assert b["started_s"] >= a["started_s"] + a["wall_s"]
+        for side in ("ours", "baseline"):
+            assert r[side]["runs"] == [s["wall_s"] for s in seq if s["side"] == side]
+            assert r[side]["median"] == statistics.median(r[side]["runs"])
+        assert r["ratio"] == statistics.median(r["ours"]["runs"]) / statistics.median(r["baseline"]["runs"])
+        assert r["target"] == target and r["met"] == (r["ratio"] <= target)
+    assert res["paper_newton"]["all_pass"] == {"ours": True, "baseline": True}
+    camp = res["campaign"]
+    assert camp["runs"] == 4 and camp["identical_across_reruns"] == {"ours": True, "baseline": True}
+    assert len(set(camp["samples_sha256"]["ours"] + camp["samples_sha256"]["baseline"])) == 1
+    assert sum("target <= 0.75" in s for s in lines) == 1 and sum("target <= 0.5" in s for s in lines) == 1
+    # the table's rows: the ratio of the two medians, the verdict against the target
+    rows = bench_markdown.baseline_rows(res)
+    assert len(rows) == 2
+    for row, key in zip(rows, ("paper_newton", "campaign")):
+        r = res[key]
+        assert row[3].startswith(f"{r['ours']['median'] / r['baseline']['median']:.3g}x (target <= {r['target']:g}x: ")
+        assert row[3].endswith("NOT met)" if not r["met"] else ": met)")
+    assert bench_markdown.baseline_rows({}) == []
+
+
+def worktrees() -> str:
+    return subprocess.run(["git", "worktree", "list", "--porcelain"], cwd=ROOT, capture_output=True, text=True,
+                          check=True).stdout
+
+
+def test_a_revision_is_built_in_a_temporary_worktree_removed_also_on_interrupt() -> None:
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                          check=True).stdout.strip()
+    lines: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        with bench_baseline.checkout("HEAD", lines.append) as side:
+            tree = side.root
+            assert side.revision == head and side.built_here
+            assert all((tree / f).is_file() for f in bench_baseline.FMUS)
+            assert any((tree / "build" / "kernel").glob("*.so"))
+            assert str(tree) in worktrees()
+            assert bench_baseline.imported_harness(side) == tree / "harness"
+            raise KeyboardInterrupt
+    assert any("build_fmus --native-only" in s for s in lines), lines   # this revision knows it
+    assert not tree.exists() and not tree.parent.exists() and str(tree) not in worktrees()
+
+
+@pytest.mark.parametrize("make, why", [
+    (lambda p: p, "is no checkout of this project"),
+    (lambda p: (p / "harness").mkdir() or (p / "harness" / "__main__.py").write_text("") or p,
+     "are not built (no dist/rled_plant.fmu)"),
+    (lambda p: "no-such-revision-0123", "neither a folder nor a revision of this repository"),
+])
+def test_a_bad_baseline_is_one_line_and_exit_2(tmp_path: Path, make, why: str) -> None:  # noqa: ANN001
+    before = worktrees()
+    r = subprocess.run([sys.executable, "-m", "harness", "bench", "--only", "baseline", "--baseline",
+                        str(make(tmp_path)), "-o", str(tmp_path / "bench.json")],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2, r
+    assert len(r.stderr.strip().splitlines()) == 1 and why in r.stderr and "--baseline" in r.stderr, r.stderr
+    assert not (tmp_path / "bench.json").exists() and worktrees() == before
+
+
+def test_the_baseline_comparisons_need_a_baseline(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "harness", "bench", "--only", "baseline_paper"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "needs --baseline" in r.stderr and len(r.stderr.strip().splitlines()) == 1
