@@ -43,6 +43,9 @@ timed alone in C from its sources/oya_eqs.c.
 --fmi 3 runs all of it on the FMI 3.0 FMUs (dist/*_fmi3.fmu: fmi3GetFloat64 / fmi3SetFloat64 /
 fmi3DoStep; the kernels' FMI 3.0 branch); libcosim and fmucontainer may not take them (a master
 that fails is reported as failed, the others still run).
+
+--baseline REV|DIR: the Newton paper and the full campaign also against another revision, the
+two alternating in the same run (harness/tools/bench_baseline.py).
 """
 from __future__ import annotations
 
@@ -614,13 +617,15 @@ def main(argv: list[str] | None = None) -> int:
                         "target <= 0.5, samples.csv compared across reruns). DIR: a checkout with its FMUs and "
                         "kernels built; REV: a git revision of this repository, checked out in a temporary "
                         "worktree, built with its own build modules (not its build.sh) and removed at the end")
-    p.add_argument("--paper-runs", type=int, default=3, help="runs of each end-to-end paper (default 3; 0: none)")
+    p.add_argument("--paper-runs", type=int, default=3, help="runs of each end-to-end paper, and of each side's Newton paper with --baseline "
+                                                                "(default 3; 0: none)")
     p.add_argument("--dostep-calls", type=int, default=1_000_000,
                    help="DoStep calls of each FMU in the FMU compute timing (default 1000000)")
     p.add_argument("--campaign-samples", type=int, default=100,
                    help="samples (x 2 betas) of the campaign engine's scaling and overhead runs (--only campaign)")
     p.add_argument("--campaign-full", type=int, default=1000,
-                   help="samples of the campaign acceptance run (0: none)")
+                   help="samples of the campaign acceptance run and of the --baseline campaign "
+                        "(default 1000: 2000 runs; 0: none)")
     p.add_argument("--campaign-runs", type=int, default=2,
                    help="runs of each side's campaign with --baseline (default 2; 0: none)")
     p.add_argument("--campaign-T", type=float, metavar="SECONDS",

@@ -285,6 +285,9 @@ def run_baseline(baseline: str, only: list[str] | None, paper_runs: int = 3, cam
         wanted.remove("baseline_paper")
     if (campaign_runs <= 0 or campaign_samples <= 0) and "baseline_campaign" in wanted:
         wanted.remove("baseline_campaign")
+    if not wanted:
+        raise BaselineError(f"--baseline {baseline}: nothing to compare (--paper-runs, --campaign-runs or "
+                            "--campaign-full is 0)")
     me = ours()
     out: dict[str, Any] = {"spec": baseline, "python": sys.executable, "ours": me.describe()}
     work = Path(tempfile.mkdtemp(prefix="harness-bench-baseline-"))
