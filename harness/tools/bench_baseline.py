@@ -275,6 +275,14 @@ def verdict_line(label: str, rev: str, r: dict[str, Any]) -> str:
             f"{r['ratio']:.3f}, target <= {r['target']:g}: {'met' if r['met'] else 'NOT met'}")
 
 
+def label_of(argument: str, side: Side) -> str:
+    """How the printout names the baseline: its commit (with the name given, e.g. HEAD), or its folder."""
+    if side.revision is None:
+        return str(side.root)
+    short = side.revision[:12]
+    return short if side.revision.startswith(argument) else f"{argument} ({short})"
+
+
 def run_baseline(baseline: str, only: list[str] | None, paper_runs: int = 3, campaign_runs: int = 2,
                  campaign_samples: int = 1000, campaign_T: float | None = None, fmi: int = 2,
                  log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -289,12 +297,11 @@ def run_baseline(baseline: str, only: list[str] | None, paper_runs: int = 3, cam
         raise BaselineError(f"--baseline {baseline}: nothing to compare (--paper-runs, --campaign-runs or "
                             "--campaign-full is 0)")
     me = ours()
-    out: dict[str, Any] = {"spec": baseline, "python": sys.executable, "ours": me.describe()}
+    out: dict[str, Any] = {"argument": baseline, "python": sys.executable, "ours": me.describe()}
     work = Path(tempfile.mkdtemp(prefix="harness-bench-baseline-"))
     try:
         with sigterm_as_interrupt(), checkout(baseline, log) as base:
-            label = f"{baseline} ({base.revision[:12]})" if base.revision and not base.revision.startswith(baseline) \
-                else (base.revision[:12] if base.revision else str(base.root))
+            label = label_of(baseline, base)
             sides = (me, base)
             for side in sides:
                 got = imported_harness(side)
