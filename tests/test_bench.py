@@ -1,6 +1,7 @@
 """The benchmark runs and reports its figures (a smoke test: no timing is judged)."""
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import statistics
@@ -141,3 +142,17 @@ def test_the_baseline_comparisons_need_a_baseline(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "harness", "bench", "--only", "baseline_paper"], cwd=ROOT,
                        capture_output=True, text=True)
     assert r.returncode == 2 and "needs --baseline" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_only_baseline_paper_runs_that_comparison_alone_into_the_json(tmp_path: Path) -> None:
+    base = copy_of_the_working_tree(tmp_path / "copy")
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "harness", "bench", "--only", "baseline_paper", "--baseline", str(base),
+                        "--paper-runs", "1", "-o", str(out)], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert set(res) == {"baseline", "machine"}   # no loop, compute or campaign figures
+    b = res["baseline"]
+    assert "paper_newton" in b and "campaign" not in b and b["paper_newton"]["order"] == ["ours", "baseline"]
+    assert (base / "harness" / "ran.log").read_text().split() == ["paper"] * 3
+    assert sum("Newton paper against" in s and "target <= 0.75" in s for s in r.stdout.splitlines()) == 1
