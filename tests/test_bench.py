@@ -63,41 +63,61 @@ def copy_of_the_working_tree(dst: Path) -> Path:
     return dst
 
 
-def test_baseline_runs_alternate_and_the_ratios_are_those_of_the_recorded_medians(tmp_path: Path) -> None:
+def assert_alternated_with_ratio_of_medians(r: dict, target: float) -> None:
+    """Both sides ran one after the other, ours first, and the ratio is that of their recorded
+    runs' medians (a ratio from one side only fails here)."""
+    seq = r["sequence"]
+    assert [s["side"] for s in seq] == r["order"] == ["ours", "baseline"] * 2
+    for a, b in zip(seq, seq[1:]):
+        assert b["started_s"] >= a["started_s"] + a["wall_s"]
+    for side in ("ours", "baseline"):
+        assert r[side]["runs"] == [s["wall_s"] for s in seq if s["side"] == side]
+        assert r[side]["median"] == statistics.median(r[side]["runs"])
+    assert r["ratio"] == statistics.median(r["ours"]["runs"]) / statistics.median(r["baseline"]["runs"])
+    assert r["target"] == target and r["met"] == (r["ratio"] <= target)
+
+
+def assert_table_row(row: tuple[str, str, str, str], r: dict) -> None:
+    """The table's ratio: the two medians', with the verdict against the target."""
+    assert row[3].startswith(f"{r['ours']['median'] / r['baseline']['median']:.3g}x (target <= {r['target']:g}x: ")
+    assert row[3].endswith(": met)" if r["met"] else ": NOT met)")
+
+
+def test_the_baseline_papers_alternate_and_their_ratio_is_that_of_the_recorded_medians(tmp_path: Path) -> None:
     base = copy_of_the_working_tree(tmp_path / "copy")
     lines: list[str] = []
-    res = bench_baseline.run_baseline(str(base), ["baseline"], paper_runs=2, campaign_runs=2, campaign_samples=2,
-                                      campaign_T=0.05, log=lines.append)
+    res = bench_baseline.run_baseline(str(base), ["baseline_paper"], paper_runs=2, log=lines.append)
     assert res["folder"] == str(base.resolve()) and res["revision"] is None   # a folder outside git
-    assert res["ours"]["folder"] == str(ROOT)
-    # the baseline's runs were the copy's harness (its paper --help, the warm-up, 2 papers, 2
-    # campaigns), not ours: ours has no ran.log
-    assert (base / "harness" / "ran.log").read_text().split() == ["paper"] * 4 + ["campaign"] * 2
+    assert res["ours"]["folder"] == str(ROOT) and "campaign" not in res
+    # the baseline's runs were the copy's harness (its paper --help, the warm-up, 2 papers), not
+    # ours: ours has no ran.log
+    assert (base / "harness" / "ran.log").read_text().split() == ["paper"] * 4
     assert not (ROOT / "harness" / "ran.log").exists()
-    for key, target in (("paper_newton", 0.75), ("campaign", 0.5)):
-        r = res[key]
-        seq = r["sequence"]
-        assert [s["side"] for s in seq] == r["order"] == ["ours", "baseline"] * 2
-        for a, b in zip(seq, seq[1:]):   # one after the other, in that order
-            assert b["started_s"] >= a["started_s"] + a["wall_s"]
-        for side in ("ours", "baseline"):
-            assert r[side]["runs"] == [s["wall_s"] for s in seq if s["side"] == side]
-            assert r[side]["median"] == statistics.median(r[side]["runs"])
-        assert r["ratio"] == statistics.median(r["ours"]["runs"]) / statistics.median(r["baseline"]["runs"])
-        assert r["target"] == target and r["met"] == (r["ratio"] <= target)
-    assert res["paper_newton"]["all_pass"] == {"ours": True, "baseline": True}
-    camp = res["campaign"]
-    assert camp["runs"] == 4 and camp["identical_across_reruns"] == {"ours": True, "baseline": True}
-    assert len(set(camp["samples_sha256"]["ours"] + camp["samples_sha256"]["baseline"])) == 1
-    assert sum("target <= 0.75" in s for s in lines) == 1 and sum("target <= 0.5" in s for s in lines) == 1
-    # the table's rows: the ratio of the two medians, the verdict against the target
-    rows = bench_markdown.baseline_rows(res)
-    assert len(rows) == 2
-    for row, key in zip(rows, ("paper_newton", "campaign")):
-        r = res[key]
-        assert row[3].startswith(f"{r['ours']['median'] / r['baseline']['median']:.3g}x (target <= {r['target']:g}x: ")
-        assert row[3].endswith("NOT met)" if not r["met"] else ": met)")
+    r = res["paper_newton"]
+    assert_alternated_with_ratio_of_medians(r, 0.75)
+    assert r["all_pass"] == {"ours": True, "baseline": True}
+    assert sum("Newton paper against" in s and "target <= 0.75" in s for s in lines) == 1
+    (row,) = bench_markdown.baseline_rows(res)
+    assert_table_row(row, r)
     assert bench_markdown.baseline_rows({}) == []
+
+
+def test_the_baseline_campaigns_alternate_and_each_sides_samples_are_identical_across_reruns(tmp_path: Path) -> None:
+    base = copy_of_the_working_tree(tmp_path / "copy")
+    lines: list[str] = []
+    res = bench_baseline.run_baseline(str(base), ["baseline_campaign"], campaign_runs=2, campaign_samples=1,
+                                      campaign_T=0.05, log=lines.append)
+    assert "paper_newton" not in res
+    assert (base / "harness" / "ran.log").read_text().split() == ["paper", "campaign", "campaign"]
+    r = res["campaign"]
+    assert_alternated_with_ratio_of_medians(r, 0.5)
+    assert r["runs"] == 2 and r["identical_across_reruns"] == {"ours": True, "baseline": True}
+    assert len(set(r["samples_sha256"]["ours"] + r["samples_sha256"]["baseline"])) == 1
+    assert sum("campaign of 2 runs against" in s and "target <= 0.5" in s for s in lines) == 1
+    assert any("byte-identical across reruns: ours yes, baseline yes" in s for s in lines)
+    (row,) = bench_markdown.baseline_rows(res)
+    assert_table_row(row, r)
+    assert "byte-identical across 2 reruns" in row[1] and "byte-identical across 2 reruns" in row[2]
 
 
 def worktrees() -> str:
