@@ -339,14 +339,19 @@ def run_checks(results, workers: int = 1, executor=None, ready=None) -> list[Che
     # the stiffest (largest beta) first: they take the longest
     order = sorted(results.cases, key=lambda c: -c.beta)
     mono_of = {c.name: executor.submit(_mono_case, c) for c in order} if executor is not None else None
-    mono = [mono_of[c.name] for c in results.cases] if mono_of is not None else None
     table = bound_table(results)
     bound_check = check_bound(results, table)
     if ready is not None:
         ready(bound_check)
     hyp = check_hypotheses(results)
-    if mono is not None:
-        mono_rows = [f.result() for f in mono]
+    if mono_of is not None:
+        # this process's own share is done: it solves the references no worker has started yet,
+        # the cheapest (submitted last) first, instead of waiting for the workers to reach them
+        local = {}
+        for c in reversed(order):
+            if mono_of[c.name].cancel():
+                local[c.name] = _mono_case(c)
+        mono_rows = [local[c.name] if c.name in local else mono_of[c.name].result() for c in results.cases]
     elif workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as ex:
             mono_rows = list(ex.map(_mono_case, results.cases))
