@@ -115,6 +115,61 @@ def test_later_instances_get_fmpys_own_function_prototypes(plant_path: Path, con
             later.free()
 
 
+def loaded(library: str) -> bool:
+    """Whether the binary is loaded in this process (dlopen with RTLD_NOLOAD loads nothing; the
+    reference it counts when the binary is there is given back)."""
+    import ctypes
+    libc = ctypes.CDLL(None)
+    libc.dlopen.restype, libc.dlopen.argtypes = ctypes.c_void_p, [ctypes.c_char_p, ctypes.c_int]
+    libc.dlclose.argtypes = [ctypes.c_void_p]
+    handle = libc.dlopen(library.encode(), os.RTLD_NOLOAD | os.RTLD_LAZY)
+    if not handle:
+        return False
+    libc.dlclose(handle)
+    return True
+
+
+def test_an_extractions_binary_stays_loaded_and_each_instance_starts_fresh(tmp_path: Path, plant_path: Path,
+                                                                           plant3_path: Path) -> None:
+    """After its instances are freed, the binary of the process's own extraction stays loaded and
+    its FMI functions (with fmpy's prototypes) are the ones the next instance calls; that next
+    instance is instantiated anew: what an earlier one was set to does not reach it. A binary in
+    a caller's unzip_dir is unloaded with its last instance (fmpy's own behaviour)."""
+    from fmpy import extract
+    for path in (plant_path, plant3_path):
+        copy = tmp_path / path.name       # a file of its own: a first load in this process
+        shutil.copy(path, copy)
+        first = fmu_mod.load(copy, "first")
+        md = first.model_description
+        lib = fmu_mod.library_file(str(first.unzip_dir), md.coSimulation.modelIdentifier, first.fmi == 3)
+        vr = first.vrs(["R[1]"])
+        start = float(next(v.start for v in first.variables() if v.name == "R[1]"))
+        first.set_real(vr, [start * 3.0])
+        first.setup_experiment(0.0, None)
+        first.enter_initialization_mode()
+        assert first.get_real(vr)[0] == start * 3.0
+        functions = dict(fmu_mod.function_table(first.slave))
+        first.free()
+        assert loaded(lib)
+        later = fmu_mod.load(copy, "later")
+        try:
+            table = fmu_mod.function_table(later.slave)
+            assert table.keys() == functions.keys() and all(table[n] is functions[n] for n in table)
+            later.setup_experiment(0.0, None)
+            later.enter_initialization_mode()
+            assert later.get_real(vr)[0] == start
+            later.exit_initialization_mode()
+            later.do_step(0.0, 1e-6, True)
+        finally:
+            later.free()
+        own = Path(extract(str(copy), unzipdir=str(tmp_path / f"{path.stem}_own")))
+        theirs = fmu_mod.load(copy, "theirs", unzip_dir=own)
+        lib = fmu_mod.library_file(str(own), md.coSimulation.modelIdentifier, theirs.fmi == 3)
+        assert loaded(lib)
+        theirs.free()
+        assert not loaded(lib)
+
+
 def test_loading_from_threads_at_once_leaves_the_working_directory(plant_path: Path, controller_path: Path,
                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     """fmpy loads a binary with os.chdir to its folder, dlopen, and os.chdir back: the working

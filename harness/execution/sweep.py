@@ -1,8 +1,9 @@
 """Running the cases of a scenario: serially or in parallel on the available cores, with progress.
 
 Parallel runs use ``multiprocessing`` with the *fork* start method, right after planning: the
-parent then holds no FMU (planning frees every instance it made, and fmpy's freeInstance unloads
-the library: no FMU code or state crosses the fork) and runs no thread of its own (the caller's
+parent then holds no FMU instance (planning frees every instance it made; the binaries stay
+loaded, harness/system/fmu.py, and their code is all that crosses the fork: our FMUs keep no
+global state) and runs no thread of its own (the caller's
 on_started hook, e.g. the checks' warm-up, starts after the fork). Every worker loads and
 instantiates its own FMUs. (Fork, not spawn: a spawned worker first re-imports numpy, fmpy and
 the harness, about 0.2 s each, which was a tenth of a Newton paper run.) Cases are handed out

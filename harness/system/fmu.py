@@ -1,8 +1,9 @@
 """Load an FMI 2.0 or FMI 3.0 co-simulation FMU with fmpy and talk to it by variable name.
 
 fmpy does the work (read modelDescription.xml, load the binary, FMU2Slave / FMU3Slave); this
-module adds the extraction of each FMU file once per process (``extracted``), the name -> value
-reference map, a logger that keeps every message the FMU
+module adds the extraction of each FMU file once per process (``extracted``), its binary kept
+loaded and its FMI functions looked up once for all its instances (``_LIBRARIES``), the name ->
+value reference map, a logger that keeps every message the FMU
 sends, clear errors for a missing or unusable FMU file, and version-neutral methods for every
 call the harness makes (``Fmu.fmi`` is 2 or 3): initialisation, stepping, Float64 ("Real")
 access by value reference, FMU states and input derivatives. Nothing outside this module calls
@@ -501,15 +502,20 @@ def _checked_description(path: str, size: int, mtime_ns: int) -> Any:
     return md
 
 
+def file_version(path: Path) -> tuple[str, int, int]:
+    """(resolved path, size, modification time in ns): what the caches of this module are keyed
+    by (a changed file is another version: read and extracted again)."""
+    try:
+        st = path.stat()
+    except OSError:
+        check_fmu_file(path)  # raises the clear error
+        raise
+    return str(path.resolve()), st.st_size, st.st_mtime_ns
+
+
 def model_description(path: str | Path) -> Any:
     """The checked model description of the FMU file at path (FmuFileError when it is unusable)."""
-    p = Path(path)
-    try:
-        st = p.stat()
-    except OSError:
-        check_fmu_file(p)  # raises the clear error
-        raise
-    return _checked_description(str(p.resolve()), st.st_size, st.st_mtime_ns)
+    return _checked_description(*file_version(Path(path)))
 
 
 EXTRACT_PREFIX = "harness-fmu-"
@@ -568,17 +574,26 @@ def _extracted(path: str, size: int, mtime_ns: int, md: Any) -> Path:
         raise FmuFileError(f"{path}: cannot extract ({exc})") from exc
     owner = os.getpid()
     atexit.register(lambda: os.getpid() == owner and shutil.rmtree(where, ignore_errors=True))
+    _OWN_EXTRACTIONS.add(str(where))
     return where
+
+
+_OWN_EXTRACTIONS: set[str] = set()   # the folders _extracted made (never written again after it)
 
 
 def extracted(path: str | Path) -> Path:
     """The folder the FMU file at path is extracted to in this process (shared by its instances,
     which then share one loaded library; our FMUs keep no global state). A changed file (size or
     modification time) is extracted again."""
-    p = Path(path)
-    md = model_description(p)   # a missing, broken or hostile file: the clear error
-    st = p.stat()
-    return _extracted(str(p.resolve()), st.st_size, st.st_mtime_ns, md)
+    return described(Path(path))[1]
+
+
+def described(path: Path) -> tuple[Any, Path]:
+    """(model description, extraction folder) of the FMU file at path, from one stat and one
+    resolve of it (a missing, broken or hostile file: the clear error)."""
+    version = file_version(path)
+    md = _checked_description(*version)
+    return md, _extracted(*version, md)
 
 
 def fmi_version(path: str | Path) -> str:
@@ -632,18 +647,48 @@ def function_table(slave: Any) -> dict[str, Any]:
 _PROTOTYPES: dict[type, dict[str, tuple[Any, Any, Any]]] = {}
 
 
+# A binary of one of this process's own extractions stays loaded once its first instance has
+# loaded it: one more dlopen of it is held here (never closed), so that freeing an instance (fmpy
+# unloads its library each time) does not unmap it and the next instance's dlopen finds it loaded
+# (no mapping and relocation again: 50 us), and its FMI functions, with their prototypes, are
+# looked up once (about 0.1 ms an instance, two instances a campaign run) and shared by its
+# instances, read-only. Each instance is still its own fmi2Instantiate / fmi3InstantiateCoSimulation
+# with its own dlopen and dlclose (fmpy's), so nothing but the loaded code is kept from one
+# instance to the next. Keyed by the extraction folder and the slave class: _extracted makes one
+# folder per version of an FMU file (resolved path, size, modification time) and never writes
+# into it again, so a library file under it is one binary for the process's life. A caller's own
+# unzip_dir is not kept (its files may change between loads: fmpy loads and unloads each time).
+_LIBRARIES: dict[tuple[str, type], tuple[Any, dict[str, Any]]] = {}
+
+
 class _Prototyped:
     def _loadFunctions(self) -> None:  # noqa: N802 (fmpy's name)
+        folder = str(self.unzipDirectory)  # type: ignore[attr-defined]
+        key = (folder, type(self))
+        kept = _LIBRARIES.get(key)
+        if kept is not None:
+            function_table(self).update(kept[1])
+            return
         known = _PROTOTYPES.get(type(self))
         if known is None:
             super()._loadFunctions()  # type: ignore[misc]
             _PROTOTYPES[type(self)] = {name: (f.argnames, f.argtypes, f.restype)
                                        for name, f in function_table(self).items()}
-            return
-        for name, (argnames, argtypes, restype) in known.items():
-            c_fun = getattr(self.dll, name)  # type: ignore[attr-defined]
-            c_fun.argnames, c_fun.argtypes, c_fun.restype = argnames, argtypes, restype
-            function_table(self)[name] = c_fun
+        else:
+            for name, (argnames, argtypes, restype) in known.items():
+                c_fun = getattr(self.dll, name)  # type: ignore[attr-defined]
+                c_fun.argnames, c_fun.argtypes, c_fun.restype = argnames, argtypes, restype
+                function_table(self)[name] = c_fun
+        if folder in _OWN_EXTRACTIONS:
+            pin = ctypes.CDLL(library_file(folder, self.modelIdentifier, isinstance(self, FMU3Slave)))  # type: ignore[attr-defined]
+            _LIBRARIES[key] = (pin, dict(function_table(self)))
+
+
+def library_file(folder: str, model_identifier: str, fmi3: bool) -> str:
+    """The binary for this platform in an FMU's extraction folder (where fmpy loads it from)."""
+    import fmpy
+    platform = fmpy.platform_tuple if fmi3 else fmpy.platform
+    return os.path.join(folder, "binaries", platform, model_identifier + fmpy.sharedLibraryExtension)
 
 
 # (fmpy picks the functions' prefix from the class name: it must start with FMU2 / FMU3)
@@ -673,9 +718,11 @@ def load(path: str | Path, instance_name: str, logging_on: bool = False,
     one); instantiate: False loads the binary only (then fmu.instantiate(), or a raw
     fmi2Instantiate / fmi3InstantiateCoSimulation with fmu.callbacks, is the caller's)."""
     path = Path(path)
-    md = model_description(path)
+    if unzip_dir is None:
+        md, where = described(path)
+    else:
+        md, where = model_description(path), Path(unzip_dir)
     fmi = VERSIONS[md.fmiVersion]
-    where = extracted(path) if unzip_dir is None else Path(unzip_dir)
 
     try:
         with _LOADING:
