@@ -106,6 +106,13 @@ def test_later_instances_get_fmpys_own_function_prototypes(plant_path: Path, con
             instanceName="plain")
         try:
             assert table(later.slave) == table(plain) == table(first.slave) and len(table(plain)) > 20
+            # a later slave on the kept library has the attributes fmpy's own __init__ sets
+            bare = fmu_mod.load(path, "bare", instantiate=False)
+            mine, theirs = vars(bare.slave), vars(plain)
+            bare.free()
+            assert mine.keys() == theirs.keys()
+            assert all(mine[k] == theirs[k] for k in ("guid", "modelIdentifier", "unzipDirectory", "fmiCallLogger",
+                                                     "requireFunctions"))
             later.setup_experiment(0.0, None)
             later.enter_initialization_mode()
             later.exit_initialization_mode()

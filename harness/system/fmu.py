@@ -648,27 +648,41 @@ _PROTOTYPES: dict[type, dict[str, tuple[Any, Any, Any]]] = {}
 
 
 # A binary of one of this process's own extractions stays loaded once its first instance has
-# loaded it: one more dlopen of it is held here (never closed), so that freeing an instance (fmpy
-# unloads its library each time) does not unmap it and the next instance's dlopen finds it loaded
-# (no mapping and relocation again: 50 us), and its FMI functions, with their prototypes, are
-# looked up once (about 0.1 ms an instance, two instances a campaign run) and shared by its
-# instances, read-only. Each instance is still its own fmi2Instantiate / fmi3InstantiateCoSimulation
-# with its own dlopen and dlclose (fmpy's), so nothing but the loaded code is kept from one
-# instance to the next. Keyed by the extraction folder and the slave class: _extracted makes one
-# folder per version of an FMU file (resolved path, size, modification time) and never writes
-# into it again, so a library file under it is one binary for the process's life. A caller's own
-# unzip_dir is not kept (its files may change between loads: fmpy loads and unloads each time).
+# loaded it (one dlopen of it held here, never closed), and its FMI functions, with their
+# prototypes, are looked up once: the later instances of that binary take the loaded library and
+# the function table as they are (no dlopen, ctypes library object and lookups again: 0.3 ms a
+# campaign run, of two instances) and their free() unloads nothing. Each instance is still its
+# own fmi2Instantiate / fmi3InstantiateCoSimulation, so nothing but the loaded code is kept from
+# one instance to the next (our FMUs keep no global state). Keyed by the extraction folder and
+# the slave class: _extracted makes one folder per version of an FMU file (resolved path, size,
+# modification time) and never writes into it again, so a library file under it is one binary
+# for the process's life. A caller's own unzip_dir is not kept (its files may change between
+# loads: fmpy loads and unloads the binary for each instance).
 _LIBRARIES: dict[tuple[str, type], tuple[Any, dict[str, Any]]] = {}
 
 
 class _Prototyped:
-    def _loadFunctions(self) -> None:  # noqa: N802 (fmpy's name)
-        folder = str(self.unzipDirectory)  # type: ignore[attr-defined]
-        key = (folder, type(self))
-        kept = _LIBRARIES.get(key)
-        if kept is not None:
-            function_table(self).update(kept[1])
+    def __init__(self, **kwargs: Any) -> None:
+        kept = _LIBRARIES.get((str(kwargs["unzipDirectory"]), type(self)))
+        if kept is None:
+            super().__init__(**kwargs)  # type: ignore[call-arg] (fmpy's: dlopen, _loadFunctions)
             return
+        # what fmpy's _FMU.__init__ sets (tests/test_fmu_loading.py: the same attributes), on the
+        # kept library
+        self.guid, self.modelIdentifier = kwargs["guid"], kwargs["modelIdentifier"]
+        self.unzipDirectory = kwargs["unzipDirectory"]
+        name = kwargs.get("instanceName")
+        self.instanceName = name if name is not None else self.modelIdentifier
+        self.fmiCallLogger, self.requireFunctions = None, True
+        self.dll, self._functions = kept[0], dict(kept[1])
+        self.component, self.callbacks = None, None
+
+    def freeLibrary(self) -> None:  # noqa: N802 (fmpy's name)
+        kept = _LIBRARIES.get((str(self.unzipDirectory), type(self)))  # type: ignore[attr-defined]
+        if kept is None or kept[0] is not self.dll:  # type: ignore[attr-defined]
+            super().freeLibrary()  # type: ignore[misc] (the instance's own dlopen)
+
+    def _loadFunctions(self) -> None:  # noqa: N802 (fmpy's name)
         known = _PROTOTYPES.get(type(self))
         if known is None:
             super()._loadFunctions()  # type: ignore[misc]
@@ -679,9 +693,11 @@ class _Prototyped:
                 c_fun = getattr(self.dll, name)  # type: ignore[attr-defined]
                 c_fun.argnames, c_fun.argtypes, c_fun.restype = argnames, argtypes, restype
                 function_table(self)[name] = c_fun
+        folder = str(self.unzipDirectory)  # type: ignore[attr-defined]
         if folder in _OWN_EXTRACTIONS:
+            # the functions of this instance's dlopen stay valid: the pin keeps the binary loaded
             pin = ctypes.CDLL(library_file(folder, self.modelIdentifier, isinstance(self, FMU3Slave)))  # type: ignore[attr-defined]
-            _LIBRARIES[key] = (pin, dict(function_table(self)))
+            _LIBRARIES[(folder, type(self))] = (pin, dict(function_table(self)))
 
 
 def library_file(folder: str, model_identifier: str, fmi3: bool) -> str:
