@@ -221,6 +221,32 @@ def test_a_resume_sends_only_the_missing_runs_and_a_finished_campaign_nothing(re
     assert (out / "samples.csv").read_bytes() == (reference / "samples.csv").read_bytes()
 
 
+def test_a_kept_run_that_is_not_whole_is_computed_again(tmp_path, monkeypatch):
+    """A worker keeps its runs without fsync (a crash of the machine may leave a kept file empty
+    or cut): such a file, or one holding another run's record, is computed again, to the same
+    record; a whole one is taken as it is."""
+    from harness.campaign import run as crun, worker
+    from harness.system.paths import DEFAULT_CONTROLLER, DEFAULT_PLANT
+    monkeypatch.setenv("HARNESS_RUN_CACHE", str(tmp_path / "kept"))
+    journal = tmp_path / "journal"
+    monkeypatch.setenv("HARNESS_CAMPAIGN_JOURNAL", str(journal))
+    spec = crun.load(crun.Options(spec=str(write_spec(tmp_path, samples=2)), out=tmp_path / "out",
+                                  plant=str(DEFAULT_PLANT), controller=str(DEFAULT_CONTROLLER), workers=1))
+    plant, controller = worker.FmuBlob.of(DEFAULT_PLANT), worker.FmuBlob.of(DEFAULT_CONTROLLER)
+    task = worker.Task(0, tuple(spec.sample_values()[0]), (2.0,), spec, False, False)
+    first = worker.run_sample(task, plant, controller)
+    kept = worker.kept_runs(worker.campaign_key(spec, plant, controller)) / "s0000000_beta2.0.json"
+    whole = kept.read_text()
+    assert first[0]["status"] == "ok" and json.loads(whole) == first[0]
+    other = json.dumps({**first[0], "beta": 10.0}) + "\n"
+    for broken in ("", whole[:len(whole) // 2], other):
+        kept.write_text(broken)
+        assert worker.run_sample(task, plant, controller) == first
+        assert kept.read_text() == whole
+    assert worker.run_sample(task, plant, controller) == first
+    assert len(journal.read_text().splitlines()) == 4   # the first run and the three broken ones
+
+
 def test_twenty_client_kills_lose_nothing_and_compute_no_run_twice(tmp_path):
     """SIGKILL of the campaign's client at 20 random moments (during its start, after a few runs
     are on disk, or just as a worker has finished a run the client has not yet written), a

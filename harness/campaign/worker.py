@@ -14,7 +14,9 @@ when the FMU bytes it received fail their checks (``FmuBlob.path``).
 A run computed is kept on its worker's machine (``kept_runs``: ``$TMPDIR/harness-campaign-runs/
 <campaign>/``, or ``$HARNESS_RUN_CACHE``) until the client has every run of the campaign on disk
 and calls ``forget_runs``: a client killed between a run's end and its write to OUT loses
-nothing, the resumed campaign's task gets the kept record instead of simulating again. A run is
+nothing, the resumed campaign's task gets the kept record instead of simulating again. A kept
+file is written atomically but without fsync (a few ms a run): one that a crash of the machine
+left empty or cut is no record of its run, and the run is computed again. A run is
 computed under a lock (flock of its file), so two workers of one machine never compute the same
 run at once (a worker of a killed client still finishing it, and the resumed client's).
 ``$HARNESS_CAMPAIGN_JOURNAL``: a file to which each worker appends one line per run it simulates
@@ -232,6 +234,20 @@ def journal(key: str, sample: int, beta: float, seconds: float) -> None:
         os.close(fd)
 
 
+def kept_record(path: Path, sample: int, beta: float) -> str | None:
+    """The text of a kept run's file, or None when there is none or it is not whole: a record
+    of that sample and beta (the file is written without fsync, so a crash of the machine may
+    leave it empty or cut; the run is then computed again)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+        rec = json.loads(text)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(rec, dict) or rec.get("sample") != sample or rec.get("beta") != beta:
+        return None
+    return text
+
+
 def run_sample(task: Task, plant: FmuBlob, controller: FmuBlob) -> list[dict[str, Any]]:
     """Every beta of one sample: one record per run (the key: sample, beta), each the JSON of
     the run's kept file (computed now, or kept from an earlier task of the same run). FMU bytes
@@ -244,9 +260,8 @@ def run_sample(task: Task, plant: FmuBlob, controller: FmuBlob) -> list[dict[str
     for beta in task.betas:
         kept = folder / f"s{task.sample:07d}_beta{float(beta)!r}.json"
         with run_lock(kept):
-            try:
-                text = kept.read_text(encoding="utf-8")
-            except OSError:
+            text = kept_record(kept, task.sample, float(beta))
+            if text is None:
                 t0 = time.perf_counter()
                 rec, sim, plan = one_run(task.spec, task.values, beta, p, c)
                 rec = {"sample": task.sample, "beta": float(beta), **rec}
@@ -260,7 +275,7 @@ def run_sample(task: Task, plant: FmuBlob, controller: FmuBlob) -> list[dict[str
                     rec.update(hypotheses(sim, plan))
                 text = json.dumps(clean(rec), sort_keys=True) + "\n"
                 try:
-                    atomic_write_text(kept, text)
+                    atomic_write_text(kept, text, durable=False)   # read back through kept_record
                 except OSError:
                     pass   # a kept copy only spares a resume the work; the record goes to the client
                 journal(key, task.sample, float(beta), time.perf_counter() - t0)
