@@ -3,6 +3,7 @@ command with stand-in checks (passing and failing), and the report."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import sys
@@ -343,6 +344,30 @@ def test_unwritable_output_folder_exit_2(tmp_path, capsys):
 def test_unknown_case_and_bad_override(tmp_path, capsys):
     rc, _, err = run(capsys, "paper", "--cases", "nope", "--no-check", "-o", str(tmp_path / "o"))
     assert rc == 2 and "no case 'nope'" in one_line(err)
+
+
+def test_the_results_reach_the_disk_before_their_rename_and_the_figures_and_report_need_not(
+        tmp_path, capsys, monkeypatch):
+    """The CSVs and summary.json are fsynced before they replace anything (a crash of the
+    machine leaves them whole or absent); the figures and report.md, drawn from them again by
+    `harness report`, are written atomically without the fsync (a few ms each)."""
+    fake_checks(monkeypatch, True, with_bound=True)
+    synced: list[str] = []
+    real = os.fsync
+
+    def fsync(fd: int) -> None:
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    out = tmp_path / "res"
+    rc, _, _ = run(capsys, "paper", *SHORT, "-j", "1", "-o", str(out))
+    assert rc == 0
+    names = {Path(f).name.split(".")[1] + "." + Path(f).name.split(".")[2] for f in synced}  # .<name>.<x>.tmp
+    assert {"caption_beta2.csv", "summary.json"} <= names
+    figures = {f.name for f in out.glob("*.svg")}
+    assert figures and (out / "report.md").is_file()
+    assert not names & (figures | {"report.md"})
 
 
 def test_summary_is_strict_json(results_dir):

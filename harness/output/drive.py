@@ -141,7 +141,7 @@ def figures(results: Results, out: Path) -> list[tuple[str, str, str]]:
         fig.suptitle(f"On the drive, case {c.name}\n" + "; ".join(how[:2]) + ("\n" + "; ".join(how[2:]) if how[2:] else ""),
                      fontsize=9)
         f = f"drive_{c.name}.svg"
-        atomic_write_text(out / f, fig.svg())
+        atomic_write_text(out / f, fig.svg(), durable=False)   # drawn again by `harness report` (plots._save)
         plots.append((f, f"On the drive, case {c.name}",
                       "commanded u_P against the voltage the amplifier applies (top; symmetric-log when the command goes "
                       "decades beyond the limit), the true "

@@ -73,7 +73,9 @@ def _figure_names(results: Results) -> list[str]:
 
 
 def _save(fig: Figure, path: Path) -> None:
-    atomic_write_text(path, fig.svg())
+    # no fsync (about 2 ms a figure): a figure is drawn from the results folder, again by
+    # `harness report` should a crash of the machine cut it
+    atomic_write_text(path, fig.svg(), durable=False)
 
 
 def _fig_label(q_tilde0_deg: list[float]) -> str:

@@ -237,5 +237,6 @@ def render(results: Results, checks: list | None, checks_note: str | None, plots
 def write_report(results: Results, checks: list | None, checks_note: str | None, plots: list[Plot],
                  path: str | Path | None = None, require_guarantee: bool = False) -> Path:
     p = Path(path) if path is not None else results.path / "report.md"
-    atomic_write_text(p, render(results, checks, checks_note, plots, require_guarantee))
+    # no fsync: the report is written from the results folder, again by `harness report`
+    atomic_write_text(p, render(results, checks, checks_note, plots, require_guarantee), durable=False)
     return p
