@@ -346,3 +346,40 @@ def test_plain_numbers_between_2s_and_5s_not_a_lone_power() -> None:
     labels = [lab for _, lab in svg.LogScale().ticks(4.0, 25.0, 9)]
     assert labels == ["5", "10", "20"]
     assert [lab for _, lab in svg.LogScale().ticks(1e-3, 1e2, 9)][:2] == ["10\u207b\u00b3", "10\u207b\u00b2"]
+
+
+def test_m4_and_the_log_indices_are_numpys_unique_of_their_points() -> None:
+    """m4_keep and observers.log_indices dedupe their sorted indices by hand (numpy's unique
+    imports numpy.ma): the same arrays as np.unique, on random lines and step counts."""
+    from harness.observe import observers
+    rng = np.random.default_rng(3)
+    for n in (5, 17, 300, 5000):
+        x = np.cumsum(rng.exponential(1.0, n) * rng.integers(0, 2, n))   # repeated x: shared columns
+        y = rng.standard_normal(n)
+        keep = svg.m4_keep(x / max(float(x[-1]), 1.0) * 50.0, y)
+        col = np.floor(x / max(float(x[-1]), 1.0) * 50.0 * svg.COLUMNS_PER_PX).astype(np.int64)
+        starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]])
+        ends = np.r_[starts[1:], n] - 1
+        order = np.lexsort((y, col))
+        want = np.unique(np.concatenate([starts, ends, order[starts], order[ends]]))
+        assert keep.dtype == want.dtype and np.array_equal(keep, want)
+    for n, per in ((1, 10), (7, 3), (1000, 20), (10**6, 100), (123457, 7)):
+        got = observers.log_indices(n, per)
+        m = int(math.ceil(math.log10(n) * per)) + 1 if n > 1 else 1
+        want = np.unique(np.round(np.logspace(0.0, math.log10(n), m)).astype(np.int64))
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+
+
+def test_drawing_a_figure_imports_neither_numpy_ma_nor_urllib() -> None:
+    """numpy.ma (what np.unique imports) and urllib.request (what xml.sax.saxutils imports) cost
+    20-30 ms and 15-20 ms in each process that draws: a figure needs neither."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    code = ("import sys; from harness.output import svg\n"
+            "fig = svg.Figure(4, 3); ax = fig.subplots(1, 1)[0, 0]\n"
+            "import numpy as np; x = np.linspace(0, 1, 5000); ax.plot(x, np.sin(40 * x), label='a & b'); ax.legend()\n"
+            "fig.svg(); print(sorted(m for m in ('numpy.ma', 'urllib.request') if m in sys.modules))")
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

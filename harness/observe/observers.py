@@ -178,7 +178,9 @@ def log_indices(n: int, per_decade: int) -> np.ndarray:
     if per_decade <= 0 or n < 1:
         return np.empty(0, dtype=np.int64)
     m = int(math.ceil(math.log10(n) * per_decade)) + 1 if n > 1 else 1
-    return np.unique(np.round(np.logspace(0.0, math.log10(n), m)).astype(np.int64))
+    k = np.sort(np.round(np.logspace(0.0, math.log10(n), m)).astype(np.int64))
+    # np.unique's result, without it: numpy's unique imports numpy.ma (20-30 ms a process)
+    return k[np.r_[True, k[1:] != k[:-1]]]
 
 
 def recording_stride(T: float, h: float, max_rows: int, max_dt: float) -> int:

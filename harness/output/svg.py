@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 import zlib
 from dataclasses import dataclass, field
-from xml.sax.saxutils import escape
 
 import numpy as np
 
@@ -241,7 +240,16 @@ def m4_keep(x: np.ndarray, y: np.ndarray, columns_per_px: float = COLUMNS_PER_PX
     starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]])
     ends = np.r_[starts[1:], n] - 1
     order = np.lexsort((y, col))     # by column, then y: a column's lowest y first, highest last
-    return np.unique(np.concatenate([starts, ends, order[starts], order[ends]]))
+    keep = np.sort(np.concatenate([starts, ends, order[starts], order[ends]]))
+    # np.unique's result, without it: numpy's unique imports numpy.ma (20-30 ms in each process
+    # that draws a figure)
+    return keep[np.r_[True, keep[1:] != keep[:-1]]]
+
+
+def escape(text: str) -> str:
+    """xml.sax.saxutils.escape's text (&, <, >), without importing it: saxutils imports
+    urllib.request, http.client and email (15-20 ms)."""
+    return text.replace("&", "&amp;").replace(">", "&gt;").replace("<", "&lt;")
 
 
 # ---------------------------------------------------------------------------------- the figure
