@@ -650,14 +650,14 @@ _PROTOTYPES: dict[type, dict[str, tuple[Any, Any, Any]]] = {}
 # A binary of one of this process's own extractions stays loaded once its first instance has
 # loaded it (one dlopen of it held here, never closed), and its FMI functions, with their
 # prototypes, are looked up once: the later instances of that binary take the loaded library and
-# the function table as they are (no dlopen, ctypes library object and lookups again: 0.3 ms a
-# campaign run, of two instances) and their free() unloads nothing. Each instance is still its
-# own fmi2Instantiate / fmi3InstantiateCoSimulation, so nothing but the loaded code is kept from
-# one instance to the next (our FMUs keep no global state). Keyed by the extraction folder and
-# the slave class: _extracted makes one folder per version of an FMU file (resolved path, size,
-# modification time) and never writes into it again, so a library file under it is one binary
-# for the process's life. A caller's own unzip_dir is not kept (its files may change between
-# loads: fmpy loads and unloads the binary for each instance).
+# the function table as they are (no dlopen, ctypes library object and lookups again, and no
+# unmapping when freed: 0.7 ms of a campaign run's two instances) and their free() unloads
+# nothing. Each instance is still its own fmi2Instantiate / fmi3InstantiateCoSimulation, so
+# nothing but the loaded code is kept from one instance to the next (our FMUs keep no global
+# state). Keyed by the extraction folder and the slave class: _extracted makes one folder per
+# version of an FMU file (resolved path, size, modification time) and never writes into it again,
+# so a library file under it is one binary for the process's life. A caller's own unzip_dir is not
+# kept (its files may change between loads: fmpy loads and unloads the binary for each instance).
 _LIBRARIES: dict[tuple[str, type], tuple[Any, dict[str, Any]]] = {}
 
 
@@ -696,7 +696,8 @@ class _Prototyped:
         folder = str(self.unzipDirectory)  # type: ignore[attr-defined]
         if folder in _OWN_EXTRACTIONS:
             # the functions of this instance's dlopen stay valid: the pin keeps the binary loaded
-            pin = ctypes.CDLL(library_file(folder, self.modelIdentifier, isinstance(self, FMU3Slave)))  # type: ignore[attr-defined]
+            lib = library_file(folder, self.modelIdentifier, isinstance(self, FMU3Slave))  # type: ignore[attr-defined]
+            pin = ctypes.CDLL(lib)
             _LIBRARIES[(folder, type(self))] = (pin, dict(function_table(self)))
 
 
@@ -709,11 +710,13 @@ def library_file(folder: str, model_identifier: str, fmi3: bool) -> str:
 
 # (fmpy picks the functions' prefix from the class name: it must start with FMU2 / FMU3)
 class FMU2SlavePrototyped(_Prototyped, FMU2Slave):
-    """fmpy's FMU2Slave, introspecting its FMI functions' prototypes once per process."""
+    """fmpy's FMU2Slave, introspecting its FMI functions' prototypes once per process (and
+    loading the binary of an extraction of its own once: _LIBRARIES)."""
 
 
 class FMU3SlavePrototyped(_Prototyped, FMU3Slave):
-    """fmpy's FMU3Slave, introspecting its FMI functions' prototypes once per process."""
+    """fmpy's FMU3Slave, introspecting its FMI functions' prototypes once per process (and
+    loading the binary of an extraction of its own once: _LIBRARIES)."""
 
 
 # fmpy loads a binary with os.chdir to its folder and back: the working directory is the
