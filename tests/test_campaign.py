@@ -245,6 +245,27 @@ def test_a_kept_run_that_is_not_whole_is_computed_again(tmp_path, monkeypatch):
         assert kept.read_text() == whole
     assert worker.run_sample(task, plant, controller) == first
     assert len(journal.read_text().splitlines()) == 4   # the first run and the three broken ones
+    # several samples in one Dask task: each sample's records, in order (the kept one read back)
+    other_task = worker.Task(1, tuple(spec.sample_values()[1]), (2.0, 10.0), spec, False, False)
+    both = worker.run_samples_of((task, other_task), plant, controller)
+    assert both[0] == first and [r["beta"] for r in both[1]] == [2.0, 10.0]
+    assert both[1] == worker.run_sample(other_task, plant, controller)
+    assert len(journal.read_text().splitlines()) == 6
+
+
+def test_a_large_campaign_sends_several_samples_in_a_task_and_each_worker_thread_many_tasks():
+    """batch_size: up to MAX_BATCH samples in one Dask task (the scheduler's work per task
+    shared), one for a small campaign, and never so many that a worker thread gets fewer than
+    BATCHES_PER_THREAD tasks (the workers then finish together)."""
+    import math
+    from harness.campaign import run as crun
+    assert crun.batch_size(1000, 2) == crun.MAX_BATCH > 1
+    assert crun.batch_size(4, 2) == crun.batch_size(0, 2) == crun.batch_size(5, 0) == 1
+    for n in (1, 7, 16, 40, 100, 333, 1000, 10**5):
+        for threads in (1, 2, 3, 8, 64):
+            size = crun.batch_size(n, threads)
+            assert 1 <= size <= crun.MAX_BATCH
+            assert math.ceil(n / size) >= min(n, crun.BATCHES_PER_THREAD * threads)
 
 
 def test_twenty_client_kills_lose_nothing_and_compute_no_run_twice(tmp_path):

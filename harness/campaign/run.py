@@ -4,7 +4,8 @@
    allowed range, negative samples: CampaignError, exit 2, before anything runs).
 2. OUT/campaign.json is written (or checked: same digest and FMUs, else refused); the runs on
    disk are skipped, the others are sent to the cluster one task per sample (every missing beta
-   of that sample; the bound's constants, when asked for, computed once per sample).
+   of that sample; the bound's constants, when asked for, computed once per sample), up to
+   MAX_BATCH consecutive ones in one Dask task (batch_size).
 3. Each finished run is written to OUT/runs/ (atomically) before it is counted.
 4. With every run on disk: samples.csv, the worst-case search (worst_case.json, kept on resume),
    the worst runs re-run with their rows, the figures, summary.json and report.md.
@@ -20,7 +21,7 @@ from typing import Any, Callable
 
 from harness.campaign import engine, store
 from harness.campaign.spec import METRICS, CampaignError, Spec, parse, read
-from harness.campaign.worker import FmuBlob, Task, campaign_key, forget_runs, run_sample, run_with_rows
+from harness.campaign.worker import FmuBlob, Task, campaign_key, forget_runs, run_samples_of, run_with_rows
 from harness.campaign.worst import search
 from harness.output.results import atomic_write_text
 from harness.system.errors import InputError
@@ -91,6 +92,17 @@ def pending(opts: Options, spec: Spec) -> tuple[list[Task], int]:
     return tasks, skipped
 
 
+MAX_BATCH = 8          # samples in one Dask task at most
+BATCHES_PER_THREAD = 8  # and at least this many tasks per worker thread, so that the workers finish together
+
+
+def batch_size(n_tasks: int, threads: int) -> int:
+    """Samples per Dask task: the scheduler's and the client's work for a task (about 3 ms of CPU,
+    on the machine of the local cluster's workers) spread over several samples, while every
+    worker thread still gets BATCHES_PER_THREAD tasks or more (one sample each for a small campaign)."""
+    return max(1, min(MAX_BATCH, n_tasks // (BATCHES_PER_THREAD * max(1, threads))))
+
+
 def run_samples(opts: Options, spec: Spec, blobs: tuple[FmuBlob, FmuBlob], c: Any, tasks: list[Task],
                 skipped: int) -> int:
     """The runs of `tasks` onto disk; the number of runs written."""
@@ -99,15 +111,19 @@ def run_samples(opts: Options, spec: Spec, blobs: tuple[FmuBlob, FmuBlob], c: An
     k_of = {b: k for k, b in enumerate(spec.betas)}
     written = [0]
 
-    def on_result(task: Task, records: list[dict[str, Any]]) -> None:
-        for r in records:
-            store.write_run(opts.out, k_of[r["beta"]], r)
-            written[0] += 1
-            bar.add(1)
+    def on_result(batch: tuple[Task, ...], results: list[list[dict[str, Any]]]) -> None:
+        for records in results:
+            for r in records:
+                store.write_run(opts.out, k_of[r["beta"]], r)
+                written[0] += 1
+                bar.add(1)
 
     digest = spec.digest()[:12]
+    size = batch_size(len(tasks), sum(c.nthreads().values()))
+    batches = [tuple(tasks[i:i + size]) for i in range(0, len(tasks), size)]
     try:
-        engine.map_tasks(c, run_sample, tasks, blobs, lambda t: f"campaign-{digest}-sample-{t.sample}", on_result)
+        engine.map_tasks(c, run_samples_of, batches, blobs,
+                         lambda b: f"campaign-{digest}-samples-{b[0].sample}-{b[-1].sample}", on_result)
     finally:
         bar.close()
     # every run is on disk: the workers' kept copies are no longer needed (a worker that cannot

@@ -285,6 +285,12 @@ def run_sample(task: Task, plant: FmuBlob, controller: FmuBlob) -> list[dict[str
     return out
 
 
+def run_samples_of(tasks: tuple[Task, ...], plant: FmuBlob, controller: FmuBlob) -> list[list[dict[str, Any]]]:
+    """run_sample of each task, in order: several samples in one Dask task (the records of the
+    samples a worker had finished before it died are kept runs: the task sent again reads them)."""
+    return [run_sample(t, plant, controller) for t in tasks]
+
+
 def bound_check(records: list[dict[str, Any]]) -> None:
     """The bound check of the paper's checks, per sample: delta does not grow with beta."""
     from harness.paper.checks import DELTA_GROWTH_TOL, Q_RES
