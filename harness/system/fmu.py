@@ -659,6 +659,9 @@ _PROTOTYPES: dict[type, dict[str, tuple[Any, Any, Any]]] = {}
 # so a library file under it is one binary for the process's life. A caller's own unzip_dir is not
 # kept (its files may change between loads: fmpy loads and unloads the binary for each instance).
 _LIBRARIES: dict[tuple[str, type], tuple[Any, dict[str, Any]]] = {}
+# Windows deletes no loaded DLL: there the binaries are not kept, so that the process's
+# extraction folders can still be removed when it exits (its instances all freed by then)
+KEEP_LOADED = os.name != "nt"
 
 
 class _Prototyped:
@@ -694,7 +697,7 @@ class _Prototyped:
                 c_fun.argnames, c_fun.argtypes, c_fun.restype = argnames, argtypes, restype
                 function_table(self)[name] = c_fun
         folder = str(self.unzipDirectory)  # type: ignore[attr-defined]
-        if folder in _OWN_EXTRACTIONS:
+        if KEEP_LOADED and folder in _OWN_EXTRACTIONS:
             # the functions of this instance's dlopen stay valid: the pin keeps the binary loaded
             lib = library_file(folder, self.modelIdentifier, isinstance(self, FMU3Slave))  # type: ignore[attr-defined]
             pin = ctypes.CDLL(lib)
