@@ -75,21 +75,26 @@ def drive_rows(results: Results) -> list[dict[str, Any]]:
 
 
 def departures(c: Case) -> list[str]:
-    """How the drive departs from the ideal loop the paper's results assume."""
+    """How the case's drive departs from the ideal loop the paper's results assume, one clause per
+    kind ([] without a drive): the report's figures and the checks' rows say it in these words."""
     d = c.extra.get("drive") or {}
+    if not d:
+        return []
     out = []
     if c.h_lim and c.h > c.h_lim:
-        out.append(f"the sample period is {c.h / c.h_lim:.3g} x h_lim")
+        out.append(f"a sample period of {c.h / c.h_lim:.3g} h_lim")
+    elif "sample_period_s" in d:
+        out.append(f"a sample period of {c.h:.3g} s")
     if d.get("u_max_V"):
         sat = c.extra.get("saturated_fraction")
-        out.append(f"the voltage is limited to {d['u_max_V']:g} V" +
-                   (f" (saturated in {100 * sat:.3g} % of the samples after 0.1 s)" if sat is not None else ""))
+        out.append(f"a {d['u_max_V']:g} V limit" + (f" ({100 * sat:.3g} % of the samples saturated)"
+                                                     if sat is not None else ""))
     if d.get("encoder_bits"):
-        out.append(f"q is measured in counts of 2 pi / 2^{d['encoder_bits']} rad")
+        out.append(f"a {d['encoder_bits']}-bit encoder")
     if d.get("current_noise_A"):
-        out.append(f"I_P is measured with {d['current_noise_A']:g} A of noise")
+        out.append(f"{d['current_noise_A']:g} A current noise")
     if d.get("delay_samples"):
-        out.append("u_P applies one sample late")
+        out.append("a one-sample delay")
     return out
 
 

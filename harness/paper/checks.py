@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from harness.output.drive import departures
 from harness.paper import bound, theorem2
 
 DELTA_GROWTH_TOL = 0.05
@@ -285,27 +286,8 @@ IDEAL_LOOP = GUARANTEED + (HYPOTHESES, "monolithic agreement, electrical")
 
 
 def drive_departures(results) -> str:  # noqa: ANN001
-    """How the runs' drives depart from the ideal loop, one clause per kind ('' without a drive)."""
-    parts: list[str] = []
-    for c in results.cases:
-        d = c.extra.get("drive") or {}
-        if not d:
-            continue
-        if c.h_lim and c.h > c.h_lim:
-            parts.append(f"a sample period of {c.h / c.h_lim:.3g} h_lim")
-        elif "sample_period_s" in d:
-            parts.append(f"a sample period of {c.h:.3g} s")
-        if d.get("u_max_V"):
-            sat = c.extra.get("saturated_fraction")
-            parts.append(f"a {d['u_max_V']:g} V limit" + (f" ({100 * sat:.3g} % of the samples saturated)"
-                                                            if sat is not None else ""))
-        if d.get("encoder_bits"):
-            parts.append(f"a {d['encoder_bits']}-bit encoder")
-        if d.get("current_noise_A"):
-            parts.append(f"{d['current_noise_A']:g} A current noise")
-        if d.get("delay_samples"):
-            parts.append("a one-sample delay")
-    return ", ".join(dict.fromkeys(parts))
+    """How the runs' drives depart from the ideal loop, each clause once ('' without a drive)."""
+    return ", ".join(dict.fromkeys(p for c in results.cases for p in departures(c)))
 
 
 def on_drive(checks: list[Check], results) -> None:  # noqa: ANN001
